@@ -1,0 +1,239 @@
+"""Strict-feedback systems (paper §3.1, generalised as in SPEC §3).
+
+.. math::
+    \\dot\\xi_i = f_i(\\nu_i) + b_i \\xi_{i+1},\\quad i = 1..h-1, \\qquad
+    \\dot\\xi_h = f_h(\\nu_h) + G(\\nu_h)\\,\\upsilon
+
+with ``xi_i`` in ``R^n``, ``nu_i = (xi_1, ..., xi_i)``, known nonzero couplings ``b_i`` and a known,
+invertible input gain ``G`` (a scalar, a state-dependent scalar or an ``n x n`` matrix).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+
+import torch
+from torch import Tensor
+
+from .._types import DEFAULT_DTYPE
+
+InputGain = float | Callable[[Tensor], Tensor]
+
+
+class StrictFeedbackSystem:
+    """A strict-feedback control system with known couplings and (partly) unknown drifts.
+
+    Args:
+        n: dimension of each subsystem ``xi_i``.
+        couplings: ``[b_1, ..., b_{h-1}]``, known nonzero finite scalars.
+        input_gain: ``G(nu_h)``: a nonzero float, or a callable of the batched state ``(..., d)`` returning a
+            scalar per state ``(...,)`` / ``(..., 1)`` or a matrix ``(..., n, n)``.
+        drifts: ``[f_1, ..., f_h]``; ``f_i`` maps ``nu_i`` ``(..., i*n)`` to ``(..., n)``. These are the *true*
+            drifts, used to generate data, to simulate the plant and to validate bounds.
+        unknown: ``[bool] * h``: which ``f_i`` the controller must learn.
+        lower, upper: the box ``X`` (length ``d = h*n`` each, ``lower < upper``).
+        name: a label used in reports.
+        dtype: floating dtype of the box tensors (float64 by default, SPEC §2).
+
+    Example:
+        >>> import torch
+        >>> sys = StrictFeedbackSystem(n=1, couplings=[1.0], input_gain=2.0,
+        ...     drifts=[lambda nu: -nu, lambda nu: torch.sin(nu[..., :1])], unknown=[False, True],
+        ...     lower=[-1, -1], upper=[1, 1], name="toy")
+        >>> sys.vector_field(torch.zeros(5, 2, dtype=torch.float64), torch.ones(5, 1, dtype=torch.float64)).shape
+        torch.Size([5, 2])
+    """
+
+    def __init__(
+        self,
+        *,
+        n: int,
+        couplings: Sequence[float],
+        input_gain: InputGain,
+        drifts: Sequence[Callable[[Tensor], Tensor]],
+        unknown: Sequence[bool],
+        lower: Sequence[float] | Tensor,
+        upper: Sequence[float] | Tensor,
+        name: str = "system",
+        dtype: torch.dtype = DEFAULT_DTYPE,
+    ) -> None:
+        if not isinstance(n, int) or isinstance(n, bool) or n < 1:
+            raise ValueError(f"n must be a positive integer, got {n!r}")
+        drifts = list(drifts)
+        h = len(drifts)
+        if h < 1:
+            raise ValueError("drifts must hold at least one function f_1")
+        for i, f in enumerate(drifts, start=1):
+            if not callable(f):
+                raise TypeError(f"drifts[{i - 1}] (f_{i}) is not callable: {f!r}")
+        couplings = [float(b) for b in couplings]
+        if len(couplings) != h - 1:
+            raise ValueError(f"couplings must hold h-1 = {h - 1} values b_1..b_{h - 1}, got {len(couplings)}")
+        for i, b in enumerate(couplings, start=1):
+            if not math.isfinite(b) or b == 0.0:
+                raise ValueError(f"couplings[{i - 1}] (b_{i}) must be finite and nonzero, got {b}")
+        unknown = [bool(u) for u in unknown]
+        if len(unknown) != h:
+            raise ValueError(f"unknown must hold h = {h} booleans, got {len(unknown)}")
+        d = h * n
+        lo = torch.as_tensor(lower, dtype=dtype).flatten()
+        hi = torch.as_tensor(upper, dtype=dtype).flatten()
+        for label, v in (("lower", lo), ("upper", hi)):
+            if v.numel() != d:
+                raise ValueError(f"{label} must have d = h*n = {d} entries, got {v.numel()}")
+            if not torch.isfinite(v).all():
+                raise ValueError(f"{label} must be finite, got {v.tolist()}")
+        bad = (lo >= hi).nonzero().flatten().tolist()
+        if bad:
+            raise ValueError(
+                f"the box X is empty: lower >= upper in coordinate(s) {bad} "
+                f"(lower={lo[bad].tolist()}, upper={hi[bad].tolist()})"
+            )
+        if isinstance(input_gain, bool) or not (callable(input_gain) or isinstance(input_gain, (int, float))):
+            raise TypeError(f"input_gain must be a float or a callable of the state, got {type(input_gain).__name__}")
+        if not callable(input_gain):
+            g = float(input_gain)
+            if not math.isfinite(g) or g == 0.0:
+                raise ValueError(f"input_gain must be finite and nonzero, got {g}")
+            input_gain = g
+
+        self.n = n
+        self.h = h
+        self.d = d
+        self.couplings = tuple(couplings)
+        self.drifts = tuple(drifts)
+        self.unknown = tuple(unknown)
+        self.lower = lo
+        self.upper = hi
+        self.name = str(name)
+        self.dtype = dtype
+        self._gain = input_gain
+        self._check_callables()
+
+    # ------------------------------------------------------------------ indexing
+    def nu(self, x: Tensor, i: int) -> Tensor:
+        """``nu_i = (xi_1, ..., xi_i)``: ``x[..., : i*n]`` (``i`` 1-based)."""
+        return x[..., : i * self.n]
+
+    def xi(self, x: Tensor, i: int) -> Tensor:
+        """``xi_i``: ``x[..., (i-1)*n : i*n]`` (``i`` 1-based)."""
+        return x[..., (i - 1) * self.n : i * self.n]
+
+    def coupling(self, i: int) -> float:
+        """``b_i`` for ``i = 1..h-1``; ``b_0 = 0`` by the paper's convention."""
+        return 0.0 if i == 0 else self.couplings[i - 1]
+
+    # ------------------------------------------------------------------ input gain
+    @property
+    def gain_is_constant(self) -> bool:
+        return not callable(self._gain)
+
+    def input_gain(self, x: Tensor) -> Tensor:
+        """``G(nu_h)`` evaluated at ``x`` ``(..., d)``: ``(...,)`` for a scalar gain or ``(..., n, n)``."""
+        if not callable(self._gain):
+            return torch.full(x.shape[:-1], self._gain, dtype=x.dtype, device=x.device)
+        g = self._gain(x)
+        if g.dim() == x.dim() and g.shape[-1] == 1 and not (self.n == 1 and g.dim() == x.dim() + 1):
+            g = g.squeeze(-1)
+        return g
+
+    def _gain_is_matrix(self, g: Tensor, x: Tensor) -> bool:
+        return g.dim() == x.dim() + 1
+
+    def apply_input_gain(self, x: Tensor, u: Tensor) -> Tensor:
+        """``G(nu_h) u`` for ``u`` ``(..., n)``."""
+        g = self.input_gain(x)
+        if self._gain_is_matrix(g, x):
+            return (g @ u.unsqueeze(-1)).squeeze(-1)
+        return g.unsqueeze(-1) * u
+
+    def solve_input_gain(self, x: Tensor, r: Tensor) -> Tensor:
+        """``u`` with ``G(nu_h) u = r`` — a linear solve for a matrix gain, never an explicit inverse."""
+        g = self.input_gain(x)
+        if self._gain_is_matrix(g, x):
+            g, r = torch.broadcast_tensors(g, r.unsqueeze(-1))
+            return torch.linalg.solve(g, r).squeeze(-1)
+        return r / g.unsqueeze(-1)
+
+    # ------------------------------------------------------------------ dynamics
+    def drift(self, i: int, x: Tensor) -> Tensor:
+        """The true ``f_i(nu_i)`` at the full state ``x`` ``(..., d)``; returns ``(..., n)``."""
+        return self.drifts[i - 1](self.nu(x, i))
+
+    def known_terms(self, x: Tensor, u: Tensor) -> Tensor:
+        """The known part of the vector field: ``b_i xi_{i+1}`` for ``i < h`` and ``G u`` for ``i = h``."""
+        parts = [self.coupling(i) * self.xi(x, i + 1) for i in range(1, self.h)]
+        parts.append(self.apply_input_gain(x, u))
+        return torch.cat(parts, dim=-1)
+
+    def drift_field(self, x: Tensor) -> Tensor:
+        """``(f_1(nu_1), ..., f_h(nu_h))`` stacked to ``(..., d)``."""
+        return torch.cat([self.drift(i, x) for i in range(1, self.h + 1)], dim=-1)
+
+    def vector_field(self, x: Tensor, u: Tensor) -> Tensor:
+        """The open-loop vector field ``dx/dt = F(x, u)`` for ``x`` ``(..., d)`` and ``u`` ``(..., n)``."""
+        return self.drift_field(x) + self.known_terms(x, u)
+
+    # ------------------------------------------------------------------ the box X
+    def box(self, device: torch.device | str | None = None, dtype: torch.dtype | None = None) -> tuple[Tensor, Tensor]:
+        """``(lower, upper)`` of ``X`` on the given device/dtype."""
+        return (
+            self.lower.to(device=device, dtype=dtype or self.dtype),
+            self.upper.to(device=device, dtype=dtype or self.dtype),
+        )
+
+    def subsystem_box(self, i: int) -> tuple[Tensor, Tensor]:
+        """``N_i``: the projection of ``X`` on ``nu_i``."""
+        return self.lower[: i * self.n], self.upper[: i * self.n]
+
+    def contains(self, x: Tensor, *, atol: float = 0.0) -> Tensor:
+        """Boolean mask ``(...,)``: whether each state lies in ``X`` (inclusive, with tolerance ``atol``)."""
+        lo, hi = self.box(x.device, x.dtype)
+        return ((x >= lo - atol) & (x <= hi + atol)).all(dim=-1)
+
+    def sample_uniform(
+        self, num: int, *, generator: torch.Generator | None = None, device: torch.device | str | None = None
+    ) -> Tensor:
+        """``num`` states uniform in ``X``, ``(num, d)``."""
+        lo, hi = self.box()
+        u = torch.rand(num, self.d, generator=generator, dtype=self.dtype)
+        return (lo + (hi - lo) * u).to(device)
+
+    def center(self) -> Tensor:
+        return 0.5 * (self.lower + self.upper)
+
+    # ------------------------------------------------------------------ validation
+    def _check_callables(self) -> None:
+        """Probe each drift and the gain on a batch of states in ``X`` to catch wrong shapes early."""
+        lo, hi = self.lower, self.upper
+        frac = torch.tensor([0.5, 0.7], dtype=self.dtype).unsqueeze(-1)
+        x = lo + frac * (hi - lo)  # (2, d), interior points
+        for i, f in enumerate(self.drifts, start=1):
+            try:
+                y = f(self.nu(x, i))
+            except Exception as exc:  # noqa: BLE001 - re-raised with context
+                raise ValueError(f"drift f_{i} failed on a batch of states of shape (2, {i * self.n}): {exc}") from exc
+            if not isinstance(y, Tensor) or tuple(y.shape) != (2, self.n):
+                shape = tuple(y.shape) if isinstance(y, Tensor) else type(y).__name__
+                raise ValueError(
+                    f"drift f_{i} must map nu_{i} of shape (..., {i * self.n}) to (..., {self.n}); "
+                    f"on input (2, {i * self.n}) it returned {shape}"
+                )
+        if callable(self._gain):
+            try:
+                g = self.input_gain(x)
+            except Exception as exc:  # noqa: BLE001
+                raise ValueError(f"input_gain failed on a batch of states of shape (2, {self.d}): {exc}") from exc
+            if not isinstance(g, Tensor) or tuple(g.shape) not in {(2,), (2, self.n, self.n)}:
+                shape = tuple(g.shape) if isinstance(g, Tensor) else type(g).__name__
+                raise ValueError(
+                    f"input_gain must return a scalar per state (..., ) / (..., 1) or a matrix (..., {self.n}, "
+                    f"{self.n}); on input (2, {self.d}) it returned {shape}"
+                )
+
+    def __repr__(self) -> str:
+        return (
+            f"StrictFeedbackSystem(name={self.name!r}, h={self.h}, n={self.n}, couplings={list(self.couplings)}, "
+            f"unknown={list(self.unknown)})"
+        )
