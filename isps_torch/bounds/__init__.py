@@ -1,0 +1,49 @@
+"""Model-error bounds (paper Lemmas 3.2, 3.4, 3.5 and §6; SPEC §6).
+
+* :func:`max_posterior_std` — ``rho_bar_{i,j} = max_{N_i} rho_{i,j}`` and ``||rho_bar_i||``.
+* :func:`monte_carlo_probability`, :func:`monte_carlo_inverse`, :func:`clopper_pearson` — what the paper used.
+* :func:`greedy_information_gain`, :func:`rkhs_eta` — Lemma 3.2.
+* :func:`kernel_gradient_sup`, :func:`rkhs_norm_bound`, :func:`estimate_holder_constant`,
+  :func:`deterministic_eta` — Lemmas 3.4–3.5.
+"""
+
+from .deterministic import (
+    DeterministicBoundError,
+    HolderEstimate,
+    deterministic_eta,
+    estimate_holder_constant,
+    kernel_gradient_sup,
+    rkhs_norm_bound,
+)
+from .monte_carlo import (
+    MonteCarloError,
+    MonteCarloInverse,
+    MonteCarloResult,
+    clopper_pearson,
+    monte_carlo_inverse,
+    monte_carlo_probability,
+    required_successes,
+)
+from .rho_bar import RhoBar, max_posterior_std
+from .rkhs import InformationGain, greedy_information_gain, rkhs_eta
+
+__all__ = [
+    "RhoBar",
+    "max_posterior_std",
+    "MonteCarloResult",
+    "MonteCarloInverse",
+    "MonteCarloError",
+    "clopper_pearson",
+    "monte_carlo_probability",
+    "monte_carlo_inverse",
+    "required_successes",
+    "InformationGain",
+    "greedy_information_gain",
+    "rkhs_eta",
+    "DeterministicBoundError",
+    "HolderEstimate",
+    "kernel_gradient_sup",
+    "rkhs_norm_bound",
+    "estimate_holder_constant",
+    "deterministic_eta",
+]

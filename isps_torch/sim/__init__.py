@@ -1,5 +1,27 @@
 """Simulation: the batched RK4 integrator, closed-loop pairs, trajectory statuses."""
 
+from .closed_loop import PairSimulation, simulate_pairs
+from .pairs import PAIR_FAMILIES, PairSet, concat_pairs, config_pairs, place_in_box, sample_pairs
 from .rk4 import RK4, RK4Solution, TimeGridError, num_steps, odeint_rk4, rk4_step, save_indices
+from .status import TrajectoryStatus, count_statuses, status_labels
 
-__all__ = ["RK4", "RK4Solution", "TimeGridError", "num_steps", "odeint_rk4", "rk4_step", "save_indices"]
+__all__ = [
+    "RK4",
+    "RK4Solution",
+    "TimeGridError",
+    "num_steps",
+    "odeint_rk4",
+    "rk4_step",
+    "save_indices",
+    "PairSimulation",
+    "simulate_pairs",
+    "PAIR_FAMILIES",
+    "PairSet",
+    "concat_pairs",
+    "config_pairs",
+    "place_in_box",
+    "sample_pairs",
+    "TrajectoryStatus",
+    "count_statuses",
+    "status_labels",
+]

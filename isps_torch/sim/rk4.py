@@ -54,7 +54,11 @@ def save_indices(steps: int, save_every: int | None) -> list[int]:
 
 
 def rk4_step(func: VectorField, t: float | Tensor, x: Tensor, dt: float) -> Tensor:
-    """One classic RK4 step of ``dx/dt = func(t, x)`` from ``(t, x)`` over ``dt``."""
+    """One classic RK4 step of ``dx/dt = func(t, x)`` from ``(t, x)`` over ``dt``.
+
+    The stage times ``t, t + dt/2, t + dt`` are passed to ``func`` as given (Python floats on the integrators'
+    grids, so that a time-varying input sees exact stage times).
+    """
     half = 0.5 * dt
     k1 = func(t, x)
     k2 = func(t + half, x + half * k1)
@@ -84,7 +88,8 @@ class RK4:
     Example:
         >>> import torch
         >>> sol = RK4().integrate(lambda t, x: -x, torch.ones(3, 1, dtype=torch.float64), t_final=1.0, dt=0.01)
-        >>> float((sol.y[-1] - torch.exp(torch.tensor(-1.0))).abs().max()) < 1e-9
+        >>> import math
+        >>> float((sol.y[-1] - math.exp(-1.0)).abs().max()) < 1e-9
         True
     """
 

@@ -134,7 +134,7 @@ class StrictFeedbackSystem:
         if not callable(self._gain):
             return torch.full(x.shape[:-1], self._gain, dtype=x.dtype, device=x.device)
         g = self._gain(x)
-        if g.dim() == x.dim() and g.shape[-1] == 1 and not (self.n == 1 and g.dim() == x.dim() + 1):
+        if g.dim() == x.dim() and g.shape[-1] == 1:  # (..., 1) scalar gain
             g = g.squeeze(-1)
         return g
 
@@ -152,8 +152,7 @@ class StrictFeedbackSystem:
         """``u`` with ``G(nu_h) u = r`` — a linear solve for a matrix gain, never an explicit inverse."""
         g = self.input_gain(x)
         if self._gain_is_matrix(g, x):
-            g, r = torch.broadcast_tensors(g, r.unsqueeze(-1))
-            return torch.linalg.solve(g, r).squeeze(-1)
+            return torch.linalg.solve(g, r.unsqueeze(-1)).squeeze(-1)
         return r / g.unsqueeze(-1)
 
     # ------------------------------------------------------------------ dynamics

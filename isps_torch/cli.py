@@ -1,0 +1,104 @@
+"""Command line: ``isps-torch run CONFIG [--set key=value ...]`` and ``isps-torch inspect RUN_DIR``.
+
+Exit status: 0 on success, 2 for a bad config or bad input (one clear message, no traceback), 1 when the run
+itself failed (the run folder is then marked failed and has no ``metrics.json``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+
+def _build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="isps-torch", description=__doc__.splitlines()[0])
+    sub = p.add_subparsers(dest="command", required=True)
+    r = sub.add_parser("run", help="run a config through the whole data path and write a run folder")
+    r.add_argument("config", help="YAML config file (see configs/)")
+    r.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a config value, e.g. --set sim.pairs=2000 (repeatable; values are YAML)")
+    r.add_argument("--no-progress", action="store_true", help="no progress bars")
+    r.add_argument("--debug", action="store_true", help="show the traceback of an unexpected error")
+    i = sub.add_parser("inspect", help="say whether a run folder is complete, and summarize it")
+    i.add_argument("run_dir")
+    rep = sub.add_parser("reproduce", help="run the case studies and write the reproduction report")
+    rep.add_argument("--out", default="runs/reproduction.md")
+    rep.add_argument("--quick", action="store_true", help="small settings (minutes, not the paper's sizes)")
+    return p
+
+
+def _summary(metrics: dict, run_dir: Path) -> str:
+    v = metrics["violations"]
+    mc = metrics["mc_probability"]
+    lines = [
+        f"system: {metrics['system']} (h = {metrics['h']}, n = {metrics['n']}, model = {metrics['model']})",
+        f"gains: {[round(g, 6) for g in metrics['gains']]} — theorem's conditions "
+        f"{'hold' if metrics['gain_conditions_ok'] else 'FAIL'}",
+    ]
+    if metrics["certified"]:
+        lines.append(f"certificate: k = {metrics['k']:.6g}, c_tilde = {metrics['c_tilde']:.6g}, "
+                     f"c = {metrics['c_corrected']:.6g} (corrected), {metrics['c_paper']:.6g} (paper)")
+    else:
+        lines.append("certificate: NONE (k <= 0): the bounds are infinite")
+    lines.append(f"probability: [{mc['lower']:.6g}, {mc['upper']:.6g}] at confidence {mc['confidence']} "
+                 f"({mc['samples']} samples)")
+    lines.append(f"pairs: {metrics['pairs']}, status {metrics['status_counts'].get('pairs', metrics['status_counts'])}")
+    lines.append(f"violations over {v['pairs_counted']} pairs in X: paper bound {v['paper']}, corrected bound "
+                 f"{v['corrected']}")
+    if metrics.get("final_closeness_max") is not None:
+        lines.append(f"final closeness (max over ok pairs): {metrics['final_closeness_max']:.3e}")
+    lines.append(f"run folder: {run_dir}")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _build_parser().parse_args(argv)
+    if args.command == "inspect":
+        from .experiment.run_folder import inspect_run
+
+        info = inspect_run(args.run_dir)
+        print(info.describe())
+        return 0 if info.complete else 1
+    if args.command == "reproduce":
+        from .experiment.report import reproduce
+
+        path = reproduce(out=args.out, quick=args.quick)
+        print(path)
+        return 0
+
+    from .bounds import DeterministicBoundError
+    from .data import DataError
+    from .experiment.config import ConfigError, load_config
+    from .experiment.run_folder import RunFolderError
+    from .gp import ModelFittingError
+    from .systems import SystemFactoryError
+
+    try:
+        cfg = load_config(args.config, args.overrides)
+        from .experiment.runner import run_experiment
+
+        result = run_experiment(cfg, progress=not args.no_progress, config_path=str(Path(args.config)))
+    except (ConfigError, SystemFactoryError, RunFolderError) as exc:
+        print(f"isps-torch: error: {exc}", file=sys.stderr)
+        return 2
+    except (DataError, ModelFittingError, DeterministicBoundError) as exc:
+        print(f"isps-torch: error: {exc}\n(the run folder, if one was made, is marked failed: no metrics.json)",
+              file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print("isps-torch: interrupted (the run folder is incomplete)", file=sys.stderr)
+        return 130
+    except Exception as exc:  # noqa: BLE001 - report, point at --debug
+        if args.debug:
+            raise
+        print(f"isps-torch: run failed: {type(exc).__name__}: {exc}\n"
+              "(the run folder, if one was made, is marked failed; rerun with --debug for the traceback)",
+              file=sys.stderr)
+        return 1
+    print(_summary(result.metrics, result.run_dir))
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

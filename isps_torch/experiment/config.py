@@ -1,0 +1,333 @@
+"""Experiment configuration: YAML → validated, typed config (SPEC §11; issue 5 and 7).
+
+Validation happens on load, before any work: an unknown key, a wrong type, NaN/inf, a non-positive step or a
+word where a number belongs each give a :class:`ConfigError` naming the key path. YAML 1.1 reads ``1e-3`` as a
+string; our loader resolves it as the float the user meant. Checks that need the system (dimensions of
+``v_hat`` and ``initial_states``, hyperparameter shapes) are done by :func:`check_against_system`.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import re
+from pathlib import Path
+from typing import Any, Literal
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+
+class ConfigError(ValueError):
+    """An invalid configuration; the message names each offending key path."""
+
+
+# ---------------------------------------------------------------------------------------------- YAML
+class _Loader(yaml.SafeLoader):
+    """SafeLoader that reads ``1e-3``/``1E5``/``-2e+4`` as floats (YAML 1.1 needs a dot)."""
+
+
+_FLOAT_RE = re.compile(
+    r"""^(?:[-+]?(?:[0-9][0-9_]*)\.[0-9_]*(?:[eE][-+]?[0-9]+)?
+    |[-+]?(?:[0-9][0-9_]*)(?:[eE][-+]?[0-9]+)
+    |\.[0-9_]+(?:[eE][-+]?[0-9]+)?
+    |[-+]?\.(?:inf|Inf|INF)
+    |\.(?:nan|NaN|NAN))$""",
+    re.X,
+)
+_Loader.yaml_implicit_resolvers = copy.deepcopy(yaml.SafeLoader.yaml_implicit_resolvers)
+for _ch in list(_Loader.yaml_implicit_resolvers):
+    _Loader.yaml_implicit_resolvers[_ch] = [
+        (tag, rx) for tag, rx in _Loader.yaml_implicit_resolvers[_ch] if tag != "tag:yaml.org,2002:float"
+    ]
+_Loader.add_implicit_resolver("tag:yaml.org,2002:float", _FLOAT_RE, list("-+0123456789."))
+
+
+def yaml_load(text: str) -> Any:
+    return yaml.load(text, Loader=_Loader)  # noqa: S506 - a SafeLoader subclass
+
+
+# ---------------------------------------------------------------------------------------------- schema
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", strict=True, allow_inf_nan=False)
+
+
+class SystemConfig(_Strict):
+    """``kind`` (a case study, with ``params``) or ``factory`` (``"file.py:function"``, with ``kwargs``)."""
+
+    kind: Literal["maglev", "manipulator"] | None = None
+    factory: str | None = None
+    params: dict[str, float] = Field(default_factory=dict)
+    kwargs: dict[str, Any] = Field(default_factory=dict)
+    lower: list[float] | None = None
+    upper: list[float] | None = None
+
+    @model_validator(mode="after")
+    def _one_of(self):
+        if (self.kind is None) == (self.factory is None):
+            raise ValueError("give exactly one of system.kind (maglev | manipulator) or system.factory")
+        if self.factory is not None and self.params:
+            raise ValueError("system.params is for system.kind; pass factory arguments as system.kwargs")
+        return self
+
+
+class DataConfig(_Strict):
+    source: Literal["uniform", "trajectory", "file"] = "uniform"
+    samples: int = Field(200, ge=1)
+    noise_std: float = Field(0.01, ge=0)
+    path: str | None = None
+    tau: float = Field(1e-3, gt=0)
+
+    @model_validator(mode="after")
+    def _path(self):
+        if self.source == "file" and not self.path:
+            raise ValueError("data.source 'file' needs data.path")
+        return self
+
+
+class GPHyperConfig(_Strict):
+    signal_std: list[float]
+    lengthscales: list[list[float]]
+    noise_std: list[float] | float | None = None
+
+
+class GPConfig(_Strict):
+    hyperparameters: dict[int, GPHyperConfig] = Field(default_factory=dict)
+    restarts: int = Field(3, ge=1)
+    max_iter: int = Field(200, ge=1)
+    learn_noise: bool = False
+
+
+class LipschitzConfig(_Strict):
+    samples: int = Field(2048, ge=1)
+    ascent_steps: int = Field(30, ge=0)
+    margin: float = Field(0.05, ge=0)
+
+
+class ControllerConfig(_Strict):
+    gains: Literal["auto"] | list[float | None] = "auto"
+    margin: float = Field(0.5, gt=0)
+    lipschitz: LipschitzConfig = Field(default_factory=LipschitzConfig)
+
+
+class RhoBarConfig(_Strict):
+    starts: int = Field(2048, ge=1)
+    ascent_steps: int = Field(50, ge=0)
+
+
+class DeterministicConfig(_Strict):
+    """Lemmas 3.4–3.5: ``holder_constant`` per subsystem (estimated from samples of ``f`` when omitted)."""
+
+    holder_constant: dict[int, float] | None = None
+    samples: int = Field(2000, ge=2)
+
+
+class RKHSConfig(_Strict):
+    """Lemma 3.2: ``B`` (RKHS-norm bound per subsystem), the failure probability ``epsilon``."""
+
+    rkhs_norm: dict[int, float]
+    epsilon: float = Field(0.01, gt=0, lt=1)
+    candidates: int = Field(1000, ge=1)
+    budget: int = Field(200, ge=1)
+
+
+class BoundsConfig(_Strict):
+    samples: int = Field(100_000, ge=1)
+    confidence: float = Field(1 - 1e-10, gt=0, lt=1)
+    grid: bool = False
+    error_bound: float | list[float | None] | dict[int, float] | None = None
+    target_probability: float | None = Field(None, gt=0, lt=1)
+    rho_bar: RhoBarConfig = Field(default_factory=RhoBarConfig)
+    deterministic: DeterministicConfig | None = None
+    rkhs: RKHSConfig | None = None
+
+    @model_validator(mode="after")
+    def _eb(self):
+        if self.error_bound is not None and self.target_probability is not None:
+            raise ValueError("give bounds.error_bound or bounds.target_probability, not both")
+        eb = self.error_bound
+        vals = [eb] if isinstance(eb, float) else (eb.values() if isinstance(eb, dict) else (eb or []))
+        for v in vals:
+            if v is not None and not v >= 0:
+                raise ValueError(f"bounds.error_bound values must be >= 0, got {v}")
+        return self
+
+
+class VHatConfig(_Strict):
+    """A time-varying input ``v_hat(t) = constant + amplitude * sin(2 pi frequency t + phase)``."""
+
+    constant: list[float]
+    amplitude: list[float] | None = None
+    frequency: float = Field(0.0, ge=0)
+    phase: float = 0.0
+
+
+class SimConfig(_Strict):
+    dt: float = Field(1e-3, gt=0)
+    t_final: float = Field(5.0, gt=0)
+    v_hat: list[float] | VHatConfig
+    initial_states: list[list[list[float]]] = Field(default_factory=list)
+    pairs: int = Field(100, ge=1)
+    families: list[Literal["uniform", "near", "input"]] = Field(default_factory=lambda: ["uniform", "near", "input"])
+    near_scale: list[float] = Field(default_factory=lambda: [1e-6, 1e-1])
+    input_scale: list[float] = Field(default_factory=lambda: [1e-3, 1e1])
+    save_every: int = Field(10, ge=1)
+    chunk_size: int | None = Field(None, ge=1)
+
+    @model_validator(mode="after")
+    def _scales(self):
+        for key in ("near_scale", "input_scale"):
+            lo_hi = getattr(self, key)
+            if len(lo_hi) != 2 or not (0 < lo_hi[0] <= lo_hi[1]):
+                raise ValueError(f"sim.{key} must be [low, high] with 0 < low <= high, got {lo_hi}")
+        if not self.families:
+            raise ValueError("sim.families must name at least one family")
+        return self
+
+
+class OutputConfig(_Strict):
+    dir: str = "runs"
+    tensorboard: bool = True
+    figures: bool = True
+
+
+class ExperimentConfig(_Strict):
+    name: str = Field(min_length=1)
+    seed: int = 0
+    device: str = "cpu"
+    threads: int | None = Field(None, ge=1)
+    system: SystemConfig
+    data: DataConfig = Field(default_factory=DataConfig)
+    model: Literal["gp", "exact", "zero"] = "gp"
+    gp: GPConfig = Field(default_factory=GPConfig)
+    controller: ControllerConfig = Field(default_factory=ControllerConfig)
+    bounds: BoundsConfig = Field(default_factory=BoundsConfig)
+    sim: SimConfig
+    output: OutputConfig = Field(default_factory=OutputConfig)
+
+    @model_validator(mode="after")
+    def _bounds_needed(self):
+        if self.model != "exact" and self.bounds.error_bound is None and self.bounds.target_probability is None:
+            raise ValueError(
+                f"model {self.model!r} needs bounds.error_bound (a preset ||eta|| ||rho_bar||) or "
+                "bounds.target_probability (the Monte Carlo inverse)"
+            )
+        if not re.fullmatch(r"[A-Za-z0-9_.\-]+", self.name):
+            raise ValueError(f"name must use letters, digits, '_', '-', '.' only (it names the run folder): {self.name!r}")
+        return self
+
+
+# ---------------------------------------------------------------------------------------------- loading
+def _fmt_loc(loc: tuple) -> str:
+    out = ""
+    for part in loc:
+        if isinstance(part, int):
+            out += f"[{part}]"
+        elif part in ("float", "int", "list[float]", "dict[int,float]", "literal['auto']") or "[" in str(part):
+            continue  # pydantic's union-branch labels
+        else:
+            out += ("." if out else "") + str(part)
+    return out or "(top level)"
+
+
+def _format_errors(err: ValidationError, source: str) -> str:
+    seen, lines = set(), []
+    for e in err.errors():
+        loc = _fmt_loc(tuple(e["loc"]))
+        msg = e["msg"].removeprefix("Value error, ")
+        got = e.get("input")
+        text = f"  {loc}: {msg}"
+        if e["type"] not in ("missing", "value_error") and not isinstance(got, (dict, list)):
+            text += f" (got {got!r})"
+        if text not in seen:
+            seen.add(text)
+            lines.append(text)
+    return f"invalid config {source}:\n" + "\n".join(lines)
+
+
+def _set_path(data: dict, dotted: str, value: Any) -> None:
+    keys = dotted.split(".")
+    node = data
+    for k in keys[:-1]:
+        if k not in node or node[k] is None:
+            node[k] = {}
+        if not isinstance(node[k], dict):
+            raise ConfigError(f"--set {dotted}: {k!r} is not a section")
+        node = node[k]
+    node[keys[-1]] = value
+
+
+def parse_overrides(overrides: list[str] | None) -> list[tuple[str, Any]]:
+    """``["sim.pairs=2000", "controller.gains=[1,2]"]`` → ``[(key, value)]`` (values parsed as YAML)."""
+    out = []
+    for item in overrides or []:
+        if "=" not in item:
+            raise ConfigError(f"--set expects key=value, got {item!r}")
+        key, raw = item.split("=", 1)
+        key = key.strip()
+        if not re.fullmatch(r"[A-Za-z_][A-Za-z0-9_]*(\.[A-Za-z0-9_]+)*", key):
+            raise ConfigError(f"--set: bad key {key!r}")
+        try:
+            value = yaml_load(raw) if raw.strip() else None
+        except yaml.YAMLError as exc:
+            raise ConfigError(f"--set {key}: cannot parse {raw!r}: {exc}") from None
+        out.append((key, value))
+    return out
+
+
+def config_from_dict(data: Any, *, source: str = "(dict)", overrides: list[str] | None = None) -> ExperimentConfig:
+    """Validate a plain dict (after applying ``--set`` overrides)."""
+    if not isinstance(data, dict):
+        raise ConfigError(f"invalid config {source}: the top level must be a mapping, got {type(data).__name__}")
+    data = copy.deepcopy(data)
+    for key, value in parse_overrides(overrides):
+        _set_path(data, key, value)
+    _reject_nonfinite(data, "")
+    try:
+        return ExperimentConfig.model_validate(data)
+    except ValidationError as err:
+        raise ConfigError(_format_errors(err, source)) from None
+
+
+def _reject_nonfinite(node: Any, path: str) -> None:
+    # pydantic's allow_inf_nan covers float fields; this also covers dict[str, Any] kwargs and nested lists.
+    if isinstance(node, float) and not math.isfinite(node):
+        raise ConfigError(f"invalid config: {path or '(top level)'}: must be a finite number (got {node})")
+    if isinstance(node, dict):
+        for k, v in node.items():
+            _reject_nonfinite(v, f"{path}.{k}" if path else str(k))
+    elif isinstance(node, list):
+        for i, v in enumerate(node):
+            _reject_nonfinite(v, f"{path}[{i}]")
+
+
+def load_config(path: str | Path, overrides: list[str] | None = None) -> ExperimentConfig:
+    """Read and validate a YAML config file; relative paths in it are taken relative to the file."""
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError(f"config file {str(path)!r} does not exist")
+    try:
+        data = yaml_load(path.read_text())
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"config file {str(path)!r} is not valid YAML: {exc}") from None
+    cfg = config_from_dict(data, source=repr(str(path)), overrides=overrides)
+    return _resolve_paths(cfg, path.parent)
+
+
+def _resolve_paths(cfg: ExperimentConfig, base: Path) -> ExperimentConfig:
+    upd: dict[str, Any] = {}
+    if cfg.system.factory is not None:
+        file_part, _, func = cfg.system.factory.rpartition(":")
+        p = Path(file_part).expanduser()
+        if not p.is_absolute() and not p.exists() and (base / p).exists():
+            upd["system"] = cfg.system.model_copy(update={"factory": f"{base / p}:{func}"})
+    if cfg.data.path is not None:
+        p = Path(cfg.data.path).expanduser()
+        if not p.is_absolute() and not p.exists() and (base / p).exists():
+            upd["data"] = cfg.data.model_copy(update={"path": str(base / p)})
+    return cfg.model_copy(update=upd) if upd else cfg
+
+
+def config_to_dict(cfg: ExperimentConfig) -> dict:
+    """The resolved config as plain YAML-safe data (saved in the run folder)."""
+    return cfg.model_dump(mode="json")

@@ -1,0 +1,655 @@
+"""Run folders with atomic files and an explicit completion marker (SPEC §11, reliability).
+
+A run folder ``<output_dir>/<name>/`` is created once and never reused: a second run with the same name
+gets ``<name>_2``, ``<name>_3``, ... Every file is written atomically (a temporary file in the same folder,
+flushed, ``fsync``-ed, then ``os.replace``-d onto its final name), so a run that is killed at any moment
+leaves only complete files under their final names, plus at most a temporary file (``.<name>.<random>.tmp``).
+
+``metrics.json`` is written **last**: a folder without it is an incomplete run. ``run_status.json`` says what
+the process thought it was doing (``running``, ``complete``, ``failed``); :func:`inspect_run` combines both,
+and reports a ``running`` folder whose process is gone as ``incomplete (killed)``.
+
+Example:
+    >>> with RunFolder.create("runs", "maglev_paper") as run:  # doctest: +SKIP
+    ...     run.write_yaml("config.yaml", config)
+    ...     run.write_npz("closeness.npz", t=t, closeness=d)
+    ...     run.finalize(metrics)
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import datetime as _dt
+import enum
+import io
+import json
+import math
+import os
+import socket
+import sys
+import tempfile
+import traceback
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from pathlib import Path, PurePosixPath
+from typing import IO, Any
+
+import numpy as np
+
+__all__ = [
+    "RunFolder",
+    "RunFolderError",
+    "RunInfo",
+    "inspect_run",
+    "to_strict_json",
+    "METRICS_FILE",
+    "STATUS_FILE",
+]
+
+#: Name of the completion marker, written last.
+METRICS_FILE = "metrics.json"
+#: Name of the process-status file, written at creation, on completion and on failure.
+STATUS_FILE = "run_status.json"
+_TMP_SUFFIX = ".tmp"
+
+
+class RunFolderError(Exception):
+    """A run folder cannot be created or written (the message names the path), or is used out of order."""
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Conversion to plain Python / strict JSON
+# ----------------------------------------------------------------------------------------------------------
+
+
+def _to_python(obj: Any, *, strict: bool, _path: str = "$") -> Any:
+    """Recursively convert numpy/torch values, dataclasses, paths and enums to plain Python.
+
+    With ``strict=True`` a non-finite float (NaN, +inf, -inf) becomes ``None``.
+    """
+    if obj is None or isinstance(obj, (bool, str)):
+        return obj
+    if isinstance(obj, enum.Enum):
+        return _to_python(obj.value, strict=strict, _path=_path)
+    if isinstance(obj, int):  # after bool (bool is an int)
+        return int(obj)
+    if isinstance(obj, float):
+        value = float(obj)
+        return None if strict and not math.isfinite(value) else value
+    if isinstance(obj, np.bool_):
+        return bool(obj)
+    if isinstance(obj, np.integer):
+        return int(obj)
+    if isinstance(obj, np.floating):
+        return _to_python(float(obj), strict=strict, _path=_path)
+    if isinstance(obj, (complex, np.complexfloating)):
+        raise TypeError(f"{_path}: complex value {obj!r} has no JSON representation")
+    torch = sys.modules.get("torch")  # never import torch just to convert
+    if torch is not None and isinstance(obj, torch.Tensor):
+        obj = obj.detach().cpu().numpy()
+    if isinstance(obj, np.ndarray):
+        if obj.dtype.kind not in "biufU":
+            raise TypeError(f"{_path}: array of dtype {obj.dtype} has no JSON representation")
+        return _to_python(obj.tolist(), strict=strict, _path=_path)
+    if isinstance(obj, os.PathLike):
+        return os.fspath(obj)
+    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+        obj = {f.name: getattr(obj, f.name) for f in dataclasses.fields(obj)}
+    if isinstance(obj, Mapping):
+        out = {}
+        for key, value in obj.items():
+            key_py = _to_python(key, strict=False, _path=_path)
+            if not isinstance(key_py, (str, int, float, bool)) and key_py is not None:
+                raise TypeError(f"{_path}: mapping key {key!r} is not a string or number")
+            skey = key_py if isinstance(key_py, str) else json.dumps(key_py)
+            out[skey] = _to_python(value, strict=strict, _path=f"{_path}.{skey}")
+        return out
+    if isinstance(obj, (list, tuple, set, frozenset)):
+        items = sorted(obj, key=repr) if isinstance(obj, (set, frozenset)) else obj
+        return [_to_python(v, strict=strict, _path=f"{_path}[{i}]") for i, v in enumerate(items)]
+    raise TypeError(f"{_path}: value of type {type(obj).__name__} has no JSON representation: {obj!r:.80}")
+
+
+def to_strict_json(obj: Any) -> Any:
+    """Convert ``obj`` to plain Python that ``json.dumps(..., allow_nan=False)`` accepts.
+
+    Numpy and torch scalars and arrays become Python numbers and (nested) lists, dataclass instances become
+    dicts, paths become strings, enums their values, tuples and sets lists, and mapping keys strings. Every
+    non-finite float (NaN, +inf, -inf) becomes ``None`` (JSON ``null``): SPEC §11 wants an infinite or
+    undefined value reported as ``null``, never as ``NaN`` or ``Infinity``.
+
+    Args:
+        obj: any nesting of the types above.
+
+    Returns:
+        A tree of ``dict``, ``list``, ``str``, ``int``, ``float`` (finite), ``bool`` and ``None``.
+
+    Raises:
+        TypeError: for a value with no JSON representation (complex numbers, arbitrary objects); the message
+            gives its location, e.g. ``$.bounds.samples``.
+
+    Example:
+        >>> to_strict_json({"k": float("inf"), "rho": np.array([1.0, np.nan])})
+        {'k': None, 'rho': [1.0, None]}
+    """
+    return _to_python(obj, strict=True)
+
+
+def _dumps_strict(obj: Any) -> str:
+    return json.dumps(to_strict_json(obj), allow_nan=False, indent=2) + "\n"
+
+
+def _now() -> str:
+    return _dt.datetime.now(_dt.timezone.utc).astimezone().isoformat(timespec="seconds")
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Atomic writes
+# ----------------------------------------------------------------------------------------------------------
+
+
+def _is_temp_name(name: str) -> bool:
+    return name.startswith(".") and name.endswith(_TMP_SUFFIX)
+
+
+def _fsync_dir(directory: Path) -> None:
+    """Make a rename durable (best effort: not every platform/file system lets a directory be fsync-ed)."""
+    try:
+        fd = os.open(directory, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+def atomic_write(path: str | os.PathLike, writer: Callable[[IO[bytes]], None]) -> Path:
+    """Write a file atomically: ``writer`` fills a temporary file beside ``path``, which then replaces it.
+
+    The temporary file (``.<name>.<random>.tmp`` in the same folder, so the rename never crosses a file
+    system) is flushed and ``fsync``-ed before ``os.replace``; on any error it is removed and the final name
+    is untouched. A process killed mid-write leaves at most the temporary file.
+
+    Args:
+        path: final file path (its folder must exist).
+        writer: called once with the open binary file object.
+
+    Returns:
+        The final path.
+    """
+    path = Path(path)
+    fd, tmp_name = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=_TMP_SUFFIX)
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            writer(fh)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp_name, path)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            os.unlink(tmp_name)
+        raise
+    _fsync_dir(path.parent)
+    return path
+
+
+# ----------------------------------------------------------------------------------------------------------
+# The run folder
+# ----------------------------------------------------------------------------------------------------------
+
+
+def _check_name(name: str) -> None:
+    if not isinstance(name, str) or not name or name in {".", ".."} or "/" in name or "\\" in name:
+        raise RunFolderError(f"invalid run name {name!r}: it must be a non-empty folder name without '/'")
+    if name.startswith(".") or "\x00" in name:
+        raise RunFolderError(f"invalid run name {name!r}: it must not start with '.' or contain NUL")
+
+
+def _ensure_writable_dir(output_dir: Path) -> None:
+    """Create ``output_dir`` if missing and prove it writable with a probe file; else a clear error."""
+    if output_dir.exists() and not output_dir.is_dir():
+        raise RunFolderError(f"output directory {output_dir} exists and is not a directory")
+    try:
+        output_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise RunFolderError(
+            f"cannot create the output directory {output_dir}: {exc.strerror or exc} "
+            "(is a parent a regular file, read-only, or missing permissions?)"
+        ) from exc
+    try:
+        fd, probe = tempfile.mkstemp(dir=output_dir, prefix=".write_probe.", suffix=_TMP_SUFFIX)
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as exc:
+        raise RunFolderError(f"output directory {output_dir} is not writable: {exc.strerror or exc}") from exc
+
+
+class RunFolder:
+    """One run's folder: atomic file writers, a status file and the final ``metrics.json`` marker.
+
+    Create it with :meth:`create`; use it as a context manager so that an exception marks the run failed::
+
+        with RunFolder.create("runs", "maglev_auto") as run:
+            run.write_yaml("config.yaml", cfg)
+            ...
+            run.finalize(metrics)
+
+    Attributes:
+        root: the run folder (``output_dir/name`` or ``output_dir/name_<k>``).
+        name: its final folder name (the requested name, or with a ``_<k>`` suffix).
+        requested_name: the name asked for.
+    """
+
+    def __init__(self, root: str | os.PathLike, *, requested_name: str | None = None) -> None:
+        self.root = Path(root)
+        self.name = self.root.name
+        self.requested_name = requested_name or self.name
+        self._state = "running"
+        self._started = _now()
+
+    # -- creation -------------------------------------------------------------------------------------------
+    @classmethod
+    def create(cls, output_dir: str | os.PathLike, name: str, *, max_tries: int = 10_000) -> RunFolder:
+        """Make a new, unique run folder ``output_dir/name`` (``name_2``, ``name_3``, ... if taken).
+
+        The output directory is created if missing and checked writable *before* any work. The folder is
+        made with ``os.mkdir`` (atomic), so concurrent runs with one name get distinct folders, and a
+        previous run is never overwritten. ``run_status.json`` = ``{"state": "running", "pid", "started",
+        ...}`` is written at once.
+
+        Args:
+            output_dir: the parent folder (SPEC's ``output.dir``, default ``runs``).
+            name: the run name (a single folder name).
+            max_tries: give up after this many taken names.
+
+        Returns:
+            The new :class:`RunFolder`.
+
+        Raises:
+            RunFolderError: if the name is invalid, or the output directory cannot be created or written
+                (e.g. a parent is a regular file); the message names the path.
+        """
+        _check_name(name)
+        output_dir = Path(output_dir).expanduser()
+        _ensure_writable_dir(output_dir)
+        for k in range(1, max_tries + 1):
+            candidate = output_dir / (name if k == 1 else f"{name}_{k}")
+            try:
+                os.mkdir(candidate)
+            except FileExistsError:
+                continue
+            except OSError as exc:
+                raise RunFolderError(
+                    f"cannot create the run folder {candidate}: {exc.strerror or exc}"
+                ) from exc
+            run = cls(candidate, requested_name=name)
+            run._write_status("running")
+            return run
+        raise RunFolderError(f"no free run folder name for {name!r} in {output_dir} after {max_tries} tries")
+
+    # -- paths ----------------------------------------------------------------------------------------------
+    def path(self, relpath: str | os.PathLike) -> Path:
+        """The absolute path of ``relpath`` inside the run folder, its parent folders created.
+
+        Args:
+            relpath: a relative path such as ``"figures/closeness.png"``; absolute paths and ``..`` are
+                refused.
+        """
+        rel = PurePosixPath(Path(relpath).as_posix())
+        if rel.is_absolute() or Path(relpath).is_absolute() or ".." in rel.parts or not rel.parts:
+            raise RunFolderError(f"{relpath!s}: not a relative path inside the run folder {self.root}")
+        if _is_temp_name(rel.name):
+            raise RunFolderError(f"{relpath!s}: names '.*.tmp' are reserved for temporary files")
+        full = self.root.joinpath(*rel.parts)
+        try:
+            full.parent.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise RunFolderError(f"cannot create {full.parent}: {exc.strerror or exc}") from exc
+        return full
+
+    @property
+    def figures_dir(self) -> Path:
+        """``<run>/figures/`` (created)."""
+        d = self.root / "figures"
+        d.mkdir(exist_ok=True)
+        return d
+
+    @property
+    def tensorboard_dir(self) -> Path:
+        """``<run>/tb/`` (created): the TensorBoard log directory."""
+        d = self.root / "tb"
+        d.mkdir(exist_ok=True)
+        return d
+
+    @property
+    def state(self) -> str:
+        """``"running"``, ``"complete"`` or ``"failed"`` as far as this process knows."""
+        return self._state
+
+    # -- atomic writers -------------------------------------------------------------------------------------
+    def _atomic(self, relpath: str | os.PathLike, writer: Callable[[IO[bytes]], None]) -> Path:
+        final = self.path(relpath)
+        try:
+            return atomic_write(final, writer)
+        except OSError as exc:
+            raise RunFolderError(f"cannot write {final}: {exc.strerror or exc}") from exc
+
+    def write_bytes(self, relpath: str | os.PathLike, data: bytes) -> Path:
+        """Write ``data`` atomically to ``relpath``; returns the final path."""
+        return self._atomic(relpath, lambda fh: fh.write(data))
+
+    def write_text(self, relpath: str | os.PathLike, text: str, *, encoding: str = "utf-8") -> Path:
+        """Write ``text`` atomically to ``relpath``; returns the final path."""
+        return self.write_bytes(relpath, text.encode(encoding))
+
+    def write_json(self, relpath: str | os.PathLike, obj: Any) -> Path:
+        """Write ``obj`` atomically as strict JSON (see :func:`to_strict_json`: NaN/±inf → ``null``).
+
+        The whole text is built before the file is opened, so a conversion error leaves nothing behind.
+        """
+        text = _dumps_strict(obj)
+        return self.write_text(relpath, text)
+
+    def write_yaml(self, relpath: str | os.PathLike, obj: Any) -> Path:
+        """Write ``obj`` atomically as YAML (``yaml.safe_dump``, key order kept).
+
+        Numpy/torch values are converted to Python first; non-finite floats stay (``.nan``, ``.inf``), since
+        YAML has them and a resolved config may legitimately hold ``inf``.
+        """
+        import yaml
+
+        text = yaml.safe_dump(_to_python(obj, strict=False), sort_keys=False, allow_unicode=True)
+        return self.write_text(relpath, text)
+
+    def write_npz(self, relpath: str | os.PathLike, *, compressed: bool = False, **arrays: Any) -> Path:
+        """Write arrays atomically with ``np.savez`` (``np.savez_compressed`` if ``compressed``).
+
+        Torch tensors are converted with ``.detach().cpu().numpy()``. The file name is used as given (no
+        ``.npz`` is appended).
+        """
+        converted = {key: _as_numpy(value) for key, value in arrays.items()}
+        save = np.savez_compressed if compressed else np.savez
+        return self._atomic(relpath, lambda fh: save(fh, **converted))
+
+    def save_torch(self, relpath: str | os.PathLike, obj: Any) -> Path:
+        """``torch.save(obj)`` atomically to ``relpath`` (e.g. the trained model's state dict)."""
+        import torch
+
+        buf = io.BytesIO()
+        torch.save(obj, buf)
+        return self.write_bytes(relpath, buf.getvalue())
+
+    # -- status and completion ------------------------------------------------------------------------------
+    def _status_payload(self, state: str, **extra: Any) -> dict[str, Any]:
+        payload = {
+            "state": state,
+            "pid": os.getpid(),
+            "pid_start_ticks": _proc_start_ticks(os.getpid()),
+            "host": socket.gethostname(),
+            "started": self._started,
+            "name": self.name,
+            "requested_name": self.requested_name,
+        }
+        payload.update(extra)
+        return payload
+
+    def _write_status(self, state: str, **extra: Any) -> None:
+        self.write_json(STATUS_FILE, self._status_payload(state, **extra))
+        self._state = state
+
+    def finalize(self, metrics: Mapping[str, Any]) -> Path:
+        """Write ``metrics.json`` (strict JSON, atomically, **last**), then mark the run complete.
+
+        Args:
+            metrics: the run's metrics (SPEC §11 keys); NaN/±inf become ``null``.
+
+        Returns:
+            The path of ``metrics.json``.
+
+        Raises:
+            RunFolderError: if the run was already finalized or marked failed.
+            TypeError: if ``metrics`` holds a value with no JSON representation (nothing is written then).
+        """
+        if self._state != "running":
+            raise RunFolderError(f"run {self.root} is already {self._state}; finalize() must be called once")
+        out = self.write_json(METRICS_FILE, metrics)
+        self._write_status("complete", finished=_now())
+        return out
+
+    def mark_failed(self, exc: BaseException | str) -> None:
+        """Record in ``run_status.json`` that the run failed (``metrics.json`` is never written).
+
+        Args:
+            exc: the exception (its type, message and traceback are recorded) or a message.
+        """
+        if self._state == "complete":
+            raise RunFolderError(f"run {self.root} is already complete; it cannot be marked failed")
+        if isinstance(exc, BaseException):
+            error = f"{type(exc).__name__}: {exc}"
+            tb = "".join(traceback.format_exception(type(exc), exc, exc.__traceback__))
+        else:
+            error, tb = str(exc), None
+        self._write_status("failed", finished=_now(), error=error, traceback=tb)
+
+    def __enter__(self) -> RunFolder:
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> bool:
+        if exc is not None and self._state == "running":
+            try:
+                self.mark_failed(exc)
+            except Exception:  # never mask the original error
+                pass
+        elif exc is None and self._state == "running":
+            # Left the block without finalize(): not complete, and the process is about to move on.
+            self._write_status("incomplete", finished=_now(), error="run block exited without finalize()")
+        return False
+
+    def info(self) -> RunInfo:
+        """:func:`inspect_run` of this folder."""
+        return inspect_run(self.root)
+
+    def __repr__(self) -> str:
+        return f"RunFolder({str(self.root)!r}, state={self._state!r})"
+
+    def __fspath__(self) -> str:
+        return os.fspath(self.root)
+
+
+def _as_numpy(value: Any) -> np.ndarray:
+    torch = sys.modules.get("torch")
+    if torch is not None and isinstance(value, torch.Tensor):
+        return value.detach().cpu().numpy()
+    return np.asarray(value)
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Inspection
+# ----------------------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class RunInfo:
+    """What a run folder holds and how its run ended (see :func:`inspect_run`).
+
+    Attributes:
+        path: the run folder.
+        complete: ``metrics.json`` exists and parses — the only test of a complete run.
+        state: ``"complete"``, ``"failed"``, ``"running"`` (its process is alive), ``"incomplete (killed)"``
+            (``running`` but the process is gone), or ``"incomplete"`` (no or unreadable status, or a run
+            that stopped without finalizing).
+        files: final-named files present, relative POSIX paths, sorted (temporary files excluded).
+        temp_files: leftover temporary files (``.*.tmp``) from writes that never finished.
+        pid: the process id recorded in ``run_status.json``, if any.
+        started: start time (ISO 8601), if recorded.
+        finished: completion/failure time, if recorded.
+        error: the recorded error text of a failed run (or why it is incomplete).
+        status_state: the raw ``state`` field of ``run_status.json`` (``None`` if missing/unreadable).
+    """
+
+    path: Path
+    complete: bool
+    state: str
+    files: tuple[str, ...]
+    temp_files: tuple[str, ...] = ()
+    pid: int | None = None
+    started: str | None = None
+    finished: str | None = None
+    error: str | None = None
+    status_state: str | None = None
+
+    @property
+    def incomplete(self) -> bool:
+        """``not complete``: the folder has no valid ``metrics.json``."""
+        return not self.complete
+
+    def describe(self) -> str:
+        """One line for a person, e.g. ``runs/maglev: incomplete (killed) — no valid metrics.json, ...``."""
+        parts = [f"{self.path}: {self.state}"]
+        details = []
+        if self.complete:
+            details.append(f"{len(self.files)} files")
+        else:
+            details.append("no valid metrics.json, an incomplete run")
+            if self.state == "incomplete (killed)" and self.pid is not None:
+                details.append(f"process {self.pid} is no longer running")
+            if self.error:
+                first = self.error.strip().splitlines()[0] if self.error.strip() else self.error
+                details.append(f"error: {first}")
+            details.append(f"{len(self.files)} files")
+            if self.temp_files:
+                details.append(f"{len(self.temp_files)} unfinished temporary file(s)")
+        if self.started:
+            details.append(f"started {self.started}")
+        return parts[0] + " — " + "; ".join(details)
+
+    def __str__(self) -> str:
+        return self.describe()
+
+
+def _proc_stat_fields(pid: int) -> list[str] | None:
+    """Fields of ``/proc/<pid>/stat`` after the command name (Linux), or ``None``."""
+    try:
+        text = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return None
+    # "pid (comm) S ..." — comm may contain spaces/parentheses, so split after the last ')'.
+    return text.rsplit(")", 1)[-1].split()
+
+
+def _proc_start_ticks(pid: int) -> int | None:
+    """The process start time in clock ticks since boot (``/proc/<pid>/stat`` field 22), or ``None``."""
+    fields = _proc_stat_fields(pid)
+    try:
+        return int(fields[19]) if fields else None
+    except (IndexError, ValueError):
+        return None
+
+
+def _pid_alive(pid: int, start_ticks: int | None = None) -> bool:
+    """Whether process ``pid`` exists, is not a zombie and (if known) started at ``start_ticks``.
+
+    Comparing the start time guards against the pid having been reused by an unrelated process.
+    """
+    if pid <= 0:
+        return False
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    except OSError:
+        return False
+    fields = _proc_stat_fields(pid)
+    if not fields:
+        return True  # no /proc (not Linux) or it vanished just now: trust kill(0)
+    if fields[0] in {"Z", "X"}:
+        return False
+    if start_ticks is not None and len(fields) > 19 and fields[19].isdigit():
+        return int(fields[19]) == start_ticks
+    return True
+
+
+def _read_json(path: Path) -> Any:
+    try:
+        with open(path, encoding="utf-8") as fh:
+            return json.load(fh)
+    except (OSError, ValueError):
+        return None
+
+
+def inspect_run(path: str | os.PathLike) -> RunInfo:
+    """Inspect a run folder: is it complete, how did its run end, what files does it hold.
+
+    A run is complete exactly when ``metrics.json`` exists and parses (it is written last and atomically).
+    Otherwise the state comes from ``run_status.json``: ``failed`` (with the error), ``running`` while the
+    recorded process is alive, ``incomplete (killed)`` once it is gone (SIGKILL, power loss, OOM killer), and
+    ``incomplete`` when there is no readable status. A run recorded on another host is reported ``running``
+    (its process cannot be checked from here).
+
+    Args:
+        path: the run folder.
+
+    Returns:
+        A :class:`RunInfo`.
+
+    Raises:
+        FileNotFoundError: if ``path`` does not exist.
+        NotADirectoryError: if ``path`` is not a directory.
+    """
+    root = Path(path)
+    if not root.exists():
+        raise FileNotFoundError(f"run folder {root} does not exist")
+    if not root.is_dir():
+        raise NotADirectoryError(f"{root} is not a run folder (not a directory)")
+
+    files: list[str] = []
+    temps: list[str] = []
+    for dirpath, _dirnames, filenames in os.walk(root):
+        for fname in filenames:
+            rel = (Path(dirpath) / fname).relative_to(root).as_posix()
+            (temps if _is_temp_name(fname) else files).append(rel)
+    files.sort()
+    temps.sort()
+
+    metrics = _read_json(root / METRICS_FILE)
+    complete = isinstance(metrics, dict)
+    status = _read_json(root / STATUS_FILE)
+    status = status if isinstance(status, dict) else {}
+    raw_state = status.get("state") if isinstance(status.get("state"), str) else None
+    pid = status.get("pid") if isinstance(status.get("pid"), int) else None
+    error = status.get("error") if isinstance(status.get("error"), str) else None
+
+    if complete:
+        state = "complete"
+    elif raw_state == "failed":
+        state = "failed"
+    elif raw_state == "running":
+        same_host = status.get("host") in (None, socket.gethostname())
+        ticks = status.get("pid_start_ticks") if isinstance(status.get("pid_start_ticks"), int) else None
+        if pid is not None and same_host and not _pid_alive(pid, ticks):
+            state = "incomplete (killed)"
+        else:
+            state = "running"
+    else:
+        state = "incomplete"
+        if raw_state == "complete":
+            error = error or "run_status.json says complete but metrics.json is missing or unreadable"
+
+    return RunInfo(
+        path=root,
+        complete=complete,
+        state=state,
+        files=tuple(files),
+        temp_files=tuple(temps),
+        pid=pid,
+        started=status.get("started") if isinstance(status.get("started"), str) else None,
+        finished=status.get("finished") if isinstance(status.get("finished"), str) else None,
+        error=error,
+        status_state=raw_state,
+    )

@@ -1,0 +1,227 @@
+"""``DriftGP``: the learned drift ``f_i`` of one unknown subsystem, with save/load.
+
+A :class:`DriftGP` holds the training data, the hyperparameters, the GPyTorch model
+(:class:`~isps_torch.gp.model.BatchedExactGP`), the :class:`~isps_torch.gp.results.FitResult` and the exported
+:class:`~isps_torch.gp.posterior.ExactPosterior` (``.posterior``) that the controller and the bounds use.
+"""
+
+from __future__ import annotations
+
+import os
+import pickle
+import zipfile
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import Tensor
+
+from ._checks import prepare_training_data
+from ._linalg import RELATIVE_JITTERS, sha256_of_tensors
+from .model import BatchedExactGP, GPHyperparameters, make_likelihood
+from .posterior import ExactPosterior
+from .results import FitResult
+
+FILE_FORMAT = "isps_torch.DriftGP"
+FILE_VERSION = 1
+_POSTERIOR_BUFFERS = (
+    "train_x",
+    "alpha",
+    "cholesky",
+    "lengthscales",
+    "signal_variance",
+    "noise_variance",
+    "jitter",
+)
+
+
+class GPFileError(ValueError):
+    """A file that :meth:`DriftGP.load` refuses: not a DriftGP file, unsafe (a pickle that would run code),
+    corrupt, or whose training data do not match the stored SHA-256."""
+
+
+class DriftGP:
+    """The GP model of one unknown drift ``f_i``: ``n`` independent exact SE-kernel GPs on ``nu_i``.
+
+    Usually made by :func:`~isps_torch.gp.fit.fit_gp`. Calling it evaluates the posterior mean ``mu_i``.
+
+    Args:
+        train_x: ``(N, D)`` inputs ``nu_i`` (converted to float64, with a warning if lower precision).
+        train_y: ``(N, n)`` targets ``y_i``.
+        hyperparameters: used exactly as given.
+        fit_result: how they were obtained (``None``: a ``"fixed"`` result is not computed).
+        relative_jitters: allowed Cholesky jitters, relative to the mean diagonal (``()`` forbids any).
+
+    Attributes:
+        train_x, train_y, hyperparameters, fit_result: as given.
+        posterior: the :class:`ExactPosterior` (mean, variance, std; differentiable to any order).
+        model: the GPyTorch :class:`BatchedExactGP` with the same hyperparameters (its noise includes the
+            jitter, so that both are the same GP); kept for checks and GPyTorch tooling.
+        data_sha256: SHA-256 of the training data.
+    """
+
+    def __init__(
+        self,
+        train_x: Tensor,
+        train_y: Tensor,
+        hyperparameters: GPHyperparameters,
+        *,
+        fit_result: FitResult | None = None,
+        relative_jitters: Sequence[float] = RELATIVE_JITTERS,
+        _posterior: ExactPosterior | None = None,
+    ) -> None:
+        train_x, train_y = prepare_training_data(train_x, train_y)
+        self.train_x = train_x.detach()
+        self.train_y = train_y.detach()
+        self.hyperparameters = hyperparameters
+        self.fit_result = fit_result
+        self.posterior = (
+            _posterior
+            if _posterior is not None
+            else ExactPosterior.from_data(
+                self.train_x, self.train_y, hyperparameters, relative_jitters=relative_jitters
+            )
+        )
+        self.model = BatchedExactGP(
+            self.train_x, self.train_y, make_likelihood(self.num_outputs, dtype=train_x.dtype)
+        )
+        self.model.set_hyperparameters(hyperparameters, extra_noise=self.posterior.jitter)
+        self.model.eval()
+        self.data_sha256 = sha256_of_tensors(self.train_x, self.train_y)
+
+    # ------------------------------------------------------------------ sizes
+    @property
+    def num_outputs(self) -> int:
+        """``n``."""
+        return self.train_y.shape[-1]
+
+    @property
+    def input_dim(self) -> int:
+        """``D``."""
+        return self.train_x.shape[-1]
+
+    @property
+    def num_train(self) -> int:
+        """``N``."""
+        return self.train_x.shape[0]
+
+    @property
+    def jitter(self) -> tuple[float, ...]:
+        """Per output, the diagonal jitter the Cholesky of ``K + rho_f^2 I`` needed (0: none)."""
+        return tuple(self.posterior.jitter.tolist())
+
+    # ------------------------------------------------------------------ prediction
+    def mean(self, x: Tensor) -> Tensor:
+        """``mu_i(x)`` ``(..., n)`` for ``x`` ``(..., D)`` (eq. (mean_i))."""
+        return self.posterior.mean(x)
+
+    def variance(self, x: Tensor) -> Tensor:
+        """``rho_i^2(x)`` ``(..., n)`` (eq. (variance_i))."""
+        return self.posterior.variance(x)
+
+    def std(self, x: Tensor) -> Tensor:
+        """``rho_i(x)`` ``(..., n)``."""
+        return self.posterior.std(x)
+
+    def __call__(self, x: Tensor) -> Tensor:
+        return self.posterior.mean(x)
+
+    def predict_gpytorch(self, x: Tensor) -> tuple[Tensor, Tensor]:
+        """GPyTorch's own latent predictive ``(mean, variance)``, ``(M, n)`` each, exact Cholesky path."""
+        return self.model.predict(x)
+
+    def to(self, device: torch.device | str) -> DriftGP:
+        """Move the posterior (and the GPyTorch model) to ``device``; returns ``self``."""
+        self.posterior.to(device)
+        self.model.to(device)
+        return self
+
+    # ------------------------------------------------------------------ persistence
+    def save(self, path: str | os.PathLike) -> Path:
+        """Write the model to ``path`` with ``torch.save``: a dict of plain tensors, strings and numbers only,
+        so that :meth:`load` can read it with ``torch.load(weights_only=True)``. The file is written
+        atomically."""
+        path = Path(path)
+        payload: dict[str, Any] = {
+            "format": FILE_FORMAT,
+            "version": FILE_VERSION,
+            "train_x": self.train_x.detach().cpu().contiguous(),
+            "train_y": self.train_y.detach().cpu().contiguous(),
+            "data_sha256": self.data_sha256,
+            "hyperparameters": self.hyperparameters.to_dict(),
+            "posterior": {
+                k: getattr(self.posterior, k).detach().cpu().contiguous() for k in _POSTERIOR_BUFFERS
+            },
+            "fit_result": self.fit_result.to_dict() if self.fit_result is not None else None,
+        }
+        payload["posterior_sha256"] = sha256_of_tensors(*payload["posterior"].values())
+        tmp = path.with_name(path.name + ".tmp")
+        torch.save(payload, tmp)
+        os.replace(tmp, path)
+        return path
+
+    @classmethod
+    def load(cls, path: str | os.PathLike, *, map_location: torch.device | str = "cpu") -> DriftGP:
+        """Read a file written by :meth:`save` (``torch.load(weights_only=True)``: no code runs on load).
+
+        The posterior buffers are restored as saved, so predictions are identical to the saved model's.
+
+        Raises:
+            FileNotFoundError: no such file.
+            GPFileError: not a DriftGP file, an unsafe or corrupt pickle, or data that do not match their
+                SHA-256.
+        """
+        path = Path(path)
+        if not path.is_file():
+            raise FileNotFoundError(f"no DriftGP file at {str(path)!r}")
+        try:
+            payload = torch.load(path, map_location="cpu", weights_only=True)
+        except pickle.UnpicklingError as exc:
+            raise GPFileError(
+                f"{str(path)!r} was refused: it is not a plain-tensor file (torch.load(weights_only=True) "
+                f"rejected it; it may contain code to run on load): {exc}"
+            ) from exc
+        except (RuntimeError, EOFError, zipfile.BadZipFile, OSError, ValueError) as exc:
+            raise GPFileError(f"{str(path)!r} is not a readable DriftGP file: {exc}") from exc
+        if not isinstance(payload, dict) or payload.get("format") != FILE_FORMAT:
+            raise GPFileError(f"{str(path)!r} is not a DriftGP file (no format tag {FILE_FORMAT!r})")
+        if payload.get("version") != FILE_VERSION:
+            raise GPFileError(f"{str(path)!r}: unsupported DriftGP file version {payload.get('version')!r}")
+        try:
+            train_x, train_y = payload["train_x"], payload["train_y"]
+            post_buffers = payload["posterior"]
+            digest = sha256_of_tensors(train_x, train_y)
+            if digest != payload["data_sha256"]:
+                raise GPFileError(
+                    f"{str(path)!r}: the training data do not match their stored SHA-256 "
+                    "(file altered or corrupt)"
+                )
+            tensors = [post_buffers[k] for k in _POSTERIOR_BUFFERS]
+            if sha256_of_tensors(*tensors) != payload["posterior_sha256"]:
+                raise GPFileError(f"{str(path)!r}: the posterior buffers do not match their stored SHA-256")
+            if not torch.equal(post_buffers["train_x"], train_x):
+                raise GPFileError(f"{str(path)!r}: the posterior's inputs differ from the training data")
+            hp = GPHyperparameters.from_dict(payload["hyperparameters"])
+            fit = FitResult.from_dict(payload["fit_result"]) if payload["fit_result"] is not None else None
+            posterior = ExactPosterior(*tensors)
+            stored = (posterior.signal_variance, posterior.lengthscales, posterior.noise_variance)
+            given = (hp.signal_variance(), hp.lengthscale_tensor(), hp.noise_variance())
+            if not all(
+                a.shape == b.shape and torch.allclose(a, b, rtol=1e-12, atol=0.0)
+                for a, b in zip(stored, given, strict=True)
+            ):
+                raise GPFileError(f"{str(path)!r}: the hyperparameters do not match the posterior's buffers")
+        except GPFileError:
+            raise
+        except (KeyError, TypeError, ValueError, AttributeError) as exc:
+            raise GPFileError(f"{str(path)!r}: malformed DriftGP file: {exc!r}") from exc
+        model = cls(train_x, train_y, hp, fit_result=fit, _posterior=posterior)
+        return model.to(map_location)
+
+    def __repr__(self) -> str:
+        method = self.fit_result.method if self.fit_result is not None else "fixed"
+        return (
+            f"DriftGP(n={self.num_outputs}, D={self.input_dim}, N={self.num_train}, method={method!r}, "
+            f"hyperparameters={self.hyperparameters})"
+        )

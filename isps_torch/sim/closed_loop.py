@@ -1,0 +1,598 @@
+"""Closed-loop simulation of trajectory pairs with statuses (SPEC §9).
+
+Both trajectories of every pair ``(x, x')`` are integrated as one batch of ``2P`` states with classic RK4
+(:func:`~isps_torch.sim.rk4.rk4_step`) of the closed loop
+
+.. math::
+    \\dot x = F\\big(x,\\ \\kappa(x, \\hat\\upsilon(t))\\big)
+
+where ``F = system.vector_field`` uses the plant's *true* drifts and ``kappa = controller`` the controller's
+*models* ``mu_i``. Along the way the closeness ``d(t) = ||phi(xi(t)) - phi(xi'(t))||_2`` (``phi`` =
+``controller.transform``, SPEC §8) is recorded at every step.
+
+Statuses (SPEC §9). Every state on the grid (the initial one included, step ``0``) is checked:
+
+* **Leaving the box is recorded, not fatal.** The first step ``k`` at which a trajectory's state is outside
+  ``X`` (beyond ``box_atol``) is its ``exit_step``; from then on its status is
+  :attr:`~TrajectoryStatus.LEFT_BOX`, also if it comes back into ``X`` later (the GP error bounds, hence the
+  certificate, no longer apply to it). The trajectory *keeps being integrated*: the plant's true drifts and
+  the controller's models are defined outside ``X`` too. Its closeness stays finite.
+* **Only a non-finite state stops a trajectory.** The first step at which a state has a NaN/inf entry (e.g.
+  the maglev gain ``2 sqrt(xi_3)`` at ``xi_3 <= 0``) is its ``nonfinite_step``; its status is
+  :attr:`~TrajectoryStatus.NON_FINITE` (also if it had left ``X`` before: both steps are kept). It is then
+  frozen: removed from the batch that is integrated, so that a NaN never reaches another row (and no warning
+  is raised), and every other trajectory evolves exactly as in a run without it. The state kept for it
+  (``last_state``) is its last finite one.
+* A non-finite state lies in no box: a trajectory that becomes non-finite without a finite state outside ``X``
+  before has ``exit_step == nonfinite_step``. So ``exit_step <= nonfinite_step`` whenever both are set, and
+  the first step at which the status stopped being ok (``fail_step``) is the ``exit_step``.
+* ``stop_on_exit=True`` restores the strict behaviour: a trajectory is also frozen at its ``exit_step``
+  (status ``LEFT_BOX`` if that state was finite), and its closeness is NaN from there on.
+
+Per pair: the status is the worse of the two, ``exit_step`` / ``nonfinite_step`` / ``fail_step`` the earlier
+of the two trajectories' steps (``-1`` if none). The closeness of a pair is NaN from the step at which its
+first trajectory was frozen on (its ``nonfinite_step``; with ``stop_on_exit`` its ``fail_step``), finite
+before; recorded states are NaN from the trajectory's own freeze step on.
+
+Cost: one host synchronisation per step (``bool(...)`` on the freeze test: in the default mode the finiteness
+of the sum of the new states, a second one only at a step where that sum is not finite); the ``exit_step``
+bookkeeping runs on the device without one. While no trajectory of a chunk is frozen, the whole chunk is
+integrated without gather/scatter.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Literal
+
+import torch
+from torch import Tensor
+from tqdm.auto import tqdm
+
+from ..systems.base import StrictFeedbackSystem
+from .rk4 import num_steps, rk4_step, save_indices
+from .status import TrajectoryStatus, count_statuses
+
+#: ``v_hat``: a constant ``(n,)`` / per-pair ``(P, n)`` tensor, or a callable of the time ``t`` (a float)
+#: returning ``(P, n)`` or ``(n,)``.
+VHatLike = Tensor | Sequence[float] | float | Callable[[float], Tensor]
+
+
+@dataclass(frozen=True, eq=False)
+class PairSimulation:
+    """Result of :func:`simulate_pairs` for ``P`` pairs over ``T = steps + 1`` grid times.
+
+    Trajectory ``a`` of pair ``p`` starts at ``x[p]`` (input ``v_hat``), trajectory ``b`` at ``x_prime[p]``
+    (input ``v_hat_prime``). All tensors live on the device of the initial states. Step indices ``k`` refer to
+    the grid ``t_k = k dt`` (``0``: the initial state); ``-1`` means "never".
+
+    Attributes:
+        t: ``(T,)`` grid times ``k * dt``, ``k = 0..steps`` (float64).
+        closeness: ``(T, P)`` float64, ``d(t_k) = ||phi(xi(t_k)) - phi(xi'(t_k))||_2``; NaN for a pair from
+            the step at which its first trajectory was frozen on (its :attr:`nonfinite_step`; with
+            ``stop_on_exit`` its :attr:`fail_step`), finite before. A pair that only left ``X`` keeps a finite
+            closeness.
+        d0: ``(P,)`` float64, ``closeness[0]`` (NaN for a pair whose initial state is frozen).
+        dv_inf: ``(P,)`` float64, ``sup_t ||v_hat(t) - v_hat'(t)||_2`` over every time at which the
+            integrator evaluates the inputs (the grid ``t_k``, the RK4 midpoints ``t_k + dt/2`` and the last
+            stages ``t_k + dt``), over the whole horizon (also after a failure: it is a property of the
+            inputs).
+        status: ``(P,)`` int64 pair status, the worse (``max``) of :attr:`status_a` and :attr:`status_b`.
+        status_a, status_b: ``(P,)`` int64 :class:`TrajectoryStatus` codes of the two trajectories:
+            ``NON_FINITE`` if it ever became non-finite, else ``LEFT_BOX`` if it ever was outside ``X``
+            (even if it came back), else ``OK``.
+        fail_step: ``(P,)`` int64, the first step at which the pair's status stopped being ok (the first exit
+            from ``X`` or non-finite state of either trajectory, whichever came first; this is
+            :attr:`exit_step`, since a non-finite state counts as outside ``X``); ``-1`` for an ok pair.
+        fail_time: ``(P,)`` float64, ``fail_step * dt``; NaN for an ok pair.
+        fail_step_a, fail_step_b: ``(P,)`` int64, the same per trajectory.
+        exit_step: ``(P,)`` int64, the first step at which either trajectory was outside ``X`` (a non-finite
+            state included); ``-1`` if both stayed in ``X``.
+        exit_step_a, exit_step_b: ``(P,)`` int64, the same per trajectory.
+        nonfinite_step: ``(P,)`` int64, the first step at which either trajectory was non-finite; ``-1`` if
+            both stayed finite. ``exit_step <= nonfinite_step`` when both are set.
+        nonfinite_step_a, nonfinite_step_b: ``(P,)`` int64, the same per trajectory.
+        state_t: ``(T_s,)`` float64 times of the recorded states (every ``state_every`` steps, with ``0`` and
+            ``t_final``).
+        states: ``(T_s, K, 2, d)`` states of the pairs :attr:`record_index` (``[..., 0, :]`` trajectory ``a``,
+            ``[..., 1, :]`` trajectory ``b``); NaN for a trajectory from its own freeze step on (its
+            ``nonfinite_step``; with ``stop_on_exit`` its ``fail_step``), the integrated state before, also
+            outside ``X``.
+        record_index: ``(K,)`` int64 pair indices whose states were recorded.
+        last_state: ``(P, 2, d)`` the last state of each trajectory before it was frozen (the final state of a
+            trajectory that was never frozen; the initial state of one frozen at step 0).
+        dt: the step.
+        steps: the number of RK4 steps.
+        stop_on_exit: whether trajectories were frozen on leaving ``X`` (see :func:`simulate_pairs`).
+    """
+
+    t: Tensor
+    closeness: Tensor
+    d0: Tensor
+    dv_inf: Tensor
+    status: Tensor
+    status_a: Tensor
+    status_b: Tensor
+    fail_step: Tensor
+    fail_time: Tensor
+    fail_step_a: Tensor
+    fail_step_b: Tensor
+    exit_step: Tensor
+    exit_step_a: Tensor
+    exit_step_b: Tensor
+    nonfinite_step: Tensor
+    nonfinite_step_a: Tensor
+    nonfinite_step_b: Tensor
+    state_t: Tensor
+    states: Tensor
+    record_index: Tensor
+    last_state: Tensor
+    dt: float
+    steps: int
+    stop_on_exit: bool = False
+
+    @property
+    def num_pairs(self) -> int:
+        return int(self.status.shape[0])
+
+    @property
+    def ok_mask(self) -> Tensor:
+        """``(P,)`` bool: pairs whose two trajectories stayed finite and in ``X`` over the whole horizon."""
+        return self.status == int(TrajectoryStatus.OK)
+
+    @property
+    def finite_mask(self) -> Tensor:
+        """``(P,)`` bool: pairs whose two trajectories stayed finite (status ok or left the box)."""
+        return self.status != int(TrajectoryStatus.NON_FINITE)
+
+    @property
+    def final_closeness(self) -> Tensor:
+        """``(P,)`` closeness at ``t_final`` (NaN for pairs frozen before, see :attr:`closeness`)."""
+        return self.closeness[-1]
+
+    def status_counts(self, over: Literal["pairs", "trajectories"] = "pairs") -> dict[str, int]:
+        """``{label: count}`` for every :class:`TrajectoryStatus` label (zeros included).
+
+        Args:
+            over: ``"pairs"`` counts the ``P`` pair statuses (the worse of the two trajectories);
+                ``"trajectories"`` counts the ``2P`` trajectory statuses.
+        """
+        if over == "pairs":
+            return count_statuses(self.status)
+        if over == "trajectories":
+            return count_statuses(torch.cat([self.status_a, self.status_b]))
+        raise ValueError(f"over must be 'pairs' or 'trajectories', got {over!r}")
+
+
+# ---------------------------------------------------------------------------------------------------- inputs
+class _Inputs:
+    """``v_hat`` and ``v_hat'`` for all ``P`` pairs as functions of time, each returning ``(P, n)``."""
+
+    def __init__(
+        self, v_hat: VHatLike, v_hat_prime: VHatLike | None, *, num_pairs: int, n: int, like: Tensor
+    ):
+        self.num_pairs, self.n = num_pairs, n
+        self.dtype, self.device = like.dtype, like.device
+        self.a = self._prepare(v_hat, "v_hat")
+        self.b = self.a if v_hat_prime is None else self._prepare(v_hat_prime, "v_hat_prime")
+        self.constant = not (callable(self.a) or callable(self.b))
+
+    def _shape_ok(self, v: Tensor, name: str, where: str) -> Tensor:
+        P, n = self.num_pairs, self.n
+        if v.dim() == 1 and v.shape[0] == n:
+            v = v.expand(P, n)
+        elif tuple(v.shape) != (P, n):
+            raise ValueError(
+                f"{name}{where} must have shape ({n},) or (P, n) = ({P}, {n}), got {tuple(v.shape)}"
+            )
+        return v.to(dtype=self.dtype, device=self.device)
+
+    def _prepare(self, v: VHatLike, name: str) -> Tensor | Callable[[float], Tensor]:
+        if callable(v) and not isinstance(v, Tensor):
+            return lambda t, _f=v: self._shape_ok(torch.as_tensor(_f(t)), name, f"(t) at t = {t}")
+        v = torch.as_tensor(v, dtype=self.dtype, device=self.device)
+        if v.dim() == 0:
+            v = v.reshape(1)
+        return self._shape_ok(v, name, "")
+
+    def at(self, t: float) -> tuple[Tensor, Tensor]:
+        a = self.a(t) if callable(self.a) else self.a
+        b = self.b(t) if callable(self.b) else self.b
+        return a, b
+
+
+class _ChunkInputs:
+    """The inputs of one chunk of pairs as ``(2m, n)`` rows (``a`` rows first), cached per time.
+
+    Tracks the running ``sup ||v_hat(t) - v_hat'(t)||`` over every time evaluated.
+    """
+
+    def __init__(self, inputs: _Inputs, start: int, stop: int):
+        self.inputs, self.start, self.stop = inputs, start, stop
+        self.cache: dict[float, Tensor] = {}
+        self.dv_inf = torch.zeros(stop - start, dtype=torch.float64, device=inputs.device)
+        if inputs.constant:
+            self._constant = self._evaluate(0.0)
+
+    def _evaluate(self, t: float) -> Tensor:
+        a, b = self.inputs.at(t)
+        a, b = a[self.start : self.stop], b[self.start : self.stop]
+        dv = torch.linalg.vector_norm((a - b).detach(), dim=-1).to(torch.float64)
+        # a NaN input difference at any time makes the sup NaN (torch.maximum propagates NaN): never hidden
+        self.dv_inf = torch.maximum(self.dv_inf, dv)
+        return torch.cat([a, b], dim=0)
+
+    def new_step(self) -> None:
+        self.cache.clear()
+
+    def __call__(self, t: float) -> Tensor:
+        if self.inputs.constant:
+            return self._constant
+        v = self.cache.get(t)
+        if v is None:
+            v = self.cache[t] = self._evaluate(t)
+        return v
+
+
+# ---------------------------------------------------------------------------------------------------- checks
+def _check_initial(x: Tensor, name: str, d: int) -> Tensor:
+    if not isinstance(x, Tensor):
+        x = torch.as_tensor(x, dtype=torch.float64)
+    if not x.is_floating_point():
+        x = x.to(torch.float64)
+    if x.dim() != 2 or x.shape[1] != d or x.shape[0] < 1:
+        raise ValueError(f"{name} must have shape (P, d) = (P, {d}) with P >= 1, got {tuple(x.shape)}")
+    return x
+
+
+def _check_controller(controller) -> None:
+    if not callable(controller):
+        raise TypeError(
+            f"controller must be callable as controller(x, v_hat) -> u, got {type(controller).__name__}"
+        )
+    if not callable(getattr(controller, "transform", None)):
+        raise TypeError(
+            f"controller must have a method transform(x) -> zeta (phi of SPEC §8); "
+            f"{type(controller).__name__} has none"
+        )
+
+
+# -------------------------------------------------------------------------------------------------- one chunk
+@dataclass
+class _ChunkResult:
+    closeness: Tensor  # (T, m)
+    exit_step: Tensor  # (2m,)
+    nonfinite_step: Tensor  # (2m,)
+    dv_inf: Tensor  # (m,)
+    states: Tensor  # (T_s, k, 2, d)
+    last_state: Tensor  # (2m, d)
+
+
+def _phi_distance(controller, x: Tensor, m: int) -> Tensor:
+    """``||phi(x[p]) - phi(x[m + p])||`` for ``x`` ``(2m, d)`` (``a`` rows, then ``b`` rows)."""
+    z = controller.transform(x)
+    if z.dim() != 2 or z.shape[0] != 2 * m:
+        raise ValueError(
+            f"controller.transform must map (N, d) to (N, d'); got {tuple(z.shape)} for N = {2 * m}"
+        )
+    return torch.linalg.vector_norm((z[:m] - z[m:]).detach(), dim=-1).to(torch.float64)
+
+
+def _simulate_chunk(
+    system: StrictFeedbackSystem,
+    controller,
+    xa: Tensor,
+    xb: Tensor,
+    inputs: _ChunkInputs,
+    *,
+    steps: int,
+    dt: float,
+    keep: dict[int, int],
+    record_local: Tensor,
+    box_atol: float,
+    stop_on_exit: bool,
+    pbar,
+) -> _ChunkResult:
+    m, d = xa.shape
+    device = xa.device
+    n = system.n
+    # (2m, d): the current state of each trajectory (a rows, then b rows); a frozen row keeps its last state
+    x = torch.cat([xa, xb], dim=0).detach().clone()
+    closeness = torch.full((steps + 1, m), math.nan, dtype=torch.float64, device=device)
+    states = torch.full((len(keep), record_local.shape[0], 2, d), math.nan, dtype=x.dtype, device=device)
+    rec_rows = torch.stack([record_local, record_local + m], dim=-1)  # (k, 2)
+
+    # step 0: a non-finite state is outside X too (contains() is False for NaN entries)
+    finite0 = torch.isfinite(x).all(dim=-1)
+    inside0 = system.contains(x, atol=box_atol)
+    never = torch.full((2 * m,), -1, dtype=torch.int64, device=device)
+    exit_step = torch.where(inside0, never, torch.zeros_like(never))
+    nonfinite_step = torch.where(finite0, never, torch.zeros_like(never))
+    frozen = ~(finite0 & inside0) if stop_on_exit else ~finite0  # (2m,) bool, rows no longer integrated
+
+    full = not bool(frozen.any())  # nothing frozen: integrate x as a whole, no gather/scatter
+    active = None if full else torch.nonzero(~frozen).flatten()  # rows still integrated
+    pair_alive = None if full else torch.nonzero(~(frozen[:m] | frozen[m:])).flatten()
+    v_rows: list[Tensor | None] = [None]  # a constant input restricted to the active rows (cached)
+
+    def freeze(rows: Tensor, new: Tensor, step: int) -> None:
+        """Record the rows (indices into x) whose new states fail the freeze test at ``step``."""
+        bad_finite = ~torch.isfinite(new).all(dim=-1)
+        nonfinite_step[rows] = torch.where(bad_finite, step, nonfinite_step[rows])
+        exit_step[rows] = torch.where(exit_step[rows] < 0, step, exit_step[rows])
+        frozen[rows] = True
+
+    def observe(k: int) -> None:
+        if full:
+            closeness[k] = _phi_distance(controller, x, m)
+        elif pair_alive.numel():
+            both = torch.cat([pair_alive, m + pair_alive])
+            closeness[k, pair_alive] = _phi_distance(controller, x[both], pair_alive.shape[0])
+        j = keep.get(k)
+        if j is not None and rec_rows.numel():
+            rec = x[rec_rows]
+            states[j] = torch.where(frozen[rec_rows].unsqueeze(-1), torch.full_like(rec, math.nan), rec)
+
+    def field_for(rows: Tensor | None):
+        # rk4_step passes its stage times t, t + dt/2, t + dt through as Python floats
+        def field(t: float, xs: Tensor) -> Tensor:
+            if rows is None:
+                v = inputs(float(t))
+            elif inputs.inputs.constant:
+                if v_rows[0] is None:
+                    v_rows[0] = inputs(0.0)[rows]
+                v = v_rows[0]
+            else:
+                v = inputs(float(t))[rows]
+            u = controller(xs, v)
+            if tuple(u.shape) != (xs.shape[0], n):
+                raise ValueError(
+                    f"controller(x, v_hat) must return u of shape (N, n) = ({xs.shape[0]}, {n}), "
+                    f"got {tuple(u.shape)}"
+                )
+            return system.vector_field(xs, u)
+
+        return field
+
+    observe(0)
+    for k in range(steps):
+        t = k * dt
+        inputs.new_step()
+        if not inputs.inputs.constant:  # dv_inf over the grid and the midpoints, even with no row left
+            inputs(t)
+            inputs(t + 0.5 * dt)
+        if full or active.numel():
+            new = rk4_step(field_for(active), t, x if full else x[active], dt).detach()
+            if stop_on_exit:
+                passed = torch.isfinite(new).all(dim=-1) & system.contains(new, atol=box_atol)
+                all_passed = bool(passed.all())  # the one host sync per step
+            else:
+                # the one host sync per step: a single reduction, non-finite iff some entry is NaN/inf (or the
+                # sum of huge finite entries overflows); only then are the rows checked one by one
+                all_passed = bool(torch.isfinite(new.sum()))
+                if not all_passed:
+                    passed = torch.isfinite(new).all(dim=-1)
+                    all_passed = bool(passed.all())
+            if all_passed:
+                if full:
+                    x = new
+                else:
+                    x[active] = new
+            else:
+                rows = torch.nonzero(~passed).flatten() if full else active[~passed]
+                freeze(rows, new[~passed], k + 1)
+                kept = torch.nonzero(passed).flatten() if full else active[passed]
+                x[kept] = new[passed]
+                full, active, v_rows[0] = False, kept, None
+                pair_alive = torch.nonzero(~(frozen[:m] | frozen[m:])).flatten()
+            if not stop_on_exit:
+                # first exits of the rows still integrated, recorded on the device (no sync); frozen rows are
+                # non-finite and have their exit step already
+                exit_step.masked_fill_((exit_step < 0) & ~system.contains(x, atol=box_atol), k + 1)
+        observe(k + 1)
+        if pbar is not None:
+            pbar.update(1)
+    if not inputs.inputs.constant:
+        inputs.new_step()
+        inputs(steps * dt)
+    return _ChunkResult(
+        closeness=closeness,
+        exit_step=exit_step,
+        nonfinite_step=nonfinite_step,
+        dv_inf=inputs.dv_inf,
+        states=states,
+        last_state=x,
+    )
+
+
+# ---------------------------------------------------------------------------------------------------- public
+def _first_step(steps: Tensor) -> Tensor:
+    """Steps ``(2, P)`` of the two trajectories (``-1``: never) -> ``(P,)`` the earlier (``-1``: neither)."""
+    big = torch.iinfo(steps.dtype).max
+    first = torch.where(steps < 0, big, steps).min(dim=0).values
+    return torch.where(first == big, -1, first)
+
+
+def simulate_pairs(
+    system: StrictFeedbackSystem,
+    controller,
+    x: Tensor,
+    x_prime: Tensor,
+    v_hat: VHatLike,
+    v_hat_prime: VHatLike | None = None,
+    *,
+    t_final: float,
+    dt: float,
+    record_states: Sequence[int] | Tensor = (),
+    state_every: int = 1,
+    box_atol: float = 1e-9,
+    chunk_size: int | None = None,
+    stop_on_exit: bool = False,
+    progress: bool = True,
+) -> PairSimulation:
+    """Simulate ``P`` trajectory pairs of the closed loop and their closeness (SPEC §9, the check of Thm 4.1).
+
+    .. math::
+        \\dot\\xi = F(\\xi, \\kappa(\\xi, \\hat\\upsilon(t))),\\quad
+        \\dot\\xi' = F(\\xi', \\kappa(\\xi', \\hat\\upsilon'(t))),\\qquad
+        d(t) = \\|\\phi(\\xi(t)) - \\phi(\\xi'(t))\\|_2
+
+    The ``2P`` trajectories are one batch integrated by classic RK4 on the grid ``t_k = k dt``. A
+    trajectory that leaves ``X`` gets the status ``LEFT_BOX`` and its ``exit_step`` and goes on being
+    integrated; one that becomes non-finite gets ``NON_FINITE`` and its ``nonfinite_step`` and is frozen
+    (removed from the batch), so the others are exactly those of a run without it (module docstring).
+
+    Args:
+        system: the plant; ``system.vector_field`` (its *true* drifts) is integrated.
+        controller: ``controller(x, v_hat) -> u`` for ``x`` ``(N, d)``, ``v_hat`` ``(N, n)``,
+            ``u`` ``(N, n)``, and ``controller.transform(x) -> zeta`` ``(N, d)`` (``phi``), e.g. a
+            ``BacksteppingController``. It is called with autograd enabled (it may differentiate internally);
+            the integrated states are detached after each step.
+        x, x_prime: ``(P, d)`` initial states of the two trajectories of each pair.
+        v_hat: the external input ``v_hat`` of trajectory ``a``: a tensor ``(n,)`` (all pairs) or ``(P, n)``
+            (per pair), or a callable ``v_hat(t)`` of the time (a Python float) returning ``(P, n)`` or
+            ``(n,)``.
+        v_hat_prime: the same for trajectory ``b``; defaults to ``v_hat``.
+        t_final: the horizon; ``dt`` must divide it (else :class:`~isps_torch.sim.rk4.TimeGridError`).
+        dt: the RK4 step.
+        record_states: pair indices whose full states are returned (``states``).
+        state_every: decimation of the recorded states (every ``state_every`` steps; ``0`` and ``t_final``
+            always included). The closeness is always returned at every step.
+        box_atol: a state is outside ``X`` when a coordinate exceeds the box by more than this.
+        stop_on_exit: also freeze a trajectory at the first step at which it is outside ``X`` (the strict
+            behaviour: no state and no closeness outside the region where the certificate holds). Default:
+            leaving ``X`` is only recorded.
+        chunk_size: integrate at most this many pairs (``2 * chunk_size`` trajectories) at a time, each chunk
+            over the whole horizon, to bound memory; the results do not depend on it. ``None``: one chunk.
+        progress: show a tqdm progress bar over the steps.
+
+    Returns:
+        A :class:`PairSimulation`.
+
+    Example:
+        >>> import torch
+        >>> from isps_torch.systems import StrictFeedbackSystem
+        >>> sys = StrictFeedbackSystem(n=1, couplings=[], input_gain=1.0, drifts=[lambda nu: -nu],
+        ...     unknown=[False], lower=[-2.0], upper=[2.0])
+        >>> class Ctrl(torch.nn.Module):
+        ...     def forward(self, x, v):
+        ...         return v - x
+        ...     def transform(self, x):
+        ...         return x
+        >>> x = torch.tensor([[1.0], [0.5]], dtype=torch.float64)
+        >>> sim = simulate_pairs(sys, Ctrl(), x, -x, torch.zeros(1), t_final=1.0, dt=0.1, progress=False)
+        >>> sim.closeness.shape, sim.status_counts()
+        (torch.Size([11, 2]), {'ok': 2, 'left_box': 0, 'non_finite': 0})
+    """
+    _check_controller(controller)
+    d = system.d
+    x = _check_initial(x, "x", d)
+    x_prime = _check_initial(x_prime, "x_prime", d).to(dtype=x.dtype, device=x.device)
+    if x_prime.shape != x.shape:
+        raise ValueError(
+            f"x and x_prime must have the same shape (P, d); got {tuple(x.shape)} and {tuple(x_prime.shape)}"
+        )
+    P = x.shape[0]
+    steps = num_steps(t_final, dt)
+    if isinstance(state_every, bool) or not isinstance(state_every, int) or state_every < 1:
+        raise ValueError(f"state_every must be a positive integer, got {state_every!r}")
+    if not (isinstance(box_atol, (int, float)) and math.isfinite(box_atol) and box_atol >= 0):
+        raise ValueError(f"box_atol must be a finite number >= 0, got {box_atol!r}")
+    if not isinstance(stop_on_exit, bool):
+        raise ValueError(f"stop_on_exit must be a bool, got {stop_on_exit!r}")
+    if chunk_size is None:
+        chunk_size = P
+    if isinstance(chunk_size, bool) or not isinstance(chunk_size, int) or chunk_size < 1:
+        raise ValueError(f"chunk_size must be a positive integer or None, got {chunk_size!r}")
+    rec = torch.as_tensor(record_states, dtype=torch.int64).reshape(-1).cpu()
+    if rec.numel() and (int(rec.min()) < 0 or int(rec.max()) >= P):
+        raise ValueError(f"record_states must hold pair indices in [0, {P}), got {rec.tolist()}")
+    inputs = _Inputs(v_hat, v_hat_prime, num_pairs=P, n=system.n, like=x)
+
+    device = x.device
+    save = save_indices(steps, state_every)
+    keep = {k: j for j, k in enumerate(save)}
+    K = rec.numel()
+    closeness = torch.empty(steps + 1, P, dtype=torch.float64, device=device)
+    exit_step = torch.empty(2, P, dtype=torch.int64, device=device)
+    nonfinite_step = torch.empty(2, P, dtype=torch.int64, device=device)
+    dv_inf = torch.empty(P, dtype=torch.float64, device=device)
+    states = torch.full((len(save), K, 2, d), math.nan, dtype=x.dtype, device=device)
+    last_state = torch.empty(P, 2, d, dtype=x.dtype, device=device)
+
+    starts = list(range(0, P, chunk_size))
+    with tqdm(total=steps * len(starts), disable=not progress, desc="simulate pairs", leave=False) as pbar:
+        for s in starts:
+            e = min(s + chunk_size, P)
+            in_chunk = (rec >= s) & (rec < e)
+            local = (rec[in_chunk] - s).to(device)
+            res = _simulate_chunk(
+                system,
+                controller,
+                x[s:e],
+                x_prime[s:e],
+                _ChunkInputs(inputs, s, e),
+                steps=steps,
+                dt=dt,
+                keep=keep,
+                record_local=local,
+                box_atol=float(box_atol),
+                stop_on_exit=stop_on_exit,
+                pbar=pbar,
+            )
+            m = e - s
+            closeness[:, s:e] = res.closeness
+            exit_step[:, s:e] = res.exit_step.reshape(2, m)
+            nonfinite_step[:, s:e] = res.nonfinite_step.reshape(2, m)
+            dv_inf[s:e] = res.dv_inf
+            last_state[s:e] = res.last_state.reshape(2, m, d).transpose(0, 1)
+            if local.numel():
+                states[:, torch.nonzero(in_chunk).flatten().to(device)] = res.states
+
+    status = torch.where(
+        nonfinite_step >= 0,
+        int(TrajectoryStatus.NON_FINITE),
+        torch.where(exit_step >= 0, int(TrajectoryStatus.LEFT_BOX), int(TrajectoryStatus.OK)),
+    )
+    pair_status = status.max(dim=0).values
+    # a non-finite state counts as outside X, so the first step that is not ok is the exit step
+    fail_step = exit_step
+    pair_exit, pair_nonfinite = _first_step(exit_step), _first_step(nonfinite_step)
+    fail_time = torch.where(
+        pair_exit < 0,
+        torch.full((P,), math.nan, dtype=torch.float64, device=device),
+        pair_exit.to(torch.float64) * dt,
+    )
+    t = torch.arange(steps + 1, dtype=torch.float64, device=device) * dt
+    state_t = torch.tensor(save, dtype=torch.float64, device=device) * dt
+    return PairSimulation(
+        t=t,
+        closeness=closeness,
+        d0=closeness[0].clone(),
+        dv_inf=dv_inf,
+        status=pair_status,
+        status_a=status[0].clone(),
+        status_b=status[1].clone(),
+        fail_step=pair_exit,
+        fail_time=fail_time,
+        fail_step_a=fail_step[0].clone(),
+        fail_step_b=fail_step[1].clone(),
+        exit_step=pair_exit.clone(),
+        exit_step_a=exit_step[0].clone(),
+        exit_step_b=exit_step[1].clone(),
+        nonfinite_step=pair_nonfinite,
+        nonfinite_step_a=nonfinite_step[0].clone(),
+        nonfinite_step_b=nonfinite_step[1].clone(),
+        state_t=state_t,
+        states=states,
+        record_index=rec.to(device),
+        last_state=last_state,
+        dt=float(dt),
+        steps=steps,
+        stop_on_exit=stop_on_exit,
+    )
+
+
+__all__ = ["PairSimulation", "VHatLike", "simulate_pairs"]

@@ -1,0 +1,416 @@
+"""Trajectory pairs ``(x, x')`` with their inputs ``(v_hat, v_hat')`` for the δ-ISpS check (SPEC §9).
+
+Three sampled families, and the config's explicit pairs:
+
+* ``"uniform"``: ``x`` and ``x'`` independent and uniform in the box ``X``; ``v_hat' = v_hat``.
+* ``"near"``: ``x`` uniform in ``X``, ``x' = x + delta`` with ``||delta||_2`` log-uniform over
+  ``near_scale`` (fractions of the box diagonal) in a uniformly random direction; ``v_hat' = v_hat``.
+  ``x'`` is kept in ``X`` without clamping coordinates: a coordinate of ``delta`` that would leave the box
+  is reflected (which keeps ``||delta||``); if ``x'`` is still outside, ``delta`` is shrunk toward ``x`` to
+  the box boundary. The norms actually used are :attr:`PairSet.state_distance`.
+* ``"input"``: ``x`` uniform, ``x' = x`` (or a near pair, ``input_state="near"``), and
+  ``v_hat' = v_hat + Delta`` with ``||Delta||_2`` log-uniform over ``input_scale`` (absolute units) in a
+  random direction.
+* ``"config"``: the config's list of ``[x, x']`` (:func:`config_pairs`).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Literal
+
+import torch
+from torch import Tensor
+
+from .._types import DEFAULT_DTYPE
+from ..systems.base import StrictFeedbackSystem
+
+#: The family names, in code order: ``PairSet.family`` holds indices into this tuple.
+PAIR_FAMILIES: tuple[str, ...] = ("config", "uniform", "near", "input")
+SAMPLED_FAMILIES: tuple[str, ...] = ("uniform", "near", "input")
+
+
+@dataclass(frozen=True, eq=False)
+class PairSet:
+    """``P`` initial-state pairs with their inputs.
+
+    Attributes:
+        x, x_prime: ``(P, d)`` initial states of the two trajectories of each pair.
+        v_hat, v_hat_prime: ``(P, n)`` the (constant) external inputs of the two trajectories.
+        family: ``(P,)`` int64 codes into :attr:`family_names`.
+        family_names: the names the codes refer to (:data:`PAIR_FAMILIES` by default).
+
+    Example:
+        >>> from isps_torch.systems import maglev_system
+        >>> g = torch.Generator().manual_seed(0)
+        >>> ps = sample_pairs(maglev_system(), count=7, v_hat=torch.tensor([200.0]), generator=g)
+        >>> len(ps), ps.family_counts()
+        (7, {'uniform': 3, 'near': 2, 'input': 2})
+    """
+
+    x: Tensor
+    x_prime: Tensor
+    v_hat: Tensor
+    v_hat_prime: Tensor
+    family: Tensor
+    family_names: tuple[str, ...] = PAIR_FAMILIES
+
+    def __post_init__(self) -> None:
+        for name in ("x", "x_prime", "v_hat", "v_hat_prime", "family"):
+            if not isinstance(getattr(self, name), Tensor):
+                raise TypeError(
+                    f"PairSet.{name} must be a torch.Tensor, got {type(getattr(self, name)).__name__}"
+                )
+        if self.x.dim() != 2:
+            raise ValueError(f"PairSet.x must have shape (P, d), got {tuple(self.x.shape)}")
+        P, d = self.x.shape
+        if tuple(self.x_prime.shape) != (P, d):
+            raise ValueError(
+                f"PairSet.x_prime must have shape (P, d) = ({P}, {d}), got {tuple(self.x_prime.shape)}"
+            )
+        if self.v_hat.dim() != 2 or self.v_hat.shape[0] != P:
+            raise ValueError(
+                f"PairSet.v_hat must have shape (P, n) with P = {P}, got {tuple(self.v_hat.shape)}"
+            )
+        if self.v_hat_prime.shape != self.v_hat.shape:
+            raise ValueError(
+                f"PairSet.v_hat_prime must have shape (P, n) = {tuple(self.v_hat.shape)}, "
+                f"got {tuple(self.v_hat_prime.shape)}"
+            )
+        if tuple(self.family.shape) != (P,) or self.family.dtype != torch.int64:
+            raise ValueError(
+                f"PairSet.family must be an int64 tensor of shape (P,) = ({P},), "
+                f"got {self.family.dtype} {tuple(self.family.shape)}"
+            )
+        if P and (int(self.family.min()) < 0 or int(self.family.max()) >= len(self.family_names)):
+            raise ValueError(f"PairSet.family codes must index family_names {self.family_names}")
+
+    # ---------------------------------------------------------------- views
+    def __len__(self) -> int:
+        return int(self.x.shape[0])
+
+    @property
+    def num_pairs(self) -> int:
+        return len(self)
+
+    @property
+    def family_labels(self) -> list[str]:
+        """The family name of each pair, ``(P,)`` strings."""
+        return [self.family_names[c] for c in self.family.tolist()]
+
+    def family_counts(self) -> dict[str, int]:
+        """``{name: count}`` for the families present, in :attr:`family_names` order."""
+        counts = torch.bincount(self.family.cpu(), minlength=len(self.family_names)).tolist()
+        return {name: int(c) for name, c in zip(self.family_names, counts, strict=True) if c}
+
+    def family_mask(self, name: str) -> Tensor:
+        """``(P,)`` bool mask of the pairs of family ``name``."""
+        if name not in self.family_names:
+            raise ValueError(f"unknown pair family {name!r}; expected one of {self.family_names}")
+        return self.family == self.family_names.index(name)
+
+    @property
+    def state_distance(self) -> Tensor:
+        """``(P,)`` ``||x' - x||_2`` (for near pairs the ``||delta||`` actually used)."""
+        return torch.linalg.vector_norm(self.x_prime - self.x, dim=-1)
+
+    @property
+    def input_distance(self) -> Tensor:
+        """``(P,)`` ``||v_hat' - v_hat||_2`` (for input pairs ``||Delta||``)."""
+        return torch.linalg.vector_norm(self.v_hat_prime - self.v_hat, dim=-1)
+
+    def subset(self, index: Tensor | Sequence[int] | slice) -> PairSet:
+        """The pairs selected by ``index`` (indices, a bool mask or a slice)."""
+        if not isinstance(index, slice):
+            index = torch.as_tensor(index, device=self.x.device)
+        return PairSet(
+            x=self.x[index],
+            x_prime=self.x_prime[index],
+            v_hat=self.v_hat[index],
+            v_hat_prime=self.v_hat_prime[index],
+            family=self.family[index],
+            family_names=self.family_names,
+        )
+
+    def to(self, device: torch.device | str | None = None, dtype: torch.dtype | None = None) -> PairSet:
+        """A copy on ``device`` with floating tensors in ``dtype`` (codes stay int64)."""
+        return PairSet(
+            x=self.x.to(device=device, dtype=dtype),
+            x_prime=self.x_prime.to(device=device, dtype=dtype),
+            v_hat=self.v_hat.to(device=device, dtype=dtype),
+            v_hat_prime=self.v_hat_prime.to(device=device, dtype=dtype),
+            family=self.family.to(device=device),
+            family_names=self.family_names,
+        )
+
+
+# -------------------------------------------------------------------------------------------- validation
+def _as_vector(v, n: int, name: str, dtype: torch.dtype) -> Tensor:
+    v = torch.as_tensor(v, dtype=dtype)
+    if v.dim() == 0 and n == 1:
+        v = v.reshape(1)
+    if tuple(v.shape) != (n,):
+        raise ValueError(f"{name} must have shape (n,) = ({n},), got {tuple(v.shape)}")
+    if not torch.isfinite(v).all():
+        raise ValueError(f"{name} must be finite, got {v.tolist()}")
+    return v
+
+
+def _check_scale(scale, name: str) -> tuple[float, float]:
+    try:
+        lo, hi = (float(s) for s in scale)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{name} must be a pair (low, high) of positive numbers, got {scale!r}") from exc
+    if not (math.isfinite(lo) and math.isfinite(hi) and 0 < lo <= hi):
+        raise ValueError(f"{name} must satisfy 0 < low <= high < inf, got ({lo}, {hi})")
+    return lo, hi
+
+
+def _check_count(count, name: str = "count") -> int:
+    if isinstance(count, bool) or not isinstance(count, int) or count < 1:
+        raise ValueError(f"{name} must be a positive integer, got {count!r}")
+    return count
+
+
+def split_evenly(count: int, parts: int) -> list[int]:
+    """``count`` split into ``parts`` sizes differing by at most one (the first ones larger)."""
+    q, r = divmod(count, parts)
+    return [q + (1 if i < r else 0) for i in range(parts)]
+
+
+# -------------------------------------------------------------------------------------------- sampling
+def _log_uniform(num: int, scale: tuple[float, float], generator, dtype) -> Tensor:
+    lo, hi = math.log10(scale[0]), math.log10(scale[1])
+    u = torch.rand(num, generator=generator, dtype=dtype)
+    return torch.pow(torch.tensor(10.0, dtype=dtype), lo + (hi - lo) * u)
+
+
+def _directions(num: int, dim: int, generator, dtype) -> Tensor:
+    """``num`` unit vectors uniform on the sphere in ``R^dim``."""
+    z = torch.randn(num, dim, generator=generator, dtype=dtype)
+    norm = torch.linalg.vector_norm(z, dim=-1, keepdim=True)
+    # a zero Gaussian draw has probability 0; fall back to the first axis rather than divide by 0
+    e1 = torch.zeros_like(z)
+    e1[:, 0] = 1.0
+    return torch.where(norm > 0, z / norm.clamp_min(torch.finfo(dtype).tiny), e1)
+
+
+def place_in_box(x: Tensor, delta: Tensor, lower: Tensor, upper: Tensor) -> Tensor:
+    """``x + delta`` kept in the box ``[lower, upper]`` without clamping coordinates.
+
+    Each coordinate of ``delta`` that would leave the box is reflected (``||delta||`` unchanged); if
+    ``x + delta`` is still outside, ``delta`` is shrunk toward ``x`` by the largest factor ``s in (0, 1]``
+    with ``x + s delta`` in the box. ``x`` must lie in the box.
+    """
+    out = (x + delta < lower) | (x + delta > upper)
+    delta = torch.where(out, -delta, delta)
+    room = torch.where(delta > 0, upper - x, lower - x)
+    safe = torch.where(delta != 0, delta, torch.ones_like(delta))
+    ratio = torch.where(delta != 0, room / safe, torch.full_like(delta, math.inf))
+    s = ratio.min(dim=-1, keepdim=True).values.clamp(max=1.0)
+    xp = x + s * delta
+    # only round-off can leave the box after the shrink: clip that, not a real coordinate
+    return torch.minimum(torch.maximum(xp, lower), upper)
+
+
+def _near(system: StrictFeedbackSystem, x: Tensor, scale, generator) -> Tensor:
+    lo, hi = system.box(dtype=x.dtype)
+    diag = float(torch.linalg.vector_norm(hi - lo))
+    r = _log_uniform(x.shape[0], scale, generator, x.dtype) * diag
+    delta = r.unsqueeze(-1) * _directions(x.shape[0], system.d, generator, x.dtype)
+    return place_in_box(x, delta, lo, hi)
+
+
+def sample_pairs(
+    system: StrictFeedbackSystem,
+    *,
+    count: int,
+    v_hat: Tensor | Sequence[float] | float,
+    families: Sequence[str] = SAMPLED_FAMILIES,
+    generator: torch.Generator | int | None = None,
+    near_scale: tuple[float, float] = (1e-6, 1e-1),
+    input_scale: tuple[float, float] = (1e-3, 1e1),
+    input_state: Literal["same", "near"] = "same",
+    device: torch.device | str | None = None,
+) -> PairSet:
+    """Sample ``count`` pairs in ``X``, split as evenly as possible across ``families`` (SPEC §9).
+
+    The pairs come in blocks, one per family in the order given (earlier families get the extra pair when
+    ``count`` does not divide evenly).
+
+    Args:
+        system: gives the box ``X`` and the dimensions ``d``, ``n``.
+        count: the number of pairs ``P``.
+        v_hat: ``(n,)`` the nominal input ``v_hat`` (both trajectories, except ``v_hat'`` of input pairs).
+        families: a subset of ``("uniform", "near", "input")``.
+        generator: a ``torch.Generator`` (or an int seed) for reproducible draws; ``None``: the global RNG.
+        near_scale: ``(low, high)`` range of ``||delta||`` for near pairs, as fractions of the box diagonal
+            ``||upper - lower||``; the norm is log-uniform over it.
+        input_scale: ``(low, high)`` range of ``||Delta||`` for input pairs (absolute), log-uniform.
+        input_state: ``"same"`` (``x' = x``) or ``"near"`` (``x'`` as a near pair) for input pairs.
+        device: where the returned tensors live (sampling is done on the CPU, so draws do not depend on it).
+
+    Returns:
+        A :class:`PairSet` in float64 (the system's dtype).
+    """
+    count = _check_count(count)
+    families = tuple(families)
+    if not families:
+        raise ValueError(f"families must name at least one of {SAMPLED_FAMILIES}")
+    bad = [f for f in families if f not in SAMPLED_FAMILIES]
+    if bad:
+        raise ValueError(f"unknown pair families {bad}; expected a subset of {SAMPLED_FAMILIES}")
+    if len(set(families)) != len(families):
+        raise ValueError(f"families must not repeat a name, got {families}")
+    near_scale = _check_scale(near_scale, "near_scale")
+    input_scale = _check_scale(input_scale, "input_scale")
+    if input_state not in ("same", "near"):
+        raise ValueError(f"input_state must be 'same' or 'near', got {input_state!r}")
+    if isinstance(generator, int) and not isinstance(generator, bool):
+        generator = torch.Generator().manual_seed(generator)
+    elif generator is not None and not isinstance(generator, torch.Generator):
+        raise TypeError(
+            f"generator must be a torch.Generator, an int seed or None, got {type(generator).__name__}"
+        )
+    dtype = system.dtype
+    v = _as_vector(v_hat, system.n, "v_hat", dtype)
+
+    xs, xps, vs, vps, codes = [], [], [], [], []
+    for name, m in zip(families, split_evenly(count, len(families)), strict=True):
+        if m == 0:
+            continue
+        x = system.sample_uniform(m, generator=generator)
+        vm = v.expand(m, -1).clone()
+        vpm = vm.clone()
+        if name == "uniform":
+            xp = system.sample_uniform(m, generator=generator)
+        elif name == "near":
+            xp = _near(system, x, near_scale, generator)
+        else:  # input
+            xp = _near(system, x, near_scale, generator) if input_state == "near" else x.clone()
+            r = _log_uniform(m, input_scale, generator, dtype)
+            vpm = vm + r.unsqueeze(-1) * _directions(m, system.n, generator, dtype)
+        xs.append(x)
+        xps.append(xp)
+        vs.append(vm)
+        vps.append(vpm)
+        codes.append(torch.full((m,), PAIR_FAMILIES.index(name), dtype=torch.int64))
+    return PairSet(
+        x=torch.cat(xs),
+        x_prime=torch.cat(xps),
+        v_hat=torch.cat(vs),
+        v_hat_prime=torch.cat(vps),
+        family=torch.cat(codes),
+    ).to(device)
+
+
+def config_pairs(
+    initial_states,
+    v_hat: Tensor | Sequence[float] | float,
+    *,
+    v_hat_prime: Tensor | Sequence[float] | float | None = None,
+    system: StrictFeedbackSystem | None = None,
+    dtype: torch.dtype = DEFAULT_DTYPE,
+    device: torch.device | str | None = None,
+) -> PairSet:
+    """The config's explicit pairs ``sim.initial_states`` (a list of ``[x, x']``), family ``"config"``.
+
+    Args:
+        initial_states: ``(P, 2, d)``: ``[[x_1, x'_1], [x_2, x'_2], ...]``.
+        v_hat: ``(n,)`` or ``(P, n)`` input of trajectory ``a``.
+        v_hat_prime: the same for trajectory ``b``; defaults to ``v_hat``.
+        system: if given, ``d`` and ``n`` are checked against it.
+    """
+    try:
+        s = torch.as_tensor(initial_states, dtype=dtype)
+    except (TypeError, ValueError, RuntimeError) as exc:
+        raise ValueError(
+            f"initial_states must be a list of [x, x'] pairs, shape (P, 2, d); could not read it: {exc}"
+        ) from exc
+    d = system.d if system is not None else (s.shape[-1] if s.dim() == 3 else -1)
+    if s.dim() != 3 or s.shape[1] != 2 or s.shape[0] < 1 or (system is not None and s.shape[2] != d):
+        expected = f"(P, 2, {d})" if system is not None else "(P, 2, d)"
+        raise ValueError(
+            f"initial_states must have shape {expected} (a list of [x, x'] pairs), got {tuple(s.shape)}"
+        )
+    if not torch.isfinite(s).all():
+        raise ValueError("initial_states must be finite")
+    P = s.shape[0]
+
+    def per_pair(v, name: str) -> Tensor:
+        v = torch.as_tensor(v, dtype=dtype)
+        if v.dim() == 0:
+            v = v.reshape(1)
+        if system is not None and v.shape[-1] != system.n:
+            raise ValueError(
+                f"{name} must have shape (n,) or (P, n) with n = {system.n}, got {tuple(v.shape)}"
+            )
+        if v.dim() == 1:
+            v = v.expand(P, -1).clone()
+        if v.dim() != 2 or v.shape[0] != P:
+            raise ValueError(f"{name} must have shape (n,) or (P, n) with P = {P}, got {tuple(v.shape)}")
+        return v
+
+    va = per_pair(v_hat, "v_hat")
+    vb = va.clone() if v_hat_prime is None else per_pair(v_hat_prime, "v_hat_prime")
+    if vb.shape != va.shape:
+        raise ValueError(f"v_hat_prime must have the shape of v_hat {tuple(va.shape)}, got {tuple(vb.shape)}")
+    return PairSet(
+        x=s[:, 0].clone(),
+        x_prime=s[:, 1].clone(),
+        v_hat=va,
+        v_hat_prime=vb,
+        family=torch.full((P,), PAIR_FAMILIES.index("config"), dtype=torch.int64),
+    ).to(device)
+
+
+def concat_pairs(pair_sets: Sequence[PairSet]) -> PairSet:
+    """Concatenate pair sets in order (e.g. the config's pairs first, then the sampled ones, SPEC §11).
+
+    Family codes are re-mapped onto the union of the sets' ``family_names`` (in order of appearance).
+    """
+    sets = list(pair_sets)
+    if not sets:
+        raise ValueError("concat_pairs needs at least one PairSet")
+    for i, p in enumerate(sets):
+        if not isinstance(p, PairSet):
+            raise TypeError(f"pair_sets[{i}] must be a PairSet, got {type(p).__name__}")
+    d, n = sets[0].x.shape[1], sets[0].v_hat.shape[1]
+    for i, p in enumerate(sets[1:], start=1):
+        if p.x.shape[1] != d or p.v_hat.shape[1] != n:
+            raise ValueError(
+                f"pair_sets[{i}] has d = {p.x.shape[1]}, n = {p.v_hat.shape[1]}; "
+                f"pair_sets[0] has d = {d}, n = {n}"
+            )
+    names: list[str] = []
+    for p in sets:
+        names += [f for f in p.family_names if f not in names]
+    codes = []
+    for p in sets:
+        remap = torch.tensor(
+            [names.index(f) for f in p.family_names], dtype=torch.int64, device=p.family.device
+        )
+        codes.append(remap[p.family])
+    dev = sets[0].x.device
+    return PairSet(
+        x=torch.cat([p.x.to(dev) for p in sets]),
+        x_prime=torch.cat([p.x_prime.to(dev) for p in sets]),
+        v_hat=torch.cat([p.v_hat.to(dev) for p in sets]),
+        v_hat_prime=torch.cat([p.v_hat_prime.to(dev) for p in sets]),
+        family=torch.cat([c.to(dev) for c in codes]),
+        family_names=tuple(names),
+    )
+
+
+__all__ = [
+    "PAIR_FAMILIES",
+    "SAMPLED_FAMILIES",
+    "PairSet",
+    "concat_pairs",
+    "config_pairs",
+    "place_in_box",
+    "sample_pairs",
+    "split_evenly",
+]
