@@ -2,20 +2,84 @@
 
 The data path follows the paper: system → data → GP → bounds → controller → certificate → simulation → report.
 This module is the one place a user imports from.
+
+Example:
+    >>> import isps_torch as ip
+    >>> plant = ip.maglev_system()
+    >>> ctrl = ip.BacksteppingController(plant, list(plant.drifts), [1.5, 3.0, 12.0])  # exact-model controller
+    >>> ctrl.transform(plant.center().unsqueeze(0)).shape
+    torch.Size([1, 3])
 """
 
-from .sim import RK4, RK4Solution, TimeGridError, odeint_rk4
+from .bounds import (
+    clopper_pearson,
+    deterministic_eta,
+    greedy_information_gain,
+    max_posterior_std,
+    monte_carlo_inverse,
+    monte_carlo_probability,
+    rkhs_eta,
+)
+from .certificate import Certificate, compute_certificate
+from .control import BacksteppingController, auto_gains, check_gain_conditions, estimate_psi_lipschitz
+from .data import DriftDataset, SubsystemData, build_dataset, collect_data
+from .experiment.config import ConfigError, ExperimentConfig, load_config
+from .experiment.run_folder import RunFolder, inspect_run
+from .experiment.runner import RunResult, run_experiment
+from .gp import DriftGP, ExactPosterior, GPHyperparameters, ModelFittingError, fit_gp
+from .sim import RK4, RK4Solution, TimeGridError, odeint_rk4, sample_pairs, simulate_pairs
+from .sim.status import TrajectoryStatus
 from .systems import StrictFeedbackSystem, build_from_factory, maglev_system, manipulator_system
+from .viz import TensorBoardLogger
 
 __all__ = [
+    # systems and data
     "StrictFeedbackSystem",
     "maglev_system",
     "manipulator_system",
     "build_from_factory",
+    "collect_data",
+    "build_dataset",
+    "DriftDataset",
+    "SubsystemData",
+    # GP
+    "fit_gp",
+    "DriftGP",
+    "ExactPosterior",
+    "GPHyperparameters",
+    "ModelFittingError",
+    # bounds
+    "max_posterior_std",
+    "clopper_pearson",
+    "monte_carlo_probability",
+    "monte_carlo_inverse",
+    "greedy_information_gain",
+    "rkhs_eta",
+    "deterministic_eta",
+    # controller and certificate
+    "BacksteppingController",
+    "estimate_psi_lipschitz",
+    "check_gain_conditions",
+    "auto_gains",
+    "Certificate",
+    "compute_certificate",
+    # simulation
     "RK4",
     "RK4Solution",
     "TimeGridError",
     "odeint_rk4",
+    "simulate_pairs",
+    "sample_pairs",
+    "TrajectoryStatus",
+    # experiments
+    "ExperimentConfig",
+    "ConfigError",
+    "load_config",
+    "run_experiment",
+    "RunResult",
+    "RunFolder",
+    "inspect_run",
+    "TensorBoardLogger",
 ]
 
 __version__ = "0.1.0"

@@ -2,14 +2,13 @@
 
 from __future__ import annotations
 
-import os
 
 import numpy as np
 import pytest
 import torch
 
-# Keep test runs on 2-core CI predictable.
-torch.set_num_threads(max(1, min(2, os.cpu_count() or 1)))
+# One intra-op thread: small ops are far slower with a thread pool on a 2-core (possibly loaded) machine.
+torch.set_num_threads(1)
 
 
 @pytest.fixture

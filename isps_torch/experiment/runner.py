@@ -415,7 +415,8 @@ def _run(cfg, system, run, device, *, progress, log, config_path) -> RunResult:
             run.write_npz(
                 "closeness.npz", t=t[keep].numpy(), closeness=clos[keep].numpy(), bound_paper=b_paper[keep].numpy(),
                 bound_corrected=b_corr[keep].numpy(), family=fam_arr, status=status_labels,
-                d0=d0.numpy(), dv_inf=dv.numpy(), fail_step=sim.fail_step.cpu().numpy(),
+                d0=d0.numpy(), dv_inf=dv.numpy(),
+                exit_step=sim.exit_step.cpu().numpy(), nonfinite_step=sim.nonfinite_step.cpu().numpy(),
                 exceeds_paper=viol_paper_pair.numpy(), exceeds_corrected=viol_corr_pair.numpy(),
             )
             # per-config-pair details
@@ -425,8 +426,10 @@ def _run(cfg, system, run, device, *, progress, log, config_path) -> RunResult:
                     "x": cfg.sim.initial_states[p][0], "x_prime": cfg.sim.initial_states[p][1],
                     "status": status_labels[p], "status_x": TrajectoryStatus(int(sim.status_a[p])).label,
                     "status_x_prime": TrajectoryStatus(int(sim.status_b[p])).label,
-                    "fail_step": int(sim.fail_step[p]) if int(sim.fail_step[p]) >= 0 else None,
-                    "fail_time": _json_float(sim.fail_time[p]) if int(sim.fail_step[p]) >= 0 else None,
+                    "exit_step": _step(sim.exit_step[p]),
+                    "exit_time": _time(sim.exit_step[p], cfg.sim.dt),
+                    "nonfinite_step": _step(sim.nonfinite_step[p]),
+                    "nonfinite_time": _time(sim.nonfinite_step[p], cfg.sim.dt),
                     "d0": float(d0[p]), "final_closeness": _json_float(final[p]),
                     "exceeds_paper_bound": bool(viol_paper_pair[p]), "exceeds_corrected_bound": bool(viol_corr_pair[p]),
                 }
@@ -520,6 +523,16 @@ def _mean_or_zero(model, nu: Tensor, n: int) -> Tensor:
     if model is None:
         return torch.zeros(nu.shape[:-1] + (n,), dtype=nu.dtype, device=nu.device)
     return model(nu)
+
+
+def _step(v) -> int | None:
+    v = int(v)
+    return v if v >= 0 else None
+
+
+def _time(v, dt: float) -> float | None:
+    v = int(v)
+    return v * dt if v >= 0 else None
 
 
 def _exceeds(closeness: Tensor, bound: Tensor, *, rtol: float = 1e-9, atol: float = 1e-12) -> Tensor:
