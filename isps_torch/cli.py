@@ -57,7 +57,11 @@ def main(argv: list[str] | None = None) -> int:
     if args.command == "inspect":
         from .experiment.run_folder import inspect_run
 
-        info = inspect_run(args.run_dir)
+        try:
+            info = inspect_run(args.run_dir)
+        except OSError as exc:  # no such folder, or not a directory: bad input, not a crash
+            print(f"isps-torch: error: {exc}", file=sys.stderr)
+            return 2
         print(info.describe())
         return 0 if info.complete else 1
     if args.command == "reproduce":

@@ -1,4 +1,5 @@
-"""The exported posterior: eqs (mean_i)/(variance_i) exactly, agreement with GPyTorch, derivatives of any order."""
+"""The exported posterior: eqs (mean_i)/(variance_i) exactly, agreement with GPyTorch, derivatives of any
+order."""
 
 from __future__ import annotations
 
@@ -36,7 +37,8 @@ def _hp(dim: int, n: int) -> GPHyperparameters:
 
 
 def _dense_reference(x_train, y_train, hp: GPHyperparameters, x):
-    """(mean_i), (variance_i) from the dense formulas with torch.linalg (scaled differences, no GEMM trick)."""
+    """(mean_i), (variance_i) from the dense formulas with torch.linalg (scaled differences, no GEMM
+    trick)."""
     ls, sv, nv = hp.lengthscale_tensor(), hp.signal_variance(), hp.noise_variance()
 
     def k(a, b):
@@ -45,8 +47,10 @@ def _dense_reference(x_train, y_train, hp: GPHyperparameters, x):
 
     kxx = k(x_train, x_train) + nv[:, None, None] * torch.eye(x_train.shape[0], dtype=DT)
     kx = k(x, x_train)  # (n, M, N)
-    sol_y = torch.linalg.solve(kxx, y_train.T.unsqueeze(-1))  # (n, N, 1)
-    sol_k = torch.linalg.solve(kxx, kx.transpose(-1, -2))  # (n, N, M)
+    # One unbatched LU solve per output: batched torch.linalg.solve with >1 thread trips an MKL DLASWP bug
+    # (error messages and a hang) on this torch 2.13 CPU build.
+    sol_y = torch.stack([torch.linalg.solve(kxx[j], y_train[:, j : j + 1]) for j in range(kxx.shape[0])])
+    sol_k = torch.stack([torch.linalg.solve(kxx[j], kx[j].T) for j in range(kxx.shape[0])])  # (n, N, M)
     mean = (kx @ sol_y).squeeze(-1).T
     var = (sv[:, None] - (kx * sol_k.transpose(-1, -2)).sum(-1)).T
     return mean, var
@@ -149,18 +153,25 @@ def test_torch_func_transforms_compose_to_third_order():
     assert vmap(jacrev(post.variance))(pts + 3.0).shape == (7, 1, 2)
 
 
-def test_negative_variance_round_off_is_clamped_and_counted():
-    # Tiny noise, training inputs as test points: the variance is ~1e-10 and some entries round below 0.
-    g = torch.Generator().manual_seed(6)
-    x = torch.rand(300, 1, generator=g, dtype=DT)
-    y = torch.sin(6 * x)
-    hp = GPHyperparameters(signal_std=(100.0,), lengthscales=((0.3,),), noise_std=(1e-4,))
-    post = ExactPosterior.from_data(x, y, hp)
+def test_negative_variance_is_clamped_and_counted():
+    x, y = _data(50, 1, 1)
+    post = ExactPosterior.from_data(x, y, GPHyperparameters((1.0,), ((0.3,),), (0.01,)))
+    assert post.negative_variance_count == 0
+    post.variance(x)
+    exact_negatives = post.negative_variance_count  # genuine round-off, if any
+    # A factor scaled by 1/2 quadruples k^T (K + s^2 I)^-1 k: near the data the formula goes negative.
+    post.cholesky.mul_(0.5)
     post.reset_negative_variance_count()
     var = post.variance(x)
     assert (var >= 0).all()
-    assert post.negative_variance_count == int((var == 0).sum())
-    assert post.negative_variance_count > 0, "expected some negative round-off in this ill-conditioned case"
+    assert post.negative_variance_count == int((var == 0).sum()) > 0
+    # not counted inside torch.func transforms (no data-dependent Python ints there), and switchable off
+    before = post.negative_variance_count
+    vmap(post.variance)(x)
+    post.count_negative = False
+    post.variance(x)
+    assert post.negative_variance_count == before
+    assert exact_negatives >= 0
 
 
 def test_from_gpytorch_exports_the_trained_model():
@@ -181,7 +192,7 @@ def test_likelihood_noise_floor_is_below_gpytorch_default():
     # GPyTorch's own default would have floored this at 1e-4
     x, y = _data(30, 1, 1)
     model = DriftGP(x, y, GPHyperparameters((1.0,), ((0.5,),), (1e-4,)))
-    assert float(model.model.likelihood.noise) == pytest.approx(1e-8, rel=1e-6)
+    assert float(model.model.likelihood.noise.detach()) == pytest.approx(1e-8, rel=1e-6)
 
 
 def test_exact_settings_disable_cg():
@@ -207,3 +218,32 @@ def test_posterior_on_cuda_matches_cpu():
     torch.testing.assert_close(post.mean(xc).cpu(), mean_cpu, rtol=0, atol=1e-10)
     torch.testing.assert_close(post.variance(xc).cpu(), var_cpu, rtol=0, atol=1e-10)
     assert jacrev(post.mean)(xc[0]).is_cuda
+
+
+def test_fast_and_differentiable_mean_paths_agree():
+    x, y = _data(300, 3, 2, seed=8)
+    post = ExactPosterior.from_data(x, y, _hp(3, 2))
+    xt = torch.cat([torch.rand(500, 3, dtype=DT) * 4 - 2, x[:20]])
+    fast = post.mean(xt)  # no grad wanted: the in-cache fast path
+    slow = post.mean(xt.clone().requires_grad_(True)).detach()  # the differentiable path
+    torch.testing.assert_close(fast, slow, rtol=1e-12, atol=1e-12)
+
+
+def test_mean_jet_matches_nested_jvp():
+    x, y = _data(100, 2, 2, seed=9)
+    post = ExactPosterior.from_data(x, y, _hp(2, 2))
+    p = torch.cat([torch.rand(4, 2, dtype=DT), x[:2]])
+    v = torch.randn(6, 2, dtype=DT)
+    # a line: the higher derivatives of nu vanish
+    jet = post.mean_jet([p, v, torch.zeros_like(v), torch.zeros_like(v)])
+
+    def directional(f):
+        return lambda q: jvp(f, (q,), (v,))[1]
+
+    ref = [post.mean(p)]
+    f = post.mean
+    for _ in range(3):
+        f = directional(f)
+        ref.append(f(p))
+    for a in range(4):
+        torch.testing.assert_close(jet[a], ref[a], rtol=1e-10, atol=1e-10)

@@ -35,6 +35,18 @@ first-order derivatives, whose size doubles per level, as any AD without Taylor-
 ``h <= 6`` of practice that is small.) Each directional derivative is a ``torch.func.jvp`` (forward mode) or,
 for small batches outside ``torch.func`` transforms, the same ``J v`` by two reverse passes (``derivatives``).
 
+**Taylor mode** (``derivatives="taylor"``, what ``"auto"`` picks when a drift model has a ``mean_jet``, e.g.
+the GP posterior :class:`~isps_torch.gp.ExactPosterior`). ``L_F^m mu_i(x)`` is the ``m``-th time derivative
+of ``mu_i(nu_i(t))`` along the flow ``x(t)`` of ``F`` through ``x``, and the derivatives of that flow are the
+linear recursion above, ``xi_j^{(a)} = mu_j^{(a-1)} + b_j xi_{j+1}^{(a-1)}`` (``xi_h^{(a)} = 0``, as
+``F_h = 0``).
+So the table is filled order by order, ``a = 0, 1, ...``: at order ``a`` each model gets the derivatives
+``nu_i^{(0..a)}`` of its input along the flow (known from the orders below) and returns ``mu_i^{(a)}`` --
+a model with ``mean_jet(derivatives)`` in closed form (one GEMM and one ``exp`` of its kernel block per call,
+no dual numbers, no autograd graph when none is wanted), any other model by ``a`` nested ``torch.func.jvp``
+(:func:`_curve_derivative`). Same numbers as the jvp tower (to round-off,
+tested), still an autograd graph where one is wanted (Lipschitz constants, gradcheck).
+
 Everything stays an autograd graph: ``psi_i``, ``zeta`` and ``u`` can be differentiated again (Lipschitz
 constants, gradcheck), batched over any leading shape, on any device. No finite differences anywhere.
 """
@@ -52,7 +64,7 @@ from ..systems.base import StrictFeedbackSystem
 
 DriftModel = Callable[[Tensor], Tensor]
 VHat = Tensor | float | Sequence[float] | Callable[[float | Tensor], Tensor]
-DERIVATIVE_MODES = ("auto", "forward", "reverse")
+DERIVATIVE_MODES = ("auto", "forward", "reverse", "taylor")
 #: ``derivatives="auto"`` uses reverse mode up to this many states per call, forward mode above (for speed).
 AUTO_REVERSE_MAX_STATES = 512
 
@@ -97,6 +109,37 @@ def _jvp_by_double_vjp(outputs: Sequence[Tensor], x: Tensor, tangent: Tensor) ->
     return result
 
 
+def _has_jet(model: object) -> bool:
+    """Whether a drift model gives its derivatives along a curve in closed form (``mean_jet``, duck-typed)."""
+    return callable(getattr(model, "mean_jet", None))
+
+
+def _next_curve_derivative(q: Callable[..., Tensor], k: int) -> Callable[..., Tensor]:
+    """``Q_{k+1}(y_0..y_{k+1}) = jvp(Q_k, (y_0..y_k), (y_1..y_{k+1}))``: one more derivative along a curve."""
+
+    def q_next(*ys: Tensor) -> Tensor:
+        return jvp(q, ys[: k + 1], ys[1 : k + 2])[1]
+
+    return q_next
+
+
+def _curve_derivative(model: DriftModel, derivs: Sequence[Tensor]) -> Tensor:
+    """``d^a/dt^a model(nu(t))`` at ``t = 0`` from the derivatives ``derivs = [nu, nu', ..., nu^(a)]`` of a
+    curve: the fallback of the Taylor tower for a model without ``mean_jet``.
+
+    .. math::
+        Q_0(y_0) = \\mu(y_0),\\qquad
+        Q_{k+1}(y_0, \\dots, y_{k+1}) = \\sum_{j \\le k} \\partial_{y_j} Q_k \\, y_{j+1},\\qquad
+        \\frac{d^a}{dt^a}\\mu(\\nu(t)) = Q_a(\\nu, \\nu', \\dots, \\nu^{(a)}),
+
+    each ``Q_{k+1}`` one ``torch.func.jvp`` of ``Q_k`` (exact; ``a`` nested levels, tensor tangents only).
+    """
+    f: Callable[..., Tensor] = model
+    for k in range(len(derivs) - 1):
+        f = _next_curve_derivative(f, k)
+    return f(*derivs)
+
+
 def _detach(out: object) -> object:
     if isinstance(out, Tensor):
         return out.detach()
@@ -122,7 +165,11 @@ class BacksteppingController(nn.Module):
             faster on large batches (measured 4-5x on 4096 maglev states with a 200-point GP mean);
             ``"reverse"``: the same ``J v`` by two reverse passes with ``create_graph=True`` (plain autograd),
             the faster on small batches, where forward-mode dual numbers pay a fixed cost per operation
-            (measured 5-10x on 16 states); ``"auto"`` (default): ``"forward"`` inside a ``torch.func``
+            (measured 5-10x on 16 states); ``"taylor"``: the tower order by order along the flow of ``F``,
+            with the closed-form ``mean_jet`` of models that have one (the GP posterior) and nested
+            ``torch.func.jvp`` for the others (module docstring; measured 10-40x faster than
+            ``"forward"`` on maglev and manipulator GP means at 2,000-20,000 states); ``"auto"`` (default):
+            ``"taylor"`` when some drift model has a ``mean_jet``, else ``"forward"`` inside a ``torch.func``
             transform or for more than ``AUTO_REVERSE_MAX_STATES`` states, else ``"reverse"``.
 
     Example:
@@ -178,6 +225,7 @@ class BacksteppingController(nn.Module):
         self.drift_modules = nn.ModuleList([m for m in resolved if isinstance(m, nn.Module)])
         self._drift_models = resolved
         self._couplings = tuple(system.coupling(i) for i in range(0, h))  # b_0 = 0, b_1..b_{h-1}
+        self._any_jet = any(_has_jet(m) for m in resolved)
 
     # ------------------------------------------------------------------ constructors
     @classmethod
@@ -243,6 +291,8 @@ class BacksteppingController(nn.Module):
         return self._evaluate(x, lambda xw, mode: self._jets(xw, needs, mode))
 
     def _jets(self, x: Tensor, needs: tuple[int, ...], mode: str) -> list[list[Tensor]]:
+        if mode == "taylor":
+            return self._jets_taylor(x, needs)
         h, n = self.h, self.n
         top = max(needs)
         if top < 0:
@@ -278,9 +328,83 @@ class BacksteppingController(nn.Module):
             out.append([value] + higher)
         return out
 
+    def _jets_taylor(self, x: Tensor, needs: tuple[int, ...]) -> list[list[Tensor]]:
+        """The same table as :meth:`_jets`, order by order along the flow of ``F`` (module docstring)."""
+        h = self.h
+        b = self._couplings
+        # Orders wanted: R[i] of mu_i, X[j] of xi_j. mu_i^(a) needs xi_{1..i}^(0..a); xi_j^(a), 1 <= j < h,
+        # a >= 1, needs mu_j^(a-1) and xi_{j+1}^(a-1); xi_h^(a) = 0 for a >= 1 (F_h = 0).
+        R = list(needs)
+        X = [-1] * (h + 2)
+        changed = True
+        while changed:
+            changed = False
+            for i in range(1, h + 1):
+                for j in range(1, i + 1):
+                    if X[j] < R[i - 1]:
+                        X[j], changed = R[i - 1], True
+            for j in range(1, h):
+                if X[j] >= 1:
+                    if R[j - 1] < X[j] - 1:
+                        R[j - 1], changed = X[j] - 1, True
+                    if X[j + 1] < X[j] - 1:
+                        X[j + 1], changed = X[j] - 1, True
+        mu: list[list[Tensor]] = [[] for _ in range(h)]
+        xi_memo: dict[tuple[int, int], Tensor] = {}
+        nu_memo: dict[tuple[int, int], Tensor] = {}
+
+        def xi(j: int, a: int) -> Tensor:  # xi_j^(a) along the flow of F
+            key = (j, a)
+            if key not in xi_memo:
+                if a == 0:
+                    xi_memo[key] = self.system.xi(x, j)
+                elif j == h:
+                    xi_memo[key] = torch.zeros_like(self.system.xi(x, j))
+                else:
+                    xi_memo[key] = mu[j - 1][a - 1] + b[j] * xi(j + 1, a - 1)
+            return xi_memo[key]
+
+        def nu(i: int, a: int) -> Tensor:  # nu_i^(a)
+            key = (i, a)
+            if key not in nu_memo:
+                nu_memo[key] = (
+                    self.system.nu(x, i) if a == 0 else torch.cat([xi(j, a) for j in range(1, i + 1)], -1)
+                )
+            return nu_memo[key]
+
+        # A model with mean_jet_partial (the GP posterior) evaluates its kernel once per order below its
+        # highest: the jet opened at order a - 1 gives mu^(a) from nu^(a) alone.
+        open_jets: dict[int, object] = {}
+        for a in range(max(R) + 1):
+            for i in range(1, h + 1):
+                if R[i - 1] < a:
+                    continue
+                model = self._drift_models[i - 1]
+                partial = getattr(model, "mean_jet_partial", None)
+                partial = partial if callable(partial) else None
+                if a == 0:
+                    if partial is not None and R[i - 1] >= 1:
+                        open_jets[i] = jet = partial([nu(i, 0)])
+                        mu[i - 1].append(jet.values[0])
+                    else:
+                        mu[i - 1].append(self._mu(i, x))
+                    continue
+                derivs = [nu(i, p) for p in range(a + 1)]
+                if i in open_jets:
+                    mu[i - 1].append(open_jets.pop(i).complete(derivs[a]))
+                    if R[i - 1] > a:
+                        open_jets[i] = partial(derivs)
+                elif _has_jet(model):
+                    mu[i - 1].append(model.mean_jet(derivs)[a])
+                else:
+                    mu[i - 1].append(_curve_derivative(model, derivs))
+        return [mu[i - 1][: needs[i - 1] + 1] if needs[i - 1] >= 0 else [] for i in range(1, h + 1)]
+
     def _mode_for(self, x: Tensor) -> str:
         if self.derivatives != "auto":
             return self.derivatives
+        if self._any_jet:
+            return "taylor"
         if _inside_functorch(x) or x[..., 0].numel() > AUTO_REVERSE_MAX_STATES:
             return "forward"
         return "reverse"
@@ -295,7 +419,7 @@ class BacksteppingController(nn.Module):
         (e.g. into an RK4 simulation).
         """
         mode = self._mode_for(x)
-        if mode == "forward":
+        if mode in ("forward", "taylor"):
             return build(x, mode)
         wanted = x.requires_grad or any(o.requires_grad for o in others)
         wanted = wanted or any(p.requires_grad for p in self.parameters())

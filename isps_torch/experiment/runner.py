@@ -263,10 +263,11 @@ def _run(cfg, system, run, device, *, progress, log, config_path) -> RunResult:
                 )
                 gp.save(run.path(f"model/gp_f{i}.pt"))
                 gps[i] = gp
-                posterior = gp.posterior.to(device)
-                drift_models.append(posterior)
+                drift_models.append(gp.posterior)  # on the CPU for the bounds; moved with the controller
                 fr = gp.fit_result
-                fit_info[str(i)] = fr.to_dict() if fr is not None else None
+                # Wall-clock durations go to timings_s only, so that metrics.json is reproducible otherwise.
+                fit_info[str(i)] = (_split_durations(fr.to_dict(), timings, f"gp_fit_f{i}")
+                                    if fr is not None else None)
                 if tb is not None and fr is not None:
                     losses = [-r.mll for r in fr.restarts if r.mll is not None]
                     if losses:
@@ -341,7 +342,7 @@ def _run(cfg, system, run, device, *, progress, log, config_path) -> RunResult:
             else:
                 gains = [float(g) for g in gains_cfg]
                 lipschitz = None
-            controller = BacksteppingController(system, drift_models, gains).to(device)
+            controller = BacksteppingController(system, drift_models, gains)
             if lipschitz is None:
                 lipschitz = estimate_psi_lipschitz(controller, seed=cfg.seed, **lip_kw)
             check = check_gain_conditions(gains, lipschitz)
@@ -366,6 +367,8 @@ def _run(cfg, system, run, device, *, progress, log, config_path) -> RunResult:
             def v_b(t):
                 return v_fn(t) + off_b
 
+        # Fitting, bounds and gains ran on the CPU; the hot loop runs on the configured device.
+        controller = controller.to(device)
         n_cfg = len(cfg.sim.initial_states)
         log(f"simulating {pairs.x.shape[0]} pairs ({n_cfg} from the config), t_final = {cfg.sim.t_final}, "
             f"dt = {cfg.sim.dt}")
@@ -519,6 +522,17 @@ def _run(cfg, system, run, device, *, progress, log, config_path) -> RunResult:
 
 
 # ------------------------------------------------------------------------------------------------ pieces
+def _split_durations(d: Any, timings: dict, key: str) -> Any:
+    """``d`` without its ``duration_s`` entries (at any depth); the top-level one goes to ``timings[key]``."""
+    if isinstance(d, dict):
+        if key and isinstance(d.get("duration_s"), (int, float)):
+            timings[key] = round(float(d["duration_s"]), 4)
+        return {k: _split_durations(v, timings, "") for k, v in d.items() if k != "duration_s"}
+    if isinstance(d, list):
+        return [_split_durations(v, timings, "") for v in d]
+    return d
+
+
 def _mean_or_zero(model, nu: Tensor, n: int) -> Tensor:
     if model is None:
         return torch.zeros(nu.shape[:-1] + (n,), dtype=nu.dtype, device=nu.device)

@@ -78,7 +78,7 @@ def robust_cholesky(
     failed = info > 0
     if not bool(failed.any()):
         return L, jitter
-    scale = a.diagonal(dim1=-2, dim2=-1).mean(-1).abs()
+    scale = a.diagonal(dim1=-2, dim2=-1).mean(-1).abs().detach()
     eye = torch.eye(a.shape[-1], dtype=a.dtype, device=a.device)
     for r in relative_jitters:
         idx = failed.nonzero().flatten()
@@ -92,9 +92,14 @@ def robust_cholesky(
         if not bool(failed.any()):
             return L, jitter
     bad = failed.nonzero().flatten().tolist()
+    tried = (
+        f"even with jitter {relative_jitters[-1]:g} * mean(diag)"
+        if relative_jitters
+        else "and no jitter is allowed"
+    )
     raise CholeskyError(
-        f"K + sigma^2 I is not positive definite for output(s) {bad} even with jitter "
-        f"{relative_jitters[-1]:g} * mean(diag); the inputs are (near-)duplicated and the noise is too small"
+        f"K + sigma^2 I is not positive definite for output(s) {bad} {tried}; the inputs are "
+        "(near-)duplicated and the noise is too small"
     )
 
 

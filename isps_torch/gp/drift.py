@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import os
 import pickle
-import zipfile
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -182,7 +181,7 @@ class DriftGP:
                 f"{str(path)!r} was refused: it is not a plain-tensor file (torch.load(weights_only=True) "
                 f"rejected it; it may contain code to run on load): {exc}"
             ) from exc
-        except (RuntimeError, EOFError, zipfile.BadZipFile, OSError, ValueError) as exc:
+        except Exception as exc:  # noqa: BLE001 - any other failure to parse: a corrupt or foreign file
             raise GPFileError(f"{str(path)!r} is not a readable DriftGP file: {exc}") from exc
         if not isinstance(payload, dict) or payload.get("format") != FILE_FORMAT:
             raise GPFileError(f"{str(path)!r} is not a DriftGP file (no format tag {FILE_FORMAT!r})")

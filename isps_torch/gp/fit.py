@@ -123,7 +123,7 @@ class _Objective:
         mll, jitter = self.log_marginal_likelihood(theta)
         loss = -mll / self.x.shape[0]
         (grad,) = torch.autograd.grad(loss, theta)
-        self.max_jitter = max(self.max_jitter, float(jitter))
+        self.max_jitter = max(self.max_jitter, float(jitter.detach()))
         value = float(loss.detach())
         grad_np = grad.detach().cpu().numpy().astype(np.float64)
         if not (math.isfinite(value) and np.isfinite(grad_np).all()):

@@ -285,8 +285,16 @@ class BatchedExactGP(gpytorch.models.ExactGP):
         ref = self.train_inputs[0]
         kw = {"dtype": ref.dtype, "device": ref.device}
         noise = hyperparameters.noise_variance(**kw)
+        if bool((noise < NOISE_VARIANCE_FLOOR).any()):
+            raise ValueError(
+                f"noise_std {list(hyperparameters.noise_std)} is below the likelihood's floor "
+                f"sqrt(NOISE_VARIANCE_FLOOR) = {NOISE_VARIANCE_FLOOR**0.5:g}"
+            )
         if extra_noise is not None:
             noise = noise + extra_noise.to(**kw)
+        # GreaterThan is strict: a value within round-off of the floor is nudged up by 1e-6 relative
+        # (GPyTorch's copy only; the exported posterior keeps the exact value).
+        noise = noise.clamp_min(NOISE_VARIANCE_FLOOR * (1.0 + 1e-6))
         self.covar_module.outputscale = hyperparameters.signal_variance(**kw)
         self.covar_module.base_kernel.lengthscale = hyperparameters.lengthscale_tensor(**kw).unsqueeze(-2)
         self.likelihood.noise = noise.unsqueeze(-1)

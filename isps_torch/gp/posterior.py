@@ -11,13 +11,36 @@ cannot transform (SPEC §12). :class:`ExactPosterior` holds ``alpha`` and the Ch
 evaluates the formulas with ordinary differentiable torch ops, so autograd and ``torch.func`` (``jvp``,
 ``jacrev``, ``hessian``, ``vmap``) differentiate it to any order. Moving it with ``.to(device)`` moves every
 buffer.
+
+The closed loop evaluates ``mu_i`` at thousands of states per right-hand side, so the mean has two paths that
+compute the same numbers (to round-off, tested):
+
+* **fast** (no autograd wanted: nothing requires grad, or grad mode is off, and no ``torch.func`` transform or
+  forward-AD dual tensor is involved): the scaled training inputs ``Z = (X - c)/l``, ``-||Z||^2/2`` and
+  ``w = sigma_k^2 alpha`` are precomputed once (and recomputed only when a buffer changes); the exponent
+
+  .. math::
+      -\\tfrac12\\|z - Z_k\\|^2 = z^\\top Z_k - \\tfrac12\\|z\\|^2 - \\tfrac12\\|Z_k\\|^2,\\quad z = (x - c)/l
+
+  is **one GEMM** of augmented rows ``[z, -||z||^2/2, 1] [Z_k, 1, -||Z_k||^2/2]^T``, then ``exp`` and the
+  mat-vec with ``w``, all in place on a block of rows small enough to stay in a core's cache
+  (``CPU_CHUNK_ELEMENTS``; one block on a GPU), so no ``B x N`` temporary ever reaches main memory;
+* **differentiable** (otherwise): the same formula with out-of-place ops and the straight-through clamp of
+  :func:`~isps_torch.gp._linalg.scaled_sqdist`, so that derivatives are exact at training inputs too.
+
+:meth:`ExactPosterior.mean_jet` gives the derivatives of ``mu_i`` along a curve (Lie derivatives along a
+vector field, directional derivatives along a line) in closed form, by Taylor arithmetic on the SE kernel:
+what the backstepping controller's derivative tower needs (``derivatives="taylor"``).
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
+from typing import NamedTuple
 
 import torch
+import torch.autograd.forward_ad as _fwad
 from torch import Tensor
 
 from ._linalg import RELATIVE_JITTERS, robust_cholesky, se_kernel
@@ -29,6 +52,35 @@ except ImportError:  # pragma: no cover - older/newer torch
 
     def _is_wrapped(t: Tensor) -> bool:
         return False
+
+
+try:
+    from torch._C._functorch import peek_interpreter_stack as _peek_interpreter_stack
+except ImportError:  # pragma: no cover - older/newer torch: assume a transform may be active
+
+    def _peek_interpreter_stack() -> object:
+        return True
+
+
+#: Elements (``n x rows x N``) of one block of the fast, no-grad path on the CPU: 2**16 float64 = 512 KiB,
+#: which stays in a core's L2 cache from the GEMM through ``exp`` to the mat-vec (measured fastest at
+#: 2**15-2**17 on a 2 MiB-L2 Xeon; the result does not depend on it).
+CPU_CHUNK_ELEMENTS = 2**16
+#: The same on other devices (CUDA): in effect the whole batch at once, bounded for memory.
+DEVICE_CHUNK_ELEMENTS = 2**27
+
+
+class _Scaled(NamedTuple):
+    """Quantities of the training inputs that every mean evaluation reuses (derived from the buffers)."""
+
+    xaug_t: Tensor  # (n, D + 2, N): rows Z^T, 1, -||Z||^2/2 with Z = (X - center) / l
+    w: Tensor  # (n, N, 1): sigma_k^2 alpha
+    wz: Tensor  # (n, N, D + 1): [w, w Z] (the moments of the top order of a jet)
+
+
+def _augment(z: Tensor, bias: Tensor, last: float) -> Tensor:
+    """``[z, bias, last]`` along the last dim: ``(n, M, D) -> (n, M, D + 2)``."""
+    return torch.cat([z, bias.unsqueeze(-1), torch.full_like(bias, last).unsqueeze(-1)], dim=-1)
 
 
 class ExactPosterior(torch.nn.Module):
@@ -105,6 +157,9 @@ class ExactPosterior(torch.nn.Module):
         self.register_buffer("center", center, persistent=False)
         self.negative_variance_count = 0
         self.count_negative = True
+        self._scaled_key: tuple | None = None
+        self._scaled_value: _Scaled | None = None
+        self._workspace: Tensor | None = None
 
     # ------------------------------------------------------------------ constructors
     @classmethod
@@ -189,11 +244,202 @@ class ExactPosterior(torch.nn.Module):
 
     def mean(self, x: Tensor) -> Tensor:
         """``mu_i(x)`` (eq. (mean_i)) for ``x`` ``(..., D)``, returning ``(..., n)``; differentiable to any
-        order."""
+        order.
+
+        Computed by the fast in-cache path when no derivative can be wanted, else by the differentiable one
+        (module docstring); both give the same values to round-off.
+        """
         xf, batch = self._flatten(x)
-        k = self.cross_covariance(xf)  # (n, M, N)
-        mu = (k @ self.alpha.unsqueeze(-1)).squeeze(-1)  # (n, M)
+        _, _, g = self._moments([xf], gradient=False)
+        return self._unflatten(g[0][..., 0], batch)
+
+    def mean_jet(self, derivatives: Sequence[Tensor]) -> list[Tensor]:
+        """Derivatives of ``mu_i`` along a curve in closed form: ``[mu(nu), d/dt mu(nu(t)), ...]`` at t = 0.
+
+        Given the derivatives ``nu(0), nu'(0), ..., nu^(m)(0)`` of a curve ``nu(t)`` (each ``(..., D)``,
+        broadcastable to the first's shape), returns ``[d^a/dt^a mu(nu(t)) at t = 0 for a = 0..m]``, each
+        ``(..., n)``. With the line ``nu(t) = x + t v`` (``derivatives = [x, v]``) the second entry is the
+        directional derivative ``grad mu(x) . v``; with the flow of a vector field ``F``
+        (``nu^(a) = L_F^a nu``) the entries are the Lie derivatives ``L_F^a mu``.
+
+        .. math::
+            \\mu^{(a)} = \\sum_k \\sigma_k^2\\alpha_k\\, E_k^{(a)},\\quad E_k = e^{s_k},\\quad
+            s_k(t) = -\\tfrac12\\|z(t) - Z_k\\|^2,\\quad z = (\\nu - c)/l,
+
+            s_k^{(a)} = (Z_k - z)^\\top z^{(a)}
+                        - \\tfrac12\\sum_{p=1}^{a-1}\\binom{a}{p} z^{(p)\\top} z^{(a-p)}\\ (a \\ge 1),\\qquad
+            E^{(a)} = \\sum_{j=1}^{a}\\binom{a-1}{j-1} s^{(j)} E^{(a-j)}
+
+        (Leibniz, and Faa di Bruno for ``exp``). Since ``s^(a)`` is affine in ``Z_k``, the top order needs no
+        kernel block of its own: ``mu^(m)`` follows from the moments ``G_b = sum_k E_k^(b) [w_k, w_k Z_k]``,
+        ``b < m`` (:class:`PartialMeanJet`). So order ``m`` costs ``m`` kernel blocks (one GEMM and one
+        ``exp`` for the first, one GEMM and ``O(b)`` products for each further one), order 1 the same as the
+        mean (it is the mean and its gradient), against the ``2^m`` growth of nested forward-mode AD. Exact
+        (no finite differences); equal to nested ``torch.func.jvp`` of :meth:`mean` to round-off, and itself
+        differentiable by autograd and ``torch.func`` (it takes the differentiable path whenever a
+        derivative can be wanted, like :meth:`mean`).
+
+        Args:
+            derivatives: ``[nu, nu', ..., nu^(m)]``, ``m >= 0``.
+
+        Returns:
+            ``[mu, mu', ..., mu^(m)]``, each ``(..., n)`` with the batch shape of ``derivatives[0]``.
+
+        Example:
+            >>> import torch
+            >>> from isps_torch.gp import ExactPosterior, GPHyperparameters
+            >>> x = torch.rand(20, 2, dtype=torch.float64); y = torch.sin(x).sum(-1, keepdim=True)
+            >>> hp = GPHyperparameters(signal_std=(1.0,), lengthscales=((0.5, 0.5),), noise_std=(0.01,))
+            >>> post = ExactPosterior.from_data(x, y, hp)
+            >>> p, v = torch.rand(5, 2, dtype=torch.float64), torch.rand(5, 2, dtype=torch.float64)
+            >>> mu, dmu = post.mean_jet([p, v])
+            >>> ref = torch.func.jvp(post.mean, (p,), (v,))[1]
+            >>> bool(torch.allclose(dmu, ref, rtol=1e-12, atol=1e-12))
+            True
+        """
+        derivs = list(derivatives)
+        if not derivs:
+            raise ValueError("mean_jet needs at least the point nu (derivatives[0])")
+        if len(derivs) == 1:
+            return [self.mean(derivs[0])]
+        partial = self.mean_jet_partial(derivs[:-1])
+        return partial.values + [partial.complete(derivs[-1])]
+
+    def mean_jet_partial(self, derivatives: Sequence[Tensor]) -> PartialMeanJet:
+        """The jet of :meth:`mean_jet` from ``[nu, ..., nu^(L)]``, open for one more order.
+
+        Returns a :class:`PartialMeanJet` whose ``values`` are ``[mu, ..., mu^(L)]`` and whose
+        ``complete(nu^(L+1))`` gives ``mu^(L+1)`` without evaluating the kernel again (``O(M n D)``). The
+        derivative tower of a controller needs exactly this: the input derivative ``nu^(L+1)`` along the flow
+        depends on ``mu^(L)`` itself.
+        """
+        derivs = list(derivatives)
+        if not derivs:
+            raise ValueError("mean_jet_partial needs at least the point nu (derivatives[0])")
+        x0f, batch = self._flatten(derivs[0])
+        flat = [x0f] + [self._flatten_tangent(d, derivs[0], a) for a, d in enumerate(derivs[1:], start=1)]
+        z, bias, g = self._moments(flat, gradient=True)
+        return PartialMeanJet(self, derivs[0], batch, z, bias, g)
+
+    # ------------------------------------------------------------------ the two paths of the mean
+    def _unflatten(self, mu: Tensor, batch: torch.Size) -> Tensor:
+        """``(n, M) -> (..., n)``."""
         return mu.transpose(0, 1).reshape(*batch, self.num_outputs)
+
+    def _flatten_tangent(self, d: Tensor, like: Tensor, a: int) -> Tensor:
+        if not isinstance(d, Tensor):
+            raise TypeError(f"derivatives[{a}] must be a tensor, got {type(d).__name__}")
+        d = d.to(self.train_x.dtype)
+        if d.shape != like.shape:
+            d = d.expand(like.shape)
+        return d.reshape(-1, self.input_dim)
+
+    def _scaled(self) -> _Scaled:
+        """``(X - c)/l`` augmented, and ``sigma_k^2 alpha``: cached, recomputed when a buffer changes (new
+        tensor, in-place write, ``.to``); not cached when a buffer is traced (grad, ``torch.func``)."""
+        src = (self.train_x, self.lengthscales, self.signal_variance, self.alpha, self.center)
+        traced = any(t.requires_grad or _is_wrapped(t) for t in src)
+        key = None
+        if not traced:
+            key = tuple((t.data_ptr(), t._version, t.dtype, t.device, tuple(t.shape)) for t in src)
+            if key == self._scaled_key and self._scaled_value is not None:
+                return self._scaled_value
+        zs = (self.train_x - self.center) / self.lengthscales.unsqueeze(-2)  # (n, N, D)
+        hx = -0.5 * (zs * zs).sum(-1)  # (n, N)
+        xaug = torch.cat([zs, torch.ones_like(hx).unsqueeze(-1), hx.unsqueeze(-1)], dim=-1)
+        w = (self.signal_variance.unsqueeze(-1) * self.alpha).unsqueeze(-1)  # (n, N, 1)
+        wz = torch.cat([w, w * zs], dim=-1)  # (n, N, D + 1)
+        value = _Scaled(xaug.transpose(-1, -2).contiguous(), w.contiguous(), wz.contiguous())
+        if key is not None:
+            self._scaled_key, self._scaled_value = key, value
+        return value
+
+    def _wants_autograd(self, tensors: Sequence[Tensor]) -> bool:
+        """Whether a derivative of the mean can be wanted: a ``torch.func`` transform is active, an input is
+        a functorch or forward-AD dual tensor, or grad mode is on and an input or buffer requires grad."""
+        if _peek_interpreter_stack() is not None:
+            return True
+        for t in tensors:
+            if _is_wrapped(t) or _fwad.unpack_dual(t).tangent is not None:
+                return True
+        if torch.is_grad_enabled():
+            bufs = (self.train_x, self.lengthscales, self.signal_variance, self.alpha, self.center)
+            return any(t.requires_grad for t in tensors) or any(t.requires_grad for t in bufs)
+        return False
+
+    def _moments(
+        self, flat: list[Tensor], *, gradient: bool
+    ) -> tuple[list[Tensor], list[Tensor], list[Tensor]]:
+        """Scaled input derivatives, the Taylor biases and the kernel moments for ``flat = [nu, ..., nu^(L)]``
+        (``(M, D)`` each).
+
+        Returns ``z`` (``z^(a) = nu^(a)/l``, ``z^(0) = (nu - c)/l``; ``(n, M, D)`` each), ``bias``
+        (``bias_0 = -|z|^2/2``, ``bias_a = -z.z^(a) - sum_p C(a,p) z^(p).z^(a-p)/2``; ``(n, M)`` each, so that
+        ``s^(a) = z^(a).Z_k + bias_a`` for ``a >= 1``) and ``G_b = sum_k E_k^(b) [w_k, w_k Z_k]``
+        (``(n, M, D + 1)``; only ``[w_k]``, ``(n, M, 1)``, when not ``gradient``), ``b = 0..L``.
+        """
+        ls = self.lengthscales.unsqueeze(-2)  # (n, 1, D)
+        z = [(flat[0] - self.center) / ls] + [d / ls for d in flat[1:]]  # (n, M, D) each
+        bias = [-0.5 * (z[0] * z[0]).sum(-1)]
+        for a in range(1, len(z)):
+            b = -(z[0] * z[a]).sum(-1)
+            for q in range(1, a):
+                b = b - (0.5 * math.comb(a, q)) * (z[q] * z[a - q]).sum(-1)
+            bias.append(b)
+        # s^(a) = row_a @ xaug_t: order 0 -> [z, -|z|^2/2, 1]; a >= 1 -> [z^(a), bias_a, 0]
+        rows = [_augment(z[0], bias[0], 1.0)] + [_augment(z[a], bias[a], 0.0) for a in range(1, len(z))]
+        sc = self._scaled()
+        right = sc.wz if gradient else sc.w
+        if self._wants_autograd(flat):
+            return z, bias, self._moments_differentiable(rows, sc.xaug_t, right)
+        with torch.no_grad():
+            return z, bias, self._moments_fast(rows, sc.xaug_t, right)
+
+    @staticmethod
+    def _moments_differentiable(rows: list[Tensor], xaug_t: Tensor, right: Tensor) -> list[Tensor]:
+        s0 = rows[0] @ xaug_t  # (n, M, N): -|z - Z_k|^2 / 2
+        # straight-through clamp at 0 (the exponent of a kernel is <= 0): values clamped, derivatives exact
+        s0 = s0 + (s0.clamp_max(0.0) - s0).detach()
+        e = [torch.exp(s0)]
+        s = [s0] + [r @ xaug_t for r in rows[1:]]
+        for a in range(1, len(rows)):
+            acc = s[1] * e[a - 1]
+            for j in range(2, a + 1):
+                acc = acc + math.comb(a - 1, j - 1) * (s[j] * e[a - j])
+            e.append(acc)
+        return [eb @ right for eb in e]
+
+    def _moments_fast(self, rows: list[Tensor], xaug_t: Tensor, right: Tensor) -> list[Tensor]:
+        """In place, block by block of rows, so that each ``(n, rows, N)`` block stays in cache."""
+        L = len(rows) - 1
+        n, M, _ = rows[0].shape
+        N = xaug_t.shape[-1]
+        budget = CPU_CHUNK_ELEMENTS if rows[0].device.type == "cpu" else DEVICE_CHUNK_ELEMENTS
+        slots = 2 * L + 1  # E^(0..L) and s^(1..L)
+        chunk = max(1, min(M, budget // max(1, n * N * slots)))
+        ws = self._workspace
+        need = slots * n * chunk * N
+        if ws is None or ws.numel() < need or ws.dtype != rows[0].dtype or ws.device != rows[0].device:
+            ws = self._workspace = rows[0].new_empty(need)
+        g = [rows[0].new_empty(n, M, right.shape[-1]) for _ in range(L + 1)]
+        for start in range(0, M, chunk):
+            stop = min(start + chunk, M)
+            blocks = ws[: slots * n * (stop - start) * N].view(slots, n, stop - start, N)
+            e = [blocks[a] for a in range(L + 1)]  # E^(a), a = 0..L
+            s = [blocks[0]] + [blocks[L + a] for a in range(1, L + 1)]  # s^(a), a = 1..L (s[0] unused)
+            torch.bmm(rows[0][:, start:stop], xaug_t, out=e[0])
+            # no clamp of the exponent at 0 here: it would change a kernel value by round-off only (it
+            # matters for the straight-through derivatives of the differentiable path, not for values)
+            e[0].exp_()
+            for a in range(1, L + 1):
+                torch.bmm(rows[a][:, start:stop], xaug_t, out=s[a])
+            for a in range(1, L + 1):
+                torch.mul(s[1], e[a - 1], out=e[a])
+                for j in range(2, a + 1):
+                    e[a].addcmul_(s[j], e[a - j], value=math.comb(a - 1, j - 1))
+            for b, eb in enumerate(e):
+                g[b][:, start:stop] = torch.bmm(eb, right)
+        return g
 
     def variance(self, x: Tensor) -> Tensor:
         """``rho_i^2(x)`` (eq. (variance_i)) for ``x`` ``(..., D)``, returning ``(..., n)``.
@@ -231,3 +477,56 @@ class ExactPosterior(torch.nn.Module):
 
     def extra_repr(self) -> str:
         return f"n={self.num_outputs}, D={self.input_dim}, N={self.num_train}, jitter={self.jitter.tolist()}"
+
+
+class PartialMeanJet:
+    """Derivatives of a GP mean along a curve, known up to ``nu^(L)`` and open for ``mu^(L+1)``
+    (:meth:`ExactPosterior.mean_jet_partial`).
+
+    .. math::
+        \\mu^{(L+1)} = \\sum_{j=1}^{L+1}\\binom{L}{j-1}
+            \\Big(z^{(j)\\top} G_{L+1-j}[1{:}] + \\mathrm{bias}_j\\, G_{L+1-j}[0]\\Big),\\qquad
+        G_b = \\sum_k E_k^{(b)} [w_k,\\ w_k Z_k]
+
+    where only ``z^(L+1) = nu^(L+1)/l`` and ``bias_{L+1}`` are new: no kernel evaluation.
+
+    Attributes:
+        values: ``[mu, mu', ..., mu^(L)]``, each ``(..., n)``.
+    """
+
+    def __init__(
+        self,
+        posterior: ExactPosterior,
+        like: Tensor,
+        batch: torch.Size,
+        z: list[Tensor],
+        bias: list[Tensor],
+        moments: list[Tensor],
+    ) -> None:
+        self._post, self._like, self._batch = posterior, like, batch
+        self._z, self._bias, self._g = z, bias, moments
+        self.values = [posterior._unflatten(gb[..., 0], batch) for gb in moments]
+
+    @property
+    def order(self) -> int:
+        """``L``: the highest derivative known."""
+        return len(self._g) - 1
+
+    def complete(self, next_derivative: Tensor) -> Tensor:
+        """``mu^(L+1)`` ``(..., n)`` from ``nu^(L+1)`` ``(..., D)``."""
+        post, L = self._post, self.order
+        z, g = self._z, self._g
+        zn = post._flatten_tangent(next_derivative, self._like, L + 1) / post.lengthscales.unsqueeze(-2)
+        zz = z + [zn]
+        bn = -(z[0] * zn).sum(-1)
+        for q in range(1, L + 1):
+            bn = bn - (0.5 * math.comb(L + 1, q)) * (zz[q] * zz[L + 1 - q]).sum(-1)
+        bias = self._bias + [bn]
+        top = None
+        for j in range(1, L + 2):
+            gb = g[L + 1 - j]
+            term = (zz[j] * gb[..., 1:]).sum(-1) + bias[j] * gb[..., 0]
+            if j > 1:
+                term = term * math.comb(L, j - 1)
+            top = term if top is None else top + term
+        return post._unflatten(top, self._batch)

@@ -1,0 +1,178 @@
+"""fit_gp: L-BFGS-B on the exact marginal likelihood, restarts, failures, jitter, fixed hyperparameters."""
+
+from __future__ import annotations
+
+import math
+
+import gpytorch
+import numpy as np
+import pytest
+import torch
+
+import isps_torch.gp.fit as fit_module
+from isps_torch.gp import (
+    CholeskyError,
+    DriftGP,
+    Float32InputWarning,
+    GPHyperparameters,
+    ModelFittingError,
+    RestartStatus,
+    fit_gp,
+    log_marginal_likelihood,
+)
+from isps_torch.gp._linalg import se_kernel
+
+DT = torch.float64
+
+
+def _draw_from_gp(num: int, hp: GPHyperparameters, seed: int):
+    """Inputs uniform in [-2, 2]^D and targets drawn from the GP prior with ``hp`` plus its noise."""
+    g = torch.Generator().manual_seed(seed)
+    x = 4.0 * torch.rand(num, hp.input_dim, generator=g, dtype=DT) - 2.0
+    k = se_kernel(x, x, hp.lengthscale_tensor(), hp.signal_variance())
+    L = torch.linalg.cholesky(k + 1e-10 * torch.eye(num, dtype=DT))
+    f = (L @ torch.randn(hp.num_outputs, num, 1, generator=g, dtype=DT)).squeeze(-1).T
+    noise = torch.tensor(hp.noise_std, dtype=DT) * torch.randn(num, hp.num_outputs, generator=g, dtype=DT)
+    return x, f + noise
+
+
+TRUE = GPHyperparameters(signal_std=(2.0,), lengthscales=((0.5, 1.5),), noise_std=(0.05,))
+
+
+@pytest.fixture(scope="module")
+def gp_data():
+    return _draw_from_gp(200, TRUE, seed=0)
+
+
+def test_fit_recovers_known_hyperparameters(gp_data):
+    """Data from a GP with known hyperparameters: lengthscales within 20 %, signal std within 35 % (N = 200;
+    the signal std of one draw is the least identifiable), and a marginal likelihood at least the true
+    one's."""
+    x, y = gp_data
+    model = fit_gp(x, y, noise_std=0.05, restarts=2, progress=False)
+    hp = model.hyperparameters
+    ls = np.array(hp.lengthscales[0])
+    assert np.all(np.abs(ls / np.array(TRUE.lengthscales[0]) - 1.0) < 0.2), ls
+    assert abs(hp.signal_std[0] / TRUE.signal_std[0] - 1.0) < 0.35, hp.signal_std
+    assert hp.noise_std == (0.05,)
+    result = model.fit_result
+    assert result.method == "lbfgsb" and not result.learn_noise
+    assert result.mll >= log_marginal_likelihood(x, y, TRUE)[0] - 1e-6
+    assert result.mll == pytest.approx(max(r.mll for r in result.restarts if r.ok), abs=1e-6)
+    assert [r.init for r in result.restarts] == ["data-driven", "sampled"]
+    assert all(r.status != RestartStatus.FAILED.value for r in result.restarts)
+    assert result.duration_s > 0 and result.jitter == (0.0,)
+    # the exact MLL agrees with GPyTorch's ExactMarginalLogLikelihood (which divides by N)
+    gp = model.model
+    gp.train()
+    with fit_module.exact_gpytorch_settings(), torch.no_grad():
+        mll = gpytorch.mlls.ExactMarginalLogLikelihood(gp.likelihood, gp)
+        value = mll(gp(*gp.train_inputs), gp.train_targets).sum() * x.shape[0]
+    gp.eval()
+    assert float(value) == pytest.approx(result.mll, rel=1e-9)
+
+
+def test_learned_noise_below_gpytorch_floor():
+    """Nearly noiseless data: the learned noise variance goes far below GPyTorch's default floor 1e-4."""
+    g = torch.Generator().manual_seed(1)
+    x = 4.0 * torch.rand(60, 1, generator=g, dtype=DT) - 2.0
+    y = torch.sin(2.0 * x) + 1e-4 * torch.randn(60, 1, generator=g, dtype=DT)
+    model = fit_gp(x, y, learn_noise=True, restarts=2, progress=False)
+    noise_var = model.hyperparameters.noise_std[0] ** 2
+    assert noise_var < 1e-6
+    assert float(model.model.likelihood.noise.detach()) == pytest.approx(
+        noise_var + model.jitter[0], rel=1e-6
+    )
+    assert all(
+        math.isfinite(v) for v in model.hyperparameters.signal_std + model.hyperparameters.lengthscales[0]
+    )
+    # a fixed noise of 1e-3 (variance 1e-6 < 1e-4) is honoured too
+    fixed = fit_gp(x, y, noise_std=1e-3, restarts=1, progress=False)
+    assert float(fixed.model.likelihood.noise.detach()) == pytest.approx(1e-6, rel=1e-6)
+
+
+def test_given_hyperparameters_are_used_exactly(gp_data):
+    x, y = gp_data
+    hp = GPHyperparameters(signal_std=(1.234,), lengthscales=((0.77, 1.9),), noise_std=(0.0321,))
+    model = fit_gp(x, y, hyperparameters=hp, progress=False)
+    assert model.hyperparameters is hp
+    assert model.fit_result.method == "fixed" and model.fit_result.restarts == ()
+    assert torch.equal(model.posterior.lengthscales, hp.lengthscale_tensor())
+    assert torch.equal(model.posterior.signal_variance, hp.signal_variance())
+    assert torch.equal(model.posterior.noise_variance, hp.noise_variance())
+    with pytest.raises(ValueError, match="D=2"):
+        fit_gp(x, y, hyperparameters=GPHyperparameters((1.0,), ((1.0,),), (0.1,)), progress=False)
+
+
+def test_every_restart_failing_raises_and_builds_no_model(gp_data, monkeypatch):
+    x, y = gp_data
+    calls = []
+
+    def failing_minimize(fun, x0, **kwargs):
+        calls.append(np.array(x0))
+        fun(x0)  # the objective is evaluated (as a real optimizer would) before the failure
+        raise RuntimeError("mocked optimizer failure")
+
+    monkeypatch.setattr(fit_module, "minimize", failing_minimize)
+    built = []
+    monkeypatch.setattr(fit_module, "DriftGP", lambda *a, **k: built.append(1) or DriftGP(*a, **k))
+    with pytest.raises(ModelFittingError, match="mocked optimizer failure") as info:
+        fit_gp(x, y, restarts=3, progress=False)
+    assert len(info.value.restarts) == 3
+    assert all(r.status == RestartStatus.FAILED.value and r.mll is None for r in info.value.restarts)
+    assert len(calls) == 3 and not built, "no model may be built when every restart fails"
+
+
+def test_non_finite_optimizer_output_is_a_failure_never_nan_hyperparameters(gp_data, monkeypatch):
+    x, y = gp_data
+    real = fit_module.minimize
+    count = {"n": 0}
+
+    def flaky(fun, x0, **kwargs):
+        count["n"] += 1
+        res = real(fun, x0, **kwargs)
+        if count["n"] == 1:  # the first restart's first stage ends at NaN
+            res.x = np.full_like(res.x, np.nan)
+        return res
+
+    monkeypatch.setattr(fit_module, "minimize", flaky)
+    model = fit_gp(x, y, restarts=2, progress=False)
+    records = model.fit_result.restarts
+    assert records[0].status == RestartStatus.FAILED.value and "non-finite" in records[0].message
+    assert records[1].ok and model.fit_result.best_restart == (1,)
+    values = model.hyperparameters.signal_std + model.hyperparameters.lengthscales[0]
+    assert all(math.isfinite(v) for v in values)
+
+
+def test_duplicated_inputs_with_tiny_noise_use_a_recorded_jitter_or_fail_clearly():
+    g = torch.Generator().manual_seed(2)
+    base = torch.rand(40, 2, generator=g, dtype=DT)
+    x = torch.cat([base, base, base + 1e-13])  # exact and near duplicates
+    y = torch.sin(3 * x).sum(-1, keepdim=True)
+    hp = GPHyperparameters(signal_std=(1e3,), lengthscales=((0.5, 0.5),), noise_std=(1e-5,))  # var 1e-10
+    model = fit_gp(x, y, hyperparameters=hp, progress=False)
+    assert model.jitter[0] > 0.0 and model.fit_result.jitter == model.jitter
+    assert torch.isfinite(model.mean(base)).all() and torch.isfinite(model.variance(base)).all()
+    with pytest.raises(CholeskyError, match="not positive definite"):
+        fit_gp(x, y, hyperparameters=hp, jitter=(), progress=False)
+    # fitting on such data succeeds with finite hyperparameters (jitter recorded where needed)
+    fitted = fit_gp(x, y, learn_noise=True, restarts=1, progress=False, max_iter=50)
+    values = fitted.hyperparameters.signal_std + fitted.hyperparameters.lengthscales[0]
+    assert all(math.isfinite(v) and v > 0 for v in values + fitted.hyperparameters.noise_std)
+
+
+def test_float32_input_is_converted_with_a_warning(gp_data):
+    x, y = gp_data
+    with pytest.warns(Float32InputWarning, match="float64"):
+        model = fit_gp(x.float(), y.float(), hyperparameters=TRUE, progress=False)
+    assert model.train_x.dtype == DT and model.posterior.alpha.dtype == DT
+    assert model.mean(x[:3]).dtype == DT
+
+
+def test_invalid_data_is_refused():
+    with pytest.raises(ValueError, match="rows"):
+        fit_gp(torch.rand(5, 2, dtype=DT), torch.rand(4, 1, dtype=DT), progress=False)
+    with pytest.raises(ValueError, match="non-finite"):
+        fit_gp(torch.full((5, 2), float("nan"), dtype=DT), torch.rand(5, 1, dtype=DT), progress=False)
+    with pytest.raises(ValueError, match="restarts"):
+        fit_gp(torch.rand(5, 2, dtype=DT), torch.rand(5, 1, dtype=DT), restarts=0, progress=False)
