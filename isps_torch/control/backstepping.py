@@ -44,7 +44,9 @@ So the table is filled order by order, ``a = 0, 1, ...``: at order ``a`` each mo
 ``nu_i^{(0..a)}`` of its input along the flow (known from the orders below) and returns ``mu_i^{(a)}`` --
 a model with ``mean_jet(derivatives)`` in closed form (one GEMM and one ``exp`` of its kernel block per call,
 no dual numbers, no autograd graph when none is wanted), any other model by ``a`` nested ``torch.func.jvp``
-(:func:`_curve_derivative`). Same numbers as the jvp tower (to round-off,
+(:func:`_curve_derivative`; at order 1 outside transforms and graphs by plain forward-mode AD, which also
+shows when a model does not depend on its input at all, e.g. a known ``f_i = 0``, whose higher derivatives
+are then 0 without further work). Same numbers as the jvp tower (to round-off,
 tested), still an autograd graph where one is wanted (Lipschitz constants, gradcheck).
 
 Everything stays an autograd graph: ``psi_i``, ``zeta`` and ``u`` can be differentiated again (Lipschitz
@@ -57,6 +59,7 @@ import math
 from collections.abc import Callable, Sequence
 
 import torch
+import torch.autograd.forward_ad as _fwad
 from torch import Tensor, nn
 from torch.func import jvp
 
@@ -138,6 +141,16 @@ def _curve_derivative(model: DriftModel, derivs: Sequence[Tensor]) -> Tensor:
     for k in range(len(derivs) - 1):
         f = _next_curve_derivative(f, k)
     return f(*derivs)
+
+
+def _forward_probe(model: DriftModel, nu: Tensor, tangent: Tensor) -> Tensor | None:
+    """``D model(nu)[tangent]`` by plain forward-mode AD (cheaper than ``torch.func.jvp`` on small batches),
+    or ``None`` when the output carries no tangent: it does not depend on its input, so every derivative of
+    ``model`` along any curve is 0. Only outside ``torch.func`` transforms and autograd graphs."""
+    with _fwad.dual_level():
+        out = model(_fwad.make_dual(nu, tangent))
+        t = _fwad.unpack_dual(out).tangent
+        return None if t is None else t.clone()
 
 
 def _detach(out: object) -> object:
@@ -375,6 +388,8 @@ class BacksteppingController(nn.Module):
         # A model with mean_jet_partial (the GP posterior) evaluates its kernel once per order below its
         # highest: the jet opened at order a - 1 gives mu^(a) from nu^(a) alone.
         open_jets: dict[int, object] = {}
+        constant: set[int] = set()  # models seen not to depend on their input (all derivatives 0)
+        plain = not (_inside_functorch(x) or (torch.is_grad_enabled() and self._tracks_grad(x)))
         for a in range(max(R) + 1):
             for i in range(1, h + 1):
                 if R[i - 1] < a:
@@ -396,9 +411,20 @@ class BacksteppingController(nn.Module):
                         open_jets[i] = partial(derivs)
                 elif _has_jet(model):
                     mu[i - 1].append(model.mean_jet(derivs)[a])
+                elif i in constant:
+                    mu[i - 1].append(torch.zeros_like(mu[i - 1][0]))
+                elif a == 1 and plain:
+                    t = _forward_probe(model, derivs[0], derivs[1])
+                    if t is None:
+                        constant.add(i)
+                        t = torch.zeros_like(mu[i - 1][0])
+                    mu[i - 1].append(t)
                 else:
                     mu[i - 1].append(_curve_derivative(model, derivs))
         return [mu[i - 1][: needs[i - 1] + 1] if needs[i - 1] >= 0 else [] for i in range(1, h + 1)]
+
+    def _tracks_grad(self, x: Tensor) -> bool:
+        return x.requires_grad or any(p.requires_grad for p in self.parameters())
 
     def _mode_for(self, x: Tensor) -> str:
         if self.derivatives != "auto":

@@ -225,23 +225,34 @@ def _fmt_loc(loc: tuple) -> str:
             out += f"[{part}]"
         elif part in ("float", "int", "list[float]", "dict[int,float]", "literal['auto']") or "[" in str(part):
             continue  # pydantic's union-branch labels
+        elif part in {cls.__name__ for cls in _Strict.__subclasses__()}:
+            continue  # the label of a union branch that is a section (e.g. sim.v_hat: list | VHatConfig)
         else:
             out += ("." if out else "") + str(part)
     return out or "(top level)"
 
 
 def _format_errors(err: ValidationError, source: str) -> str:
-    seen, lines = set(), []
+    # One line per key path: the branches of a union (e.g. ``controller.gains: 'auto' | list``) each report
+    # an error at the same path; they are joined into one message.
+    # A branch whose only complaint is the input's kind ("should be a valid list") is dropped when another
+    # branch of the same union got further and reports errors inside that key.
+    by_loc: dict[str, list[str]] = {}
+    kind_only: dict[str, bool] = {}
     for e in err.errors():
         loc = _fmt_loc(tuple(e["loc"]))
         msg = e["msg"].removeprefix("Value error, ")
         got = e.get("input")
-        text = f"  {loc}: {msg}"
         if e["type"] not in ("missing", "value_error") and not isinstance(got, (dict, list)):
-            text += f" (got {got!r})"
-        if text not in seen:
-            seen.add(text)
-            lines.append(text)
+            msg += f" (got {got!r})"
+        msgs = by_loc.setdefault(loc, [])
+        if msg not in msgs:
+            msgs.append(msg)
+        mismatch = e["type"].endswith(("_type", "_parsing")) or e["type"] == "literal_error"
+        kind_only[loc] = kind_only.get(loc, True) and mismatch
+    deeper = {loc for loc in by_loc if any(o.startswith((loc + ".", loc + "[")) for o in by_loc)}
+    lines = [f"  {loc}: " + "; or ".join(msgs) for loc, msgs in by_loc.items()
+             if not (kind_only[loc] and loc in deeper)]
     return f"invalid config {source}:\n" + "\n".join(lines)
 
 
@@ -282,23 +293,24 @@ def config_from_dict(data: Any, *, source: str = "(dict)", overrides: list[str] 
     data = copy.deepcopy(data)
     for key, value in parse_overrides(overrides):
         _set_path(data, key, value)
-    _reject_nonfinite(data, "")
+    _reject_nonfinite(data, "", source)
     try:
         return ExperimentConfig.model_validate(data)
     except ValidationError as err:
         raise ConfigError(_format_errors(err, source)) from None
 
 
-def _reject_nonfinite(node: Any, path: str) -> None:
+def _reject_nonfinite(node: Any, path: str, source: str = "(dict)") -> None:
     # pydantic's allow_inf_nan covers float fields; this also covers dict[str, Any] kwargs and nested lists.
     if isinstance(node, float) and not math.isfinite(node):
-        raise ConfigError(f"invalid config: {path or '(top level)'}: must be a finite number (got {node})")
+        raise ConfigError(f"invalid config {source}:\n  {path or '(top level)'}: must be a finite number "
+                          f"(got {node})")
     if isinstance(node, dict):
         for k, v in node.items():
-            _reject_nonfinite(v, f"{path}.{k}" if path else str(k))
+            _reject_nonfinite(v, f"{path}.{k}" if path else str(k), source)
     elif isinstance(node, list):
         for i, v in enumerate(node):
-            _reject_nonfinite(v, f"{path}[{i}]")
+            _reject_nonfinite(v, f"{path}[{i}]", source)
 
 
 def load_config(path: str | Path, overrides: list[str] | None = None) -> ExperimentConfig:
