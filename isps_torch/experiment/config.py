@@ -15,7 +15,9 @@ from pathlib import Path
 from typing import Any, Literal
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from typing import Annotated
+
+from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, ValidationError, model_validator
 
 
 class ConfigError(ValueError):
@@ -48,6 +50,17 @@ def yaml_load(text: str) -> Any:
 
 
 # ---------------------------------------------------------------------------------------------- schema
+def _whole_number(v: Any) -> Any:
+    # `samples: 1e6` means 1,000,000: accept a float with an integral value where a count is expected
+    if isinstance(v, float) and math.isfinite(v) and v.is_integer():
+        return int(v)
+    return v
+
+
+#: An integer field that also takes a whole float such as ``1e6`` (never a bool or a string).
+Int = Annotated[int, BeforeValidator(_whole_number)]
+
+
 class _Strict(BaseModel):
     model_config = ConfigDict(extra="forbid", strict=True, allow_inf_nan=False)
 
@@ -73,7 +86,7 @@ class SystemConfig(_Strict):
 
 class DataConfig(_Strict):
     source: Literal["uniform", "trajectory", "file"] = "uniform"
-    samples: int = Field(200, ge=1)
+    samples: Int = Field(200, ge=1)
     noise_std: float = Field(0.01, ge=0)
     path: str | None = None
     tau: float = Field(1e-3, gt=0)
@@ -93,14 +106,14 @@ class GPHyperConfig(_Strict):
 
 class GPConfig(_Strict):
     hyperparameters: dict[int, GPHyperConfig] = Field(default_factory=dict)
-    restarts: int = Field(3, ge=1)
-    max_iter: int = Field(200, ge=1)
+    restarts: Int = Field(3, ge=1)
+    max_iter: Int = Field(200, ge=1)
     learn_noise: bool = False
 
 
 class LipschitzConfig(_Strict):
-    samples: int = Field(2048, ge=1)
-    ascent_steps: int = Field(30, ge=0)
+    samples: Int = Field(2048, ge=1)
+    ascent_steps: Int = Field(30, ge=0)
     margin: float = Field(0.05, ge=0)
 
 
@@ -111,15 +124,15 @@ class ControllerConfig(_Strict):
 
 
 class RhoBarConfig(_Strict):
-    starts: int = Field(2048, ge=1)
-    ascent_steps: int = Field(50, ge=0)
+    starts: Int = Field(2048, ge=1)
+    ascent_steps: Int = Field(50, ge=0)
 
 
 class DeterministicConfig(_Strict):
     """Lemmas 3.4–3.5: ``holder_constant`` per subsystem (estimated from samples of ``f`` when omitted)."""
 
     holder_constant: dict[int, float] | None = None
-    samples: int = Field(2000, ge=2)
+    samples: Int = Field(2000, ge=2)
 
 
 class RKHSConfig(_Strict):
@@ -127,12 +140,12 @@ class RKHSConfig(_Strict):
 
     rkhs_norm: dict[int, float]
     epsilon: float = Field(0.01, gt=0, lt=1)
-    candidates: int = Field(1000, ge=1)
-    budget: int = Field(200, ge=1)
+    candidates: Int = Field(1000, ge=1)
+    budget: Int = Field(200, ge=1)
 
 
 class BoundsConfig(_Strict):
-    samples: int = Field(100_000, ge=1)
+    samples: Int = Field(100_000, ge=1)
     confidence: float = Field(1 - 1e-10, gt=0, lt=1)
     grid: bool = False
     error_bound: float | list[float | None] | dict[int, float] | None = None
@@ -167,12 +180,12 @@ class SimConfig(_Strict):
     t_final: float = Field(5.0, gt=0)
     v_hat: list[float] | VHatConfig
     initial_states: list[list[list[float]]] = Field(default_factory=list)
-    pairs: int = Field(100, ge=1)
+    pairs: Int = Field(100, ge=1)
     families: list[Literal["uniform", "near", "input"]] = Field(default_factory=lambda: ["uniform", "near", "input"])
     near_scale: list[float] = Field(default_factory=lambda: [1e-6, 1e-1])
     input_scale: list[float] = Field(default_factory=lambda: [1e-3, 1e1])
-    save_every: int = Field(10, ge=1)
-    chunk_size: int | None = Field(None, ge=1)
+    save_every: Int = Field(10, ge=1)
+    chunk_size: Int | None = Field(None, ge=1)
 
     @model_validator(mode="after")
     def _scales(self):
@@ -193,9 +206,9 @@ class OutputConfig(_Strict):
 
 class ExperimentConfig(_Strict):
     name: str = Field(min_length=1)
-    seed: int = 0
+    seed: Int = 0
     device: str = "cpu"
-    threads: int | None = Field(None, ge=1)
+    threads: Int | None = Field(None, ge=1)
     system: SystemConfig
     data: DataConfig = Field(default_factory=DataConfig)
     model: Literal["gp", "exact", "zero"] = "gp"

@@ -54,8 +54,9 @@ def _row_values(m: dict) -> dict:
         "gains": m["gains"],
         "k": m["k"],
         "certified": m["certified"],
-        "c_paper": m["c_paper"],
-        "c_corrected": m["c_corrected"],
+        # metrics.json writes an infinite value as null; without a certificate the c's are infinite
+        "c_paper": m["c_paper"] if m["certified"] else math.inf,
+        "c_corrected": m["c_corrected"] if m["certified"] else math.inf,
         "final_closeness": pair.get("final_closeness"),
         "pair_status": pair.get("status"),
         "violations": (m["violations"]["paper"], m["violations"]["corrected"], m["violations"]["pairs_counted"]),

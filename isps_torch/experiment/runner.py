@@ -453,15 +453,21 @@ def _run(cfg, system, run, device, *, progress, log, config_path) -> RunResult:
                     ))
                 sampled_mask = torch.zeros_like(ok)
                 sampled_mask[n_cfg:] = True
+                env_mask, env_title = ok & sampled_mask, "status ok: stayed in X"
+                if not bool(env_mask.any()):
+                    # e.g. the manipulator, whose velocity box is left at once: show the finite pairs, and say so
+                    env_mask = finite_pairs & sampled_mask
+                    env_title = "none stayed in X: all finite pairs shown, the certificate does not apply"
                 figures.append(plot_envelope(
                     t, clos, run.path("figures/closeness_envelope.png"), bound_paper=b_paper, bound_corrected=b_corr,
-                    mask=ok & sampled_mask, title=f"{system.name}: {int((ok & sampled_mask).sum())} sampled pairs (status ok)",
+                    mask=env_mask, title=f"{system.name}: {int(env_mask.sum())} sampled pairs ({env_title})",
                 ))
                 figures.append(plot_violations(
                     t, clos, b_paper, b_corr, run.path("figures/violations.png"), d0=d0, mask=ok,
                 ))
             if tb is not None:
-                tb.log_closeness(t, clos, b_paper, b_corr, mask=ok)
+                tb.log_closeness(t, clos, b_paper, b_corr, mask=ok)  # where the certificate applies
+                tb.log_closeness(t, clos, b_paper, b_corr, mask=finite_pairs, prefix="all_finite/")
                 for p in range(n_cfg):
                     tb.log_pair(p, t, clos[:, p], b_paper[:, p], b_corr[:, p])
                 fin = final[ok & torch.isfinite(final) & (final > 0)]

@@ -8,6 +8,7 @@ A :class:`DriftGP` holds the training data, the hyperparameters, the GPyTorch mo
 from __future__ import annotations
 
 import os
+import secrets
 import pickle
 from collections.abc import Sequence
 from pathlib import Path
@@ -155,7 +156,9 @@ class DriftGP:
             "fit_result": self.fit_result.to_dict() if self.fit_result is not None else None,
         }
         payload["posterior_sha256"] = sha256_of_tensors(*payload["posterior"].values())
-        tmp = path.with_name(path.name + ".tmp")
+        # same temporary-name convention as the run folder (".<name>.<random>.tmp"), so that a write cut
+        # short is recognised as such by `isps-torch inspect`
+        tmp = path.with_name(f".{path.name}.{secrets.token_hex(4)}.tmp")
         torch.save(payload, tmp)
         os.replace(tmp, path)
         return path

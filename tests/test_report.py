@@ -1,0 +1,31 @@
+"""The reproduction report (`isps-torch reproduce` / examples/reproduce_paper.py) on tiny settings."""
+
+from __future__ import annotations
+
+import pytest
+
+from isps_torch.experiment import report
+
+TINY = [
+    "data.samples=60", "gp.restarts=1", "bounds.samples=3000", "bounds.rho_bar.starts=128",
+    "bounds.rho_bar.ascent_steps=5", "controller.lipschitz.samples=128", "controller.lipschitz.ascent_steps=3",
+    "sim.pairs=8", "sim.t_final=0.4", "bounds.grid=false",
+]
+
+
+@pytest.mark.slow
+def test_reproduce_writes_a_table_beside_the_paper(tmp_path, monkeypatch):
+    monkeypatch.setattr(report, "QUICK", TINY)
+    out = report.reproduce(out=tmp_path / "reproduction.md", quick=True, output_dir=str(tmp_path / "runs"),
+                           progress=False)
+    text = out.read_text()
+    for system in ("maglev", "manipulator"):
+        assert f"## {system}" in text
+    # the paper's own figures stand in the table, beside ours
+    assert "0.000346" in text and "0.366" in text and "[0.9803, 0.9822]" in text
+    assert "| k (certificate exists if > 0) |" in text
+    # the manipulator paper gains sit on the theorem's boundary: no certificate, shown as infinite c
+    manip = text.split("## manipulator")[1]
+    row = next(line for line in manip.splitlines() if line.startswith("| c (corrected"))
+    assert row.split("|")[3].strip() == "∞"
+    assert len(list((tmp_path / "runs").glob("*/metrics.json"))) == 4
