@@ -170,37 +170,64 @@ def build_case(name: str, device: torch.device) -> Case:
 
 
 # ---------------------------------------------------------------------------------------------------- (1) GP mean
-def bench_gp_mean(case: Case, B: int, device: torch.device, repeats: int) -> Row:
+def _extended_precision_mean(post, nu: torch.Tensor) -> np.ndarray:
+    """``sum_k alpha_k k(nu, X_k)`` in NumPy's extended precision (x87 80-bit on x86: 64-bit mantissa) with
+    the posterior's float64 ``alpha``: the reference for the *evaluation* error of a float64 mean."""
+    X = post.train_x.cpu().numpy().astype(np.longdouble)
+    q = nu.cpu().numpy().astype(np.longdouble)
+    out = []
+    for j in range(post.num_outputs):
+        d = (q[:, None, :] - X[None]) / post.lengthscales[j].cpu().numpy().astype(np.longdouble)
+        k = np.longdouble(float(post.signal_variance[j])) * np.exp(-0.5 * (d * d).sum(-1))
+        out.append((k * post.alpha[j].cpu().numpy().astype(np.longdouble)).sum(-1))
+    return np.stack(out, -1)
+
+
+def bench_gp_mean(case: Case, B: int, device: torch.device, repeats: int, base_repeats: int) -> Row:
     import gpytorch
 
     from isps_torch.gp import exact_gpytorch_settings
 
     x = case.states(B).to(device)
     t_ours = t_base = 0.0
-    err = 0.0
+    err = acc_ours = acc_base = cond = 0.0
     for i, gp in case.gps.items():
         nu = case.system.nu(x, i).contiguous()
         post, model = gp.posterior, gp.model
         model.eval()
-        xb = nu.expand(gp.num_outputs, -1, -1)
 
-        def gpytorch_mean(model=model, xb=xb):
+        def gpytorch_mean(nu=nu, model=model, n=gp.num_outputs):
             with torch.no_grad(), gpytorch.settings.skip_posterior_variances(), exact_gpytorch_settings():
-                return model(xb).mean
+                return model(nu.expand(n, -1, -1)).mean
 
+        gpytorch_mean(nu[:100])  # builds GPyTorch's prediction caches (they depend on the training data only)
         t_o, _ = timed(lambda post=post, nu=nu: post.mean(nu), device, repeats=repeats)
-        t_b, _ = timed(gpytorch_mean, device, repeats=repeats)  # warm-up builds GPyTorch's caches
+        t_b, _ = timed(gpytorch_mean, device, repeats=base_repeats, warmup=0)
         t_ours, t_base = t_ours + t_o, t_base + t_b
         ours, ref = post.mean(nu), gpytorch_mean().transpose(0, 1)
         err = max(err, float((ours - ref).abs().max() / ref.abs().max()))
+        # the evaluation error of each (same alpha) against extended precision, on 300 states
+        sub = nu[:300]
+        exact = _extended_precision_mean(post, sub)
+        with torch.no_grad(), exact_gpytorch_settings():
+            kstar = model.covar_module(sub.expand(gp.num_outputs, -1, -1), model.train_inputs[0]).to_dense()
+        theirs = (kstar @ post.alpha.unsqueeze(-1)).squeeze(-1).transpose(0, 1)
+        scale = float(np.abs(exact).max())
+        acc_ours = max(acc_ours, float(np.abs(post.mean(sub).cpu().numpy() - exact).max()) / scale)
+        acc_base = max(acc_base, float(np.abs(theirs.cpu().numpy() - exact).max()) / scale)
+        chol = post.cholesky
+        cond = max(cond, float(torch.linalg.cond(chol @ chol.transpose(-1, -2)).max()))
     n_out = sum(gp.num_outputs for gp in case.gps.values())
     sizes = "+".join(f"{gp.num_train}" for gp in case.gps.values())
     ratio = t_base / t_ours
     target = "≥ 10× faster at B = 2,000; equal to 1e-10" if B == 2000 else "(equal to 1e-10)"
     met = (ratio >= 10.0 or B != 2000) and err <= 1e-10
+    notes = (f"max diff {err:.1e} of max mean; vs 80-bit (same alpha): ours {acc_ours:.0e}, GPyTorch "
+             f"{acc_base:.0e}; cond(K+rho^2 I) {cond:.0e}")
     return Row("1 GP mean", f"{case.name}, B = {B:,}, N = {sizes}, {n_out} outputs", _ms(t_ours),
-               f"GPyTorch {_ms(t_base)}", ratio, target, met, f"max rel. diff {err:.1e} (of max abs mean)",
-               {"ours_s": t_ours, "baseline_s": t_base, "max_rel_diff": err})
+               f"GPyTorch {_ms(t_base)}", ratio, target, met, notes,
+               {"ours_s": t_ours, "baseline_s": t_base, "max_rel_diff": err, "ours_eval_error": acc_ours,
+                "gpytorch_eval_error": acc_base, "cond": cond})
 
 
 # ---------------------------------------------------------------------------------------------------- (2) RK4
@@ -340,7 +367,7 @@ def bench_researcher(case: Case, pairs: int, baseline_pairs: int, t_final: float
     rate_ours = pairs / t_ours
     rows = []
     horizon = "paper horizon" if abs(t_final - case.t_final) < 1e-12 else f"t_final = {t_final:g} of {case.t_final:g}"
-    for label, err_base, note in (("rtol=1e-10, atol=1e-12", 0.0, "(the reference)"),
+    for label, err_base, note in (("rtol=1e-10, atol=1e-12", 0.0, ", the reference"),
                                   ("SciPy defaults", err_default, "")):
         key = "tight" if label.startswith("rtol") else "default"
         rate_base = 1.0 / results[key][0]
@@ -482,7 +509,7 @@ def main(argv: list[str] | None = None) -> int:
     if "1" in args.only:
         for name in ("manipulator", "maglev"):
             for B in (2000, 20000):
-                log(bench_gp_mean(cases[name], B, device, repeats))
+                log(bench_gp_mean(cases[name], B, device, repeats, 3 if B == 2000 else 1))
     if "2" in args.only:
         for name in ("manipulator", "maglev"):
             full = round(cases[name].t_final / cases[name].dt)

@@ -43,9 +43,10 @@ def _summary(metrics: dict, run_dir: Path) -> str:
         lines.append("certificate: NONE (k <= 0): the bounds are infinite")
     lines.append(f"probability: [{mc['lower']:.6g}, {mc['upper']:.6g}] at confidence {mc['confidence']} "
                  f"({mc['samples']} samples)")
-    lines.append(f"pairs: {metrics['pairs']}, status {metrics['status_counts'].get('pairs', metrics['status_counts'])}")
-    lines.append(f"violations over {v['pairs_counted']} pairs in X: paper bound {v['paper']}, corrected bound "
-                 f"{v['corrected']}")
+    lines.append(f"pairs: {metrics['pairs']}, status {metrics['status_counts']}")
+    lines.append(f"violations over {v['pairs_counted']} finite pairs: paper bound {v['paper']}, corrected bound "
+                 f"{v['corrected']}; over the {v['pairs_in_box']} that stayed in X: {v['paper_in_box']}, "
+                 f"{v['corrected_in_box']}")
     if metrics.get("final_closeness_max") is not None:
         lines.append(f"final closeness (max over ok pairs): {metrics['final_closeness_max']:.3e}")
     lines.append(f"run folder: {run_dir}")

@@ -283,13 +283,19 @@ def collect_data(
     system: StrictFeedbackSystem,
     *,
     source: str = "uniform",
-    samples: int = 200,
+    samples: int | None = None,
     noise_std: float = 0.01,
     path: str | Path | None = None,
     tau: float = 1e-3,
     generator: torch.Generator | None = None,
 ) -> DriftDataset:
-    """Dispatch to one of the three sources (SPEC §4)."""
+    """Dispatch to one of the three sources (SPEC §4).
+
+    ``samples`` defaults to 200 for the simulated sources and to every row for a file (a smaller ``samples``
+    keeps the file's first rows).
+    """
+    if source != "file" and samples is None:
+        samples = 200
     if source == "uniform":
         return uniform_dataset(system, samples, noise_std=noise_std, generator=generator)
     if source == "trajectory":

@@ -86,7 +86,7 @@ class SystemConfig(_Strict):
 
 class DataConfig(_Strict):
     source: Literal["uniform", "trajectory", "file"] = "uniform"
-    samples: Int = Field(200, ge=1)
+    samples: Int | None = Field(None, ge=1)  # default 200; for a file: every row
     noise_std: float = Field(0.01, ge=0)
     path: str | None = None
     tau: float = Field(1e-3, gt=0)
@@ -141,7 +141,7 @@ class RKHSConfig(_Strict):
     rkhs_norm: dict[int, float]
     epsilon: float = Field(0.01, gt=0, lt=1)
     candidates: Int = Field(1000, ge=1)
-    budget: Int = Field(200, ge=1)
+    budget: Int | None = Field(None, ge=1)  # default: N, the number of observations (Lemma 3.2)
 
 
 class BoundsConfig(_Strict):

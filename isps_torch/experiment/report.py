@@ -110,7 +110,7 @@ def reproduce(*, out: str | Path = "runs/reproduction.md", quick: bool = False, 
              WHY["final_closeness"]),
             ("status of the paper's pair", "—", rp["pair_status"], ra["pair_status"],
              "left_box/non_finite: see the run's metrics.json"),
-            ("violations paper/corrected/pairs in X", "—", rp["violations"], ra["violations"],
+            ("violations paper/corrected (over finite pairs)", "—", rp["violations"], ra["violations"],
              "the paper's printed bound is not a bound (SPEC §8)"),
         ]
         for q, a, b, c, why in rows:

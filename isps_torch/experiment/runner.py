@@ -384,23 +384,32 @@ def _run(cfg, system, run, device, *, progress, log, config_path) -> RunResult:
             clos = sim.closeness.detach().cpu()
             d0 = sim.d0.detach().cpu()
             dv = sim.dv_inf.detach().cpu()
-            b_paper = cert.bound_paper(d0, t, dv)
-            b_corr = cert.bound_corrected(d0, t, dv)
-            status = sim.status.detach().cpu()
+            status = sim.status.detach().cpu().clone()
+            # A pair whose closeness is NaN while both states stayed finite (phi itself failed, e.g. a user model
+            # that blows up in X) is counted as non-finite, never passed off as ok nor fed to the bounds.
+            phi_failed = (torch.isnan(clos).any(0) | ~torch.isfinite(d0)) & (status != int(TrajectoryStatus.NON_FINITE))
+            status[phi_failed] = int(TrajectoryStatus.NON_FINITE)
+            d0_safe = torch.where(torch.isfinite(d0), d0, torch.zeros_like(d0))
+            b_paper = cert.bound_paper(d0_safe, t, dv)
+            b_corr = cert.bound_corrected(d0_safe, t, dv)
             ok = status == int(TrajectoryStatus.OK)
             finite_pairs = status != int(TrajectoryStatus.NON_FINITE)
             viol_paper_pair = _exceeds(clos, b_paper)
             viol_corr_pair = _exceeds(clos, b_corr)
             final = clos[-1]
             violations = {
-                "paper": int((viol_paper_pair & ok).sum()),
-                "corrected": int((viol_corr_pair & ok).sum()),
-                "counted_over": "pairs whose two trajectories stayed in X and finite (status ok), where "
-                                "the certificate applies",
-                "pairs_counted": int(ok.sum()),
-                "paper_all_finite": int((viol_paper_pair & finite_pairs).sum()),
-                "corrected_all_finite": int((viol_corr_pair & finite_pairs).sum()),
-                "pairs_excluded": int((~ok).sum()),
+                # SPEC §8/§11: over all pairs (and all times) whose closeness is defined, i.e. every finite pair
+                "paper": int((viol_paper_pair & finite_pairs).sum()),
+                "corrected": int((viol_corr_pair & finite_pairs).sum()),
+                "pairs_counted": int(finite_pairs.sum()),
+                "counted_over": "every pair whose two trajectories stayed finite (statuses ok and left_box)",
+                # where the certificate applies: both trajectories stayed in X
+                "paper_in_box": int((viol_paper_pair & ok).sum()),
+                "corrected_in_box": int((viol_corr_pair & ok).sum()),
+                "pairs_in_box": int(ok.sum()),
+                "pairs_excluded": int((~finite_pairs).sum()),
+                "excluded_because": "non_finite: a trajectory (or phi) became NaN/inf, closeness undefined after",
+                "phi_nonfinite_pairs": int(phi_failed.sum()),
             }
             families = list(pairs.family_labels)
             fam_arr = np.array(families)
@@ -408,9 +417,11 @@ def _run(cfg, system, run, device, *, progress, log, config_path) -> RunResult:
             for fam in sorted(set(families)):
                 m = torch.from_numpy(fam_arr == fam)
                 by_family[fam] = {
-                    "pairs": int(m.sum()), "ok": int((m & ok).sum()),
-                    "paper": int((viol_paper_pair & ok & m).sum()),
-                    "corrected": int((viol_corr_pair & ok & m).sum()),
+                    "pairs": int(m.sum()), "ok": int((m & ok).sum()), "finite": int((m & finite_pairs).sum()),
+                    "paper": int((viol_paper_pair & finite_pairs & m).sum()),
+                    "corrected": int((viol_corr_pair & finite_pairs & m).sum()),
+                    "paper_in_box": int((viol_paper_pair & ok & m).sum()),
+                    "corrected_in_box": int((viol_corr_pair & ok & m).sum()),
                 }
             violations["by_family"] = by_family
             keep = save_indices(sim.steps, cfg.sim.save_every)
@@ -476,7 +487,8 @@ def _run(cfg, system, run, device, *, progress, log, config_path) -> RunResult:
                 for fig in figures:
                     tb.log_figure(f"figures/{Path(fig).stem}", fig)
         # ---------------------------------------------------------------- metrics (last)
-        status_counts = sim.status_counts()
+        status_counts = {label: int((status == int(code)).sum()) for code, label in
+                         ((s_, s_.label) for s_ in TrajectoryStatus)}
         fcm = final[ok]
         metrics = {
             "system": system.name,
@@ -496,6 +508,7 @@ def _run(cfg, system, run, device, *, progress, log, config_path) -> RunResult:
             "lipschitz": _lipschitz_dict(lipschitz),
             "rho_bar": [None if r is None else r["norm"] for r in rho_bar],
             "rho_bar_detail": rho_bar,
+            "negative_variances_clamped": {str(i): int(gp.posterior.negative_variance_count) for i, gp in gps.items()},
             "error_bound": [None if b is None else float(b) for b in error_bounds],
             "mc_probability": mc,
             **extra_bounds,
@@ -622,9 +635,11 @@ def _optional_bounds(cfg, system, gps, rho_norm, timings) -> dict:
                 cand = lo + (hi - lo) * torch.rand(cfg.bounds.rkhs.candidates, lo.numel(), generator=gen, dtype=F64)
                 etas, gammas = [], []
                 for j in range(system.n):
-                    ig = greedy_information_gain(gp.posterior, cand, output=j, budget=cfg.bounds.rkhs.budget)
+                    # gamma is the information gain of N observations (Lemma 3.2): budget N unless set
+                    budget = cfg.bounds.rkhs.budget or gp.num_train
+                    ig = greedy_information_gain(gp.posterior, cand, output=j, budget=budget)
                     gammas.append(float(ig.upper_estimate))
-                    sigma = math.sqrt(float(gp.posterior.noise_variance[j]))
+                    sigma = cfg.data.noise_std or math.sqrt(float(gp.posterior.noise_variance[j]))
                     etas.append(float(rkhs_eta(B, sigma, ig.upper_estimate, system.n, system.h,
                                                cfg.bounds.rkhs.epsilon)))
                 norm = float(np.linalg.norm(etas))

@@ -126,6 +126,7 @@ class TensorBoardLogger:
         self.log_dir.mkdir(parents=True, exist_ok=True)
         self.writer = SummaryWriter(log_dir=str(self.log_dir), flush_secs=flush_secs)
         self.walltime_origin = time.time() if walltime_origin is None else float(walltime_origin)
+        self._times_logged: set = set()
         self._closed = False
 
     # -- life cycle -----------------------------------------------------------------------------------------
@@ -171,6 +172,11 @@ class TensorBoardLogger:
         return written
 
     def _log_time(self, t: np.ndarray, idx: np.ndarray) -> None:
+        # once per grid: several series (pairs, prefixes) share the same time axis
+        key = (len(t), float(t[0]), float(t[-1]), len(idx))
+        if key in self._times_logged:
+            return
+        self._times_logged.add(key)
         self._scalar_series("time/t", t, t, idx)
 
     @staticmethod
