@@ -14,15 +14,16 @@ the median of repeats):
    defaults, against ``simulate_pairs`` on 1,000 pairs; with the closeness error each gives (against the
    tight-tolerance solution).
 4. Distance to the limit: one closed-loop right-hand side against the bare cost of its kernel, ``torch.exp``
-   over a ``(outputs, B, N)`` tensor plus the ``(B x D) @ (D x N)`` product, per GP, into preallocated buffers.
+   over a ``(outputs, B, N)`` tensor plus the ``(B x D) @ (D x N)`` product, per GP, into preallocated
+   buffers.
 5. Scale: full ``isps-torch run configs/manipulator_auto.yaml`` subprocesses, wall time and peak RSS, from 100
    to 10,000 pairs and with ``N`` from 100 to 1,600.
 
 Workloads: the manipulator (``f_2``: ``N = 400`` per output, 2 outputs, the paper's kernel) and maglev
-(``f_2`` fitted, ``f_3`` the paper's kernel, ``N = 200`` each), ``B = 2,000`` and ``20,000`` states, the step of
-the paper configs. ``--quick`` shortens horizons and the scale runs' side stages (said in the table); the full
-mode uses the paper horizons where the time allows (also said). Prints a Markdown table and writes JSON with
-the machine, the versions and the threads.
+(``f_2`` fitted, ``f_3`` the paper's kernel, ``N = 200`` each), ``B = 2,000`` and ``20,000`` states, the step
+of the paper configs. ``--quick`` shortens horizons and the scale runs' side stages (said in the table); the
+full mode uses the paper horizons where the time allows (also said). Prints a Markdown table and writes JSON
+with the machine, the versions and the threads.
 """
 
 from __future__ import annotations
@@ -37,9 +38,10 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 import torch
@@ -48,13 +50,15 @@ DT = torch.float64
 ROOT = Path(__file__).resolve().parents[1]
 
 
-# ---------------------------------------------------------------------------------------------------- timing
+# -------------------------------------------------------------------------------- timing
 def _sync(device: torch.device) -> None:
     if device.type == "cuda":
         torch.cuda.synchronize(device)
 
 
-def timed(fn: Callable[[], Any], device: torch.device, *, repeats: int, warmup: int = 1) -> tuple[float, list[float]]:
+def timed(
+    fn: Callable[[], Any], device: torch.device, *, repeats: int, warmup: int = 1
+) -> tuple[float, list[float]]:
     """Median wall time of ``fn()`` over ``repeats`` calls after ``warmup`` calls (seconds), and all times."""
     for _ in range(warmup):
         fn()
@@ -68,6 +72,29 @@ def timed(fn: Callable[[], Any], device: torch.device, *, repeats: int, warmup: 
     return statistics.median(times), times
 
 
+def timed_pair(
+    fa: Callable[[], Any], fb: Callable[[], Any], device: torch.device, *, repeats: int, warmup: bool = True
+) -> tuple[float, float, float]:
+    """Median wall times of ``fa`` and ``fb`` and the ratio of their totals ``sum a / sum b``, measured
+    alternately (``a b b a a b ...``, after one warm-up each unless the caller warmed up) so that a change in
+    the machine's load, or going first, hits both alike."""
+    if warmup:
+        fa(), fb()
+    _sync(device)
+    ta, tb = [], []
+    for r in range(repeats):
+        for fn, acc in ((fa, ta), (fb, tb)) if r % 2 == 0 else ((fb, tb), (fa, ta)):
+            t0 = time.perf_counter()
+            fn()
+            _sync(device)
+            acc.append(time.perf_counter() - t0)
+    return (
+        statistics.median(ta),
+        statistics.median(tb),
+        sum(ta) / sum(tb),
+    )
+
+
 @dataclass
 class Row:
     item: str
@@ -79,18 +106,22 @@ class Row:
     met: bool
     notes: str = ""
     data: dict = field(default_factory=dict)
+    met_text: str = ""
 
     def markdown(self) -> str:
         ratio = f"{self.ratio:.3g}x" if math.isfinite(self.ratio) else "n/a"
-        return (f"| {self.item} | {self.workload} | {self.ours} | {self.baseline} | {ratio} | {self.target} | "
-                f"{'yes' if self.met else '**no**'} | {self.notes} |")
+        met = self.met_text or ("yes" if self.met else "**no**")
+        return (
+            f"| {self.item} | {self.workload} | {self.ours} | {self.baseline} | {ratio} | {self.target} | "
+            f"{met} | {self.notes} |"
+        )
 
 
 def _ms(t: float) -> str:
     return f"{t * 1e3:.3g} ms" if t < 1 else f"{t:.3g} s"
 
 
-# ---------------------------------------------------------------------------------------------------- machine
+# -------------------------------------------------------------------------------- machine
 def machine_info(device: torch.device, threads: int) -> dict:
     cpu = platform.processor() or platform.machine()
     try:
@@ -120,7 +151,7 @@ def machine_info(device: torch.device, threads: int) -> dict:
     return info
 
 
-# ---------------------------------------------------------------------------------------------------- workloads
+# -------------------------------------------------------------------------------- workloads
 @dataclass
 class Case:
     name: str
@@ -139,9 +170,9 @@ class Case:
 
 
 def build_case(name: str, device: torch.device) -> Case:
-    """The case study with GP means on its own data (uniform, rho_f = 0.01), the paper's kernels (maglev ``f_2``,
-    for which the paper gives none, fitted), gains and step of the paper configs (maglev: the automatic gains
-    of SPEC §10, since the paper's drive xi_3 below 0 at once)."""
+    """The case study with GP means on its own data (uniform, rho_f = 0.01), the paper's kernels (maglev
+    ``f_2``, for which the paper gives none, fitted), gains and step of the paper configs (maglev: the
+    automatic gains of SPEC §10, since the paper's drive xi_3 below 0 at once)."""
     from isps_torch import BacksteppingController, maglev_system, manipulator_system
     from isps_torch.data import collect_data
     from isps_torch.gp import PAPER_HYPERPARAMETERS, DriftGP, fit_gp
@@ -150,7 +181,14 @@ def build_case(name: str, device: torch.device) -> Case:
         system, samples, gains, v, dt, t_final = maglev_system(), 200, [1.5, 3.0, 12.0], [200.0], 1e-3, 2.0
         hps = {3: PAPER_HYPERPARAMETERS["maglev_f3"]}
     else:
-        system, samples, gains, v, dt, t_final = manipulator_system(), 400, [1.0, 2.5], [-1.0, 2.0], 1e-2, 20.0
+        system, samples, gains, v, dt, t_final = (
+            manipulator_system(),
+            400,
+            [1.0, 2.5],
+            [-1.0, 2.0],
+            1e-2,
+            20.0,
+        )
         hps = {2: PAPER_HYPERPARAMETERS["manipulator_f2"]}
     data = collect_data(system, samples=samples, noise_std=0.01, generator=torch.Generator().manual_seed(1))
     gps, models = {}, []
@@ -162,14 +200,16 @@ def build_case(name: str, device: torch.device) -> Case:
         if i in hps:
             gp = DriftGP(sub.inputs, sub.targets, hps[i])
         else:
-            gp = fit_gp(sub.inputs, sub.targets, noise_std=0.01, restarts=1, max_iter=100, seed=i, progress=False)
+            gp = fit_gp(
+                sub.inputs, sub.targets, noise_std=0.01, restarts=1, max_iter=100, seed=i, progress=False
+            )
         gps[i] = gp.to(device)
         models.append(gp.posterior)
     ctrl = BacksteppingController(system, models, gains).to(device)
     return Case(name, system, gps, ctrl, torch.tensor(v, dtype=DT, device=device), dt, t_final)
 
 
-# ---------------------------------------------------------------------------------------------------- (1) GP mean
+# -------------------------------------------------------------------------------- (1) GP mean
 def _extended_precision_mean(post, nu: torch.Tensor) -> np.ndarray:
     """``sum_k alpha_k k(nu, X_k)`` in NumPy's extended precision (x87 80-bit on x86: 64-bit mantissa) with
     the posterior's float64 ``alpha``: the reference for the *evaluation* error of a float64 mean."""
@@ -221,16 +261,37 @@ def bench_gp_mean(case: Case, B: int, device: torch.device, repeats: int, base_r
     sizes = "+".join(f"{gp.num_train}" for gp in case.gps.values())
     ratio = t_base / t_ours
     target = "≥ 10× faster at B = 2,000; equal to 1e-10" if B == 2000 else "(equal to 1e-10)"
-    met = (ratio >= 10.0 or B != 2000) and err <= 1e-10
-    notes = (f"max diff {err:.1e} of max mean; vs 80-bit (same alpha): ours {acc_ours:.0e}, GPyTorch "
-             f"{acc_base:.0e}; cond(K+rho^2 I) {cond:.0e}")
-    return Row("1 GP mean", f"{case.name}, B = {B:,}, N = {sizes}, {n_out} outputs", _ms(t_ours),
-               f"GPyTorch {_ms(t_base)}", ratio, target, met, notes,
-               {"ours_s": t_ours, "baseline_s": t_base, "max_rel_diff": err, "ours_eval_error": acc_ours,
-                "gpytorch_eval_error": acc_base, "cond": cond})
+    fast, equal = ratio >= 10.0 or B != 2000, err <= 1e-10
+    met = fast and equal
+    met_text = ("speed yes; " if B == 2000 and fast else "") + (
+        "1e-10 yes" if equal else "1e-10 **no** (conditioning)"
+    )
+    notes = (
+        f"max diff {err:.1e} of max mean; vs 80-bit (same alpha): ours {acc_ours:.0e}, GPyTorch "
+        f"{acc_base:.0e}; cond(K+rho^2 I) {cond:.0e}"
+    )
+    return Row(
+        "1 GP mean",
+        f"{case.name}, B = {B:,}, N = {sizes}, {n_out} outputs",
+        _ms(t_ours),
+        f"GPyTorch {_ms(t_base)}",
+        ratio,
+        target,
+        met,
+        notes,
+        {
+            "ours_s": t_ours,
+            "baseline_s": t_base,
+            "max_rel_diff": err,
+            "ours_eval_error": acc_ours,
+            "gpytorch_eval_error": acc_base,
+            "cond": cond,
+        },
+        met_text,
+    )
 
 
-# ---------------------------------------------------------------------------------------------------- (2) RK4
+# -------------------------------------------------------------------------------- (2) RK4
 def bench_integrator(case: Case, B: int, steps: int, device: torch.device, repeats: int) -> Row:
     import torchdiffeq
 
@@ -241,27 +302,81 @@ def bench_integrator(case: Case, B: int, steps: int, device: torch.device, repea
     grid = torch.arange(steps + 1, dtype=DT, device=device) * case.dt
     T = steps * case.dt
 
+    last: dict[str, torch.Tensor] = {}
+
     def ours():
-        return odeint_rk4(field_fn, x0, t_final=T, dt=case.dt, save_every=1).y
+        last["ours"] = odeint_rk4(field_fn, x0, t_final=T, dt=case.dt, save_every=1).y[-1]
 
     def theirs():
-        return torchdiffeq.odeint(field_fn, x0, grid, method="rk4")
+        last["theirs"] = torchdiffeq.odeint(field_fn, x0, grid, method="rk4")[-1]
 
-    t_o, _ = timed(ours, device, repeats=repeats)
-    t_b, _ = timed(theirs, device, repeats=repeats)
-    a, b = ours()[-1], theirs()[-1]
+    # warm-up on two steps (the same field and code paths), then the timed, alternating runs
+    odeint_rk4(field_fn, x0, t_final=2 * case.dt, dt=case.dt)
+    torchdiffeq.odeint(field_fn, x0, grid[:3], method="rk4")
+    t_o, t_b, ratio = timed_pair(ours, theirs, device, repeats=repeats, warmup=False)
+    a, b = last["ours"], last["theirs"]
     fin = torch.isfinite(a).all(-1) & torch.isfinite(b).all(-1)
     diff = float(((a - b).abs()[fin]).max() / a[fin].abs().max()) if bool(fin.any()) else float("nan")
-    ratio = t_o / t_b
-    horizon = "paper horizon" if abs(T - case.t_final) < 1e-12 else f"{steps} of {round(case.t_final / case.dt)} steps"
-    return Row("2 integrator", f"{case.name}, B = {B:,}, dt = {case.dt:g}, {horizon}", _ms(t_o),
-               f"torchdiffeq {_ms(t_b)}", ratio, "ours / torchdiffeq ≤ 1.0", ratio <= 1.0,
-               f"final states differ by {diff:.1e} (rel.; 3/8 rule vs classic)",
-               {"ours_s": t_o, "baseline_s": t_b, "steps": steps, "final_rel_diff": diff,
-                "finite_fraction": float(fin.double().mean())})
+    horizon = (
+        "paper horizon"
+        if abs(T - case.t_final) < 1e-12
+        else f"{steps} of {round(case.t_final / case.dt)} steps"
+    )
+    return Row(
+        "2 integrator",
+        f"{case.name}, B = {B:,}, dt = {case.dt:g}, {horizon}",
+        _ms(t_o),
+        f"torchdiffeq {_ms(t_b)}",
+        ratio,
+        "ours / torchdiffeq ≤ 1.0",
+        ratio <= 1.0,
+        f"final states differ by {diff:.1e} (rel.; 3/8 rule vs classic)",
+        {
+            "ours_s": t_o,
+            "baseline_s": t_b,
+            "steps": steps,
+            "final_rel_diff": diff,
+            "finite_fraction": float(fin.double().mean()),
+        },
+    )
 
 
-# ---------------------------------------------------------------------------------------------------- (3) scipy
+def bench_integrator_overhead(B: int, steps: int, device: torch.device, repeats: int) -> Row:
+    """The integrators' own cost: the linear field ``dx/dt = -x`` (one op), where the stepping dominates."""
+    import torchdiffeq
+
+    from isps_torch import odeint_rk4
+
+    x0 = torch.rand(B, 4, dtype=DT, device=device, generator=None)
+    dt = 1e-2
+    grid = torch.arange(steps + 1, dtype=DT, device=device) * dt
+
+    def f(t, x):
+        return -x
+
+    t_o, t_b, ratio = timed_pair(
+        lambda: odeint_rk4(f, x0, t_final=steps * dt, dt=dt, save_every=1).y,
+        lambda: torchdiffeq.odeint(f, x0, grid, method="rk4"),
+        device,
+        repeats=repeats,
+    )
+    exact = float(
+        (odeint_rk4(f, x0, t_final=steps * dt, dt=dt).y[-1] - x0 * math.exp(-steps * dt)).abs().max()
+    )
+    return Row(
+        "2 integrator",
+        f"overhead alone: dx/dt = -x, B = {B:,} x 4, {steps} steps",
+        _ms(t_o),
+        f"torchdiffeq {_ms(t_b)}",
+        ratio,
+        "ours / torchdiffeq ≤ 1.0",
+        ratio <= 1.0,
+        f"ours vs exp(-t): {exact:.0e}",
+        {"ours_s": t_o, "baseline_s": t_b, "steps": steps},
+    )
+
+
+# -------------------------------------------------------------------------------- (3) scipy
 class ResearcherLoop:
     """The manipulator closed loop as a researcher writes it: NumPy, scikit-learn GP means, one state."""
 
@@ -275,7 +390,9 @@ class ResearcherLoop:
         self.gprs = []
         for j in range(gp.num_outputs):
             kern = ConstantKernel(hp.signal_std[j] ** 2, "fixed") * RBF(np.array(hp.lengthscales[j]), "fixed")
-            reg = GaussianProcessRegressor(kern, alpha=hp.noise_std[j] ** 2, optimizer=None, normalize_y=False)
+            reg = GaussianProcessRegressor(
+                kern, alpha=hp.noise_std[j] ** 2, optimizer=None, normalize_y=False
+            )
             self.gprs.append(reg.fit(X, Y[:, j]))
         g = case.controller.gains.tolist()
         self.l1, self.l2 = g
@@ -311,13 +428,17 @@ class ResearcherLoop:
         return np.concatenate([x[..., :2], x[..., 2:] + self.l1 * x[..., :2] / self.b1], axis=-1)
 
 
-def bench_researcher(case: Case, pairs: int, baseline_pairs: int, t_final: float, device: torch.device) -> list[Row]:
+def bench_researcher(
+    case: Case, pairs: int, baseline_pairs: int, t_final: float, device: torch.device
+) -> list[Row]:
     from scipy.integrate import solve_ivp
 
     from isps_torch import sample_pairs, simulate_pairs
 
     loop = ResearcherLoop(case)
-    ps = sample_pairs(case.system, count=pairs, v_hat=case.v_hat.cpu(), generator=torch.Generator().manual_seed(5))
+    ps = sample_pairs(
+        case.system, count=pairs, v_hat=case.v_hat.cpu(), generator=torch.Generator().manual_seed(5)
+    )
     steps = round(t_final / case.dt)
     grid = np.arange(steps + 1) * case.dt
     # the NumPy field is the same closed loop (checked here at the sampled states)
@@ -328,13 +449,29 @@ def bench_researcher(case: Case, pairs: int, baseline_pairs: int, t_final: float
 
     # ours: all pairs at once
     def ours():
-        return simulate_pairs(case.system, case.controller, ps.x.to(device), ps.x_prime.to(device),
-                              ps.v_hat.to(device), ps.v_hat_prime.to(device), t_final=t_final, dt=case.dt,
-                              progress=False)
+        return simulate_pairs(
+            case.system,
+            case.controller,
+            ps.x.to(device),
+            ps.x_prime.to(device),
+            ps.v_hat.to(device),
+            ps.v_hat_prime.to(device),
+            t_final=t_final,
+            dt=case.dt,
+            progress=False,
+        )
 
-    simulate_pairs(case.system, case.controller, ps.x[:4].to(device), ps.x_prime[:4].to(device),
-                   ps.v_hat[:4].to(device), ps.v_hat_prime[:4].to(device), t_final=5 * case.dt, dt=case.dt,
-                   progress=False)  # warm-up
+    simulate_pairs(
+        case.system,
+        case.controller,
+        ps.x[:4].to(device),
+        ps.x_prime[:4].to(device),
+        ps.v_hat[:4].to(device),
+        ps.v_hat_prime[:4].to(device),
+        t_final=5 * case.dt,
+        dt=case.dt,
+        progress=False,
+    )  # warm-up
     _sync(device)
     t0 = time.perf_counter()
     sim = ours()
@@ -351,8 +488,10 @@ def bench_researcher(case: Case, pairs: int, baseline_pairs: int, t_final: float
         times, clos = [], []
         for p in chosen:
             t0 = time.perf_counter()
-            sol = [solve_ivp(loop.rhs(v.numpy()), (0.0, t_final), x0.numpy(), method="RK45", t_eval=grid, **tol)
-                   for x0, v in ((ps.x[p], ps.v_hat[p]), (ps.x_prime[p], ps.v_hat_prime[p]))]
+            sol = [
+                solve_ivp(loop.rhs(v.numpy()), (0.0, t_final), x0.numpy(), method="RK45", t_eval=grid, **tol)
+                for x0, v in ((ps.x[p], ps.v_hat[p]), (ps.x_prime[p], ps.v_hat_prime[p]))
+            ]
             times.append(time.perf_counter() - t0)
             za, zb = loop.phi(sol[0].y.T), loop.phi(sol[1].y.T)
             clos.append(np.linalg.norm(za - zb, axis=-1))
@@ -360,39 +499,59 @@ def bench_researcher(case: Case, pairs: int, baseline_pairs: int, t_final: float
     ref_clos = results["tight"][1]
 
     def closeness_error(curves):
-        return max(float(np.abs(c - r).max() / max(np.abs(r).max(), 1e-300)) for c, r in zip(curves, ref_clos))
+        pairs_ = zip(curves, ref_clos, strict=True)
+        return max(float(np.abs(c - r).max() / max(np.abs(r).max(), 1e-300)) for c, r in pairs_)
 
     err_ours = closeness_error([clos_ours[:, p] for p in chosen])
     err_default = closeness_error(results["default"][1])
     rate_ours = pairs / t_ours
     rows = []
-    horizon = "paper horizon" if abs(t_final - case.t_final) < 1e-12 else f"t_final = {t_final:g} of {case.t_final:g}"
-    for label, err_base, note in (("rtol=1e-10, atol=1e-12", 0.0, ", the reference"),
-                                  ("SciPy defaults", err_default, "")):
+    horizon = (
+        "paper horizon"
+        if abs(t_final - case.t_final) < 1e-12
+        else f"t_final = {t_final:g} of {case.t_final:g}"
+    )
+    for label, err_base, note in (
+        ("rtol=1e-10, atol=1e-12", 0.0, ", the reference"),
+        ("SciPy defaults", err_default, ""),
+    ):
         key = "tight" if label.startswith("rtol") else "default"
         rate_base = 1.0 / results[key][0]
         ratio = rate_ours / rate_base
         met = ratio >= 100.0 if key == "tight" else True
-        rows.append(Row(
-            "3 researcher loop", f"{case.name}, {pairs:,} pairs vs {len(chosen)} pairs one by one, {horizon}",
-            f"{rate_ours:.3g} pairs/s (closeness err {err_ours:.1e})",
-            f"solve_ivp RK45 {label} + sklearn: {rate_base:.3g} pairs/s (closeness err {err_base:.1e}{note})",
-            ratio, "≥ 100× pairs/s at matched accuracy" if key == "tight" else "(beside it)", met,
-            f"NumPy field = ours to {field_diff:.0e}",
-            {"ours_pairs_per_s": rate_ours, "baseline_pairs_per_s": rate_base, "ours_closeness_error": err_ours,
-             "baseline_closeness_error": err_base, "pairs_timed_baseline": chosen, "t_final": t_final,
-             "field_rel_diff": field_diff}))
+        rows.append(
+            Row(
+                "3 researcher loop",
+                f"{case.name}, {pairs:,} pairs vs {len(chosen)} pairs one by one, {horizon}",
+                f"{rate_ours:.3g} pairs/s (closeness err {err_ours:.1e})",
+                f"solve_ivp RK45 {label} + sklearn: {rate_base:.3g} pairs/s "
+                f"(closeness err {err_base:.1e}{note})",
+                ratio,
+                "≥ 100× pairs/s at matched accuracy" if key == "tight" else "(beside it)",
+                met,
+                f"NumPy field = ours to {field_diff:.0e}",
+                {
+                    "ours_pairs_per_s": rate_ours,
+                    "baseline_pairs_per_s": rate_base,
+                    "ours_closeness_error": err_ours,
+                    "baseline_closeness_error": err_base,
+                    "pairs_timed_baseline": chosen,
+                    "t_final": t_final,
+                    "field_rel_diff": field_diff,
+                },
+            )
+        )
     return rows
 
 
-# ---------------------------------------------------------------------------------------------------- (4) limit
+# -------------------------------------------------------------------------------- (4) limit
 def bench_limit(case: Case, B: int, device: torch.device, repeats: int) -> Row:
     x = case.states(B).to(device)
     field_fn = case.controller.closed_loop(case.v_hat)
     t_rhs, _ = timed(lambda: field_fn(0.0, x), device, repeats=repeats)
     bare = []
     for i, gp in case.gps.items():
-        n, N, D = gp.num_outputs, gp.num_train, gp.input_dim
+        n, N = gp.num_outputs, gp.num_train
         xi = case.system.nu(x, i).expand(n, -1, -1).contiguous()
         Xt = gp.train_x.T.expand(n, -1, -1).contiguous()
         buf = torch.empty(n, B, N, dtype=DT, device=device)
@@ -405,14 +564,20 @@ def bench_limit(case: Case, B: int, device: torch.device, repeats: int) -> Row:
     t_bare = sum(bare)
     ratio = t_rhs / t_bare
     sizes = ", ".join(f"f_{i}: {gp.num_outputs}x{B:,}x{gp.num_train}" for i, gp in case.gps.items())
-    return Row("4 distance to the limit", f"{case.name}, one closed-loop RHS, B = {B:,}", _ms(t_rhs),
-               f"bare exp + GEMM {_ms(t_bare)} ({sizes})", ratio,
-               "RHS / bare ≤ 4× at B = 20,000" if B == 20000 else "(RHS / bare)",
-               ratio <= 4.0 or B != 20000, "bare: into preallocated buffers",
-               {"rhs_s": t_rhs, "bare_s": t_bare})
+    return Row(
+        "4 distance to the limit",
+        f"{case.name}, one closed-loop RHS, B = {B:,}",
+        _ms(t_rhs),
+        f"bare exp + GEMM {_ms(t_bare)} ({sizes})",
+        ratio,
+        "RHS / bare ≤ 4× at B = 20,000" if B == 20000 else "(RHS / bare)",
+        ratio <= 4.0 or B != 20000,
+        "bare: into preallocated buffers",
+        {"rhs_s": t_rhs, "bare_s": t_bare},
+    )
 
 
-# ---------------------------------------------------------------------------------------------------- (5) scale
+# -------------------------------------------------------------------------------- (5) scale
 _RSS_WRAPPER = (
     "import json, resource, subprocess, sys, time\n"
     "t0 = time.perf_counter(); r = subprocess.run(sys.argv[1:]); wall = time.perf_counter() - t0\n"
@@ -424,62 +589,100 @@ _RSS_WRAPPER = (
 def run_cli(overrides: list[str], tmp: Path, threads: int, device: str) -> dict:
     """One ``isps-torch run configs/manipulator_auto.yaml`` in a subprocess: wall time, peak RSS, timings."""
     out = tmp / f"run{len(list(tmp.iterdir()))}"
-    cli = [sys.executable, "-m", "isps_torch.cli", "run", str(ROOT / "configs" / "manipulator_auto.yaml"),
-           "--set", f"output.dir={out}", "--set", f"threads={threads}", "--set", f"device={device}", "--no-progress"]
+    cli = [
+        sys.executable,
+        "-m",
+        "isps_torch.cli",
+        "run",
+        str(ROOT / "configs" / "manipulator_auto.yaml"),
+        "--set",
+        f"output.dir={out}",
+        "--set",
+        f"threads={threads}",
+        "--set",
+        f"device={device}",
+        "--no-progress",
+    ]
     for o in overrides:
         cli += ["--set", o]
-    proc = subprocess.run([sys.executable, "-c", _RSS_WRAPPER, *cli], capture_output=True, text=True, cwd=ROOT)
+    proc = subprocess.run(
+        [sys.executable, "-c", _RSS_WRAPPER, *cli], capture_output=True, text=True, cwd=ROOT
+    )
     line = [ln for ln in proc.stdout.splitlines() if ln.startswith("RSS_JSON ")]
     if not line:
         raise RuntimeError(f"scale run failed to report: {proc.stderr[-2000:]}")
     info = json.loads(line[-1].split(" ", 1)[1])
     if info["rc"] != 0:
-        raise RuntimeError(f"isps-torch run {' '.join(overrides)} failed (rc {info['rc']}): {proc.stderr[-3000:]}")
+        raise RuntimeError(
+            f"isps-torch run {' '.join(overrides)} failed (rc {info['rc']}): {proc.stderr[-3000:]}"
+        )
     metrics = json.loads(next(out.glob("*/metrics.json")).read_text())
     info["timings_s"] = metrics["timings_s"]
     info["pairs"] = metrics["pairs"]
     info["status_counts"] = metrics["status_counts"]
     info["command"] = "isps-torch run configs/manipulator_auto.yaml " + " ".join(
-        f"--set {o}" for o in [f"threads={threads}", f"device={device}", *overrides])
+        f"--set {o}" for o in [f"threads={threads}", f"device={device}", *overrides]
+    )
     return info
 
 
 def bench_scale(quick: bool, threads: int, device: str) -> tuple[list[Row], list[dict]]:
     if quick:
-        side = ["gp.restarts=1", "gp.max_iter=30", "bounds.samples=20000", "bounds.rho_bar.starts=256",
-                "bounds.rho_bar.ascent_steps=10", "controller.lipschitz.samples=256",
-                "controller.lipschitz.ascent_steps=5", "sim.t_final=0.5"]
-        mode = "t_final = 0.5 (50 of 2,000 steps), side stages shrunk"
+        paper = (
+            "{2: {signal_std: [178.0, 287.0], "
+            "lengthscales: [[2.11, 0.516, 190.0, 356.0], [2.28, 0.494, 142.0, 458.0]]}}"
+        )
+        side = [
+            f"gp.hyperparameters={paper}",
+            "bounds.samples=20000",
+            "bounds.rho_bar.starts=256",
+            "bounds.rho_bar.ascent_steps=10",
+            "controller.lipschitz.samples=256",
+            "controller.lipschitz.ascent_steps=5",
+            "sim.t_final=0.5",
+        ]
+        mode = "t_final = 0.5 (50 of 2,000 steps), paper kernel (no fit), side stages shrunk"
     else:
-        side = ["gp.restarts=1"]
-        mode = "paper horizon (2,000 steps), gp.restarts = 1"
+        side = ["gp.restarts=1", "gp.max_iter=50"]
+        mode = "paper horizon (2,000 steps), fitted (1 restart, 50 iterations)"
     runs = [(p, 400) for p in (100, 1000, 10000)] + [(1000, n) for n in (100, 1600)]
-    if not quick:
-        runs = [(p, 400) for p in (100, 1000, 10000)] + [(1000, n) for n in (100, 1600)]
     infos = []
     with tempfile.TemporaryDirectory(prefix="isps_bench_") as tmp:
         for pairs, samples in runs:
-            info = run_cli([f"sim.pairs={pairs}", f"data.samples={samples}", *side], Path(tmp), threads, device)
+            info = run_cli(
+                [f"sim.pairs={pairs}", f"data.samples={samples}", *side], Path(tmp), threads, device
+            )
             info.update(sampled_pairs=pairs, samples=samples)
             infos.append(info)
-            print(f"  scale: {pairs} pairs, N = {samples}: {info['wall_s']:.1f} s, "
-                  f"{info['maxrss_kb'] / 2**20:.2f} GiB", file=sys.stderr, flush=True)
+            print(
+                f"  scale: {pairs} pairs, N = {samples}: {info['wall_s']:.1f} s, "
+                f"{info['maxrss_kb'] / 2**20:.2f} GiB",
+                file=sys.stderr,
+                flush=True,
+            )
     rows = []
     for info in infos:
         gib = info["maxrss_kb"] / 2**20
         big = info["sampled_pairs"] == 10000
         t = info["timings_s"]
-        rows.append(Row(
-            "5 scale", f"manipulator_auto, {info['sampled_pairs']:,} pairs, N = {info['samples']}, {mode}",
-            f"wall {info['wall_s']:.1f} s (simulation {t.get('simulation', float('nan')):.1f} s, "
-            f"GP fit {t.get('gp_fit', float('nan')):.1f} s), peak RSS {gib:.2f} GiB",
-            "4 GiB limit" if big else "-", gib / 4.0 if big else float("nan"),
-            "completes within 4 GiB" if big else "(growth)", gib <= 4.0 if big else True,
-            f"statuses {info['status_counts'].get('pairs', info['status_counts'])}", info))
+        rows.append(
+            Row(
+                "5 scale",
+                f"manipulator_auto, {info['sampled_pairs']:,} pairs, N = {info['samples']}, {mode}",
+                f"wall {info['wall_s']:.1f} s (simulation {t.get('simulation', float('nan')):.1f} s, "
+                f"GP fit {t.get('gp_fit', float('nan')):.1f} s), peak RSS {gib:.2f} GiB",
+                "4 GiB limit" if big else "-",
+                gib / 4.0 if big else float("nan"),
+                "completes within 4 GiB" if big else "(growth)",
+                gib <= 4.0 if big else True,
+                f"statuses {info['status_counts'].get('pairs', info['status_counts'])}",
+                info,
+            )
+        )
     return rows, infos
 
 
-# ---------------------------------------------------------------------------------------------------- main
+# -------------------------------------------------------------------------------- main
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="short horizons (about 3 minutes on 2 cores)")
@@ -495,8 +698,11 @@ def main(argv: list[str] | None = None) -> int:
     sys.path.insert(0, str(ROOT))
     t_start = time.perf_counter()
     info = machine_info(device, args.threads)
-    print(f"machine: {info['cpu']}, {info['cores']} cores, torch {torch.__version__}, {args.threads} thread(s), "
-          f"device {device}", file=sys.stderr)
+    print(
+        f"machine: {info['cpu']}, {info['cores']} cores, torch {torch.__version__}, "
+        f"{args.threads} thread(s), device {device}",
+        file=sys.stderr,
+    )
     q = args.quick
     repeats = 3 if q else 5
     rows: list[Row] = []
@@ -514,8 +720,9 @@ def main(argv: list[str] | None = None) -> int:
         for name in ("manipulator", "maglev"):
             full = round(cases[name].t_final / cases[name].dt)
             for B in (2000, 20000):
-                steps = 10 if q else (full if B == 2000 else full // 10)
-                log(bench_integrator(cases[name], B, steps, device, 2 if q or B == 20000 else 1))
+                steps = (10 if B == 2000 else 4) if q else (full // 4 if B == 2000 else full // 20)
+                log(bench_integrator(cases[name], B, steps, device, (7 if B == 2000 else 5) if q else 2))
+        log(bench_integrator_overhead(20000, 200 if q else 2000, device, 5))
     if "3" in args.only:
         for row in bench_researcher(cases["manipulator"], 1000, 2 if q else 3, 2.0 if q else 20.0, device):
             log(row)
@@ -528,18 +735,33 @@ def main(argv: list[str] | None = None) -> int:
         scale_rows, scale_infos = bench_scale(q, args.threads, args.device)
         rows.extend(scale_rows)
 
-    header = ["| item | workload | ours | baseline | ratio | target | met? | notes |",
-              "|---|---|---|---|---|---|---|---|"]
+    header = [
+        "| item | workload | ours | baseline | ratio | target | met? | notes |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
     table = "\n".join(header + [r.markdown() for r in rows])
     total = time.perf_counter() - t_start
     cmd = "python benchmarks/run_benchmarks.py " + " ".join(argv if argv is not None else sys.argv[1:])
-    print(f"\n{table}\n\nCommand: `{cmd.strip()}`; machine: {info['cpu']}, {info['cores']} cores, torch "
-          f"{torch.__version__}, {args.threads} thread(s), device {device}; total {total:.0f} s.")
+    print(
+        f"\n{table}\n\nCommand: `{cmd.strip()}`; machine: {info['cpu']}, {info['cores']} cores, torch "
+        f"{torch.__version__}, {args.threads} thread(s), device {device}; total {total:.0f} s."
+    )
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps({"command": cmd.strip(), "quick": q, "machine": info, "total_s": total,
-                               "rows": [asdict(r) for r in rows], "table_markdown": table}, indent=2,
-                              default=str))
+    out.write_text(
+        json.dumps(
+            {
+                "command": cmd.strip(),
+                "quick": q,
+                "machine": info,
+                "total_s": total,
+                "rows": [asdict(r) for r in rows],
+                "table_markdown": table,
+            },
+            indent=2,
+            default=str,
+        )
+    )
     print(f"wrote {out}", file=sys.stderr)
     return 0
 

@@ -6,16 +6,16 @@
   dense formula, orders 0-3.
 * ``BacksteppingController(derivatives="taylor")`` (what ``"auto"`` picks with GP means) against the jvp tower
   (``"forward"``, ``"reverse"``): ``u``, ``zeta``, the Lie-derivative table, gradients and ``torch.func``
-  Jacobians, for maglev and the manipulator with GP means and for an ``h = 4``, ``n = 2`` chain mixing GP means,
-  known functions, ``None`` and a model with ``mean_jet`` only; and a short closed-loop simulation.
+  Jacobians, for maglev and the manipulator with GP means and for an ``h = 4``, ``n = 2`` chain mixing GP
+  means, known functions, ``None`` and a model with ``mean_jet`` only; and a short closed-loop simulation.
 
 Tolerances. Two summation orders of ``mu(x) = sum_k w_k k(x, X_k)`` differ by round-off of the size of its
-terms, ``S(x) = sum_k |w_k| k(x, X_k)``, which is about ``|mu|`` for a well-conditioned GP but ``1e5 |mu|`` and
-more for an ill-conditioned one (near-duplicate data, long lengthscales, e.g. the case-study kernels): the dense
-reference formula itself is only that accurate. So a value passes at ``1e-12 |ref| + 1e-14 S`` (``S`` of the
-same derivative order, from the recursion with absolute values), which is ``1e-12`` relative for the
-well-conditioned GPs (a relative error of ``1e-11`` anywhere in the fast paths fails these tests) and a few
-hundred ulps of the terms for the case-study kernels.
+terms, ``S(x) = sum_k |w_k| k(x, X_k)``, which is about ``|mu|`` for a well-conditioned GP but ``1e5 |mu|``
+and more for an ill-conditioned one (near-duplicate data, long lengthscales, e.g. the case-study kernels): the
+dense reference formula itself is only that accurate. So a value passes at ``1e-12 |ref| + 1e-14 S`` (``S`` of
+the same derivative order, from the recursion with absolute values), which is ``1e-12`` relative for the well-
+conditioned GPs (a relative error of ``1e-11`` anywhere in the fast paths fails these tests) and a few hundred
+ulps of the terms for the case-study kernels.
 """
 
 from __future__ import annotations
@@ -24,6 +24,8 @@ import math
 
 import pytest
 import torch
+from conftest import assert_allclose
+from problems import nonlinear_chain
 from torch.func import jacrev, jvp, vmap
 
 from isps_torch import BacksteppingController, maglev_system, manipulator_system
@@ -32,9 +34,6 @@ from isps_torch.data import collect_data
 from isps_torch.gp import PAPER_HYPERPARAMETERS, ExactPosterior, GPHyperparameters
 from isps_torch.gp import posterior as posterior_module
 from isps_torch.sim import simulate_pairs
-
-from conftest import assert_allclose
-from problems import nonlinear_chain
 
 DT = torch.float64
 RTOL = 1e-12  # relative to the value
@@ -84,7 +83,8 @@ def _jet_scales(post: ExactPosterior, derivs: list[torch.Tensor]) -> list[torch.
     z0 = (derivs[0][:, None, None, :] - post.train_x[None, None]) / ls  # (M, n, N, D)
     z = [z0] + [(d[:, None, None, :] / ls).expand_as(z0) for d in derivs[1:]]
     s = [None] + [
-        -0.5 * sum(math.comb(j, q) * (z[q] * z[j - q]).sum(-1) for q in range(j + 1)) for j in range(1, len(z))
+        -0.5 * sum(math.comb(j, q) * (z[q] * z[j - q]).sum(-1) for q in range(j + 1))
+        for j in range(1, len(z))
     ]
     e = [_dense_terms(post, derivs[0]).abs()]
     for a in range(1, len(z)):
@@ -93,7 +93,7 @@ def _jet_scales(post: ExactPosterior, derivs: list[torch.Tensor]) -> list[torch.
 
 
 def _curve_reference(f, derivs: list[torch.Tensor]) -> list[torch.Tensor]:
-    """``d^a/dt^a f(p(t))`` at 0, ``p(t) = sum_a derivs[a] t^a / a!``, by nested ``torch.func.jvp`` in ``t``."""
+    """``d^a/dt^a f(p(t))`` at 0, ``p(t) = sum_a derivs[a] t^a / a!``, by nested ``torch.func.jvp`` in t."""
     order = len(derivs) - 1
 
     def path(t):
@@ -183,7 +183,9 @@ def test_mean_jet_equals_nested_jvp_of_the_dense_formula(which, order, gen):
         tol = RTOL * ref[a].abs() + STOL * scales[a]
         for name, got in (("fast", fast[a]), ("differentiable", diff[a].detach())):
             err = (got - ref[a]).abs()
-            assert bool((err <= tol).all()), f"{which} order {a} {name}: max err/tol {float((err / tol).max()):.3g}"
+            assert bool((err <= tol).all()), (
+                f"{which} order {a} {name}: max err/tol {float((err / tol).max()):.3g}"
+            )
     # the directional derivative: mean_jet([x, v])[1] == jvp(mean)
     if order >= 1:
         _, jv = jvp(post.mean, (q,), (derivs[1],))
@@ -213,7 +215,8 @@ def test_partial_jet_completes_to_the_full_jet_and_stays_differentiable(gen):
 def _case_models(system, hps: dict[int, GPHyperparameters], samples: int):
     data = collect_data(system, samples=samples, noise_std=0.01, generator=torch.Generator().manual_seed(1))
     return [
-        ExactPosterior.from_data(data[i].inputs, data[i].targets, hps[i]) if system.unknown[i - 1]
+        ExactPosterior.from_data(data[i].inputs, data[i].targets, hps[i])
+        if system.unknown[i - 1]
         else system.drifts[i - 1]
         for i in range(1, system.h + 1)
     ]
@@ -248,7 +251,12 @@ def _chain_models(system, gen, *, mixed: bool = False):
     (wrapped to offer ``mean_jet`` only), the true ``f_3``, ``mu_4 = None``. ``mixed``: the true ``f_1``
     (nested-jvp fallback to order 3), GP means for ``f_2`` (jet-only) and ``f_3``, the true ``f_4``."""
     if mixed:
-        return [system.drifts[0], _JetOnly(_chain_gp(system, 2, gen)), _chain_gp(system, 3, gen), system.drifts[3]]
+        return [
+            system.drifts[0],
+            _JetOnly(_chain_gp(system, 2, gen)),
+            _chain_gp(system, 3, gen),
+            system.drifts[3],
+        ]
     return [_chain_gp(system, 1, gen), _JetOnly(_chain_gp(system, 2, gen)), system.drifts[2], None]
 
 
@@ -258,7 +266,14 @@ def _well_conditioned(dim: int, n: int) -> GPHyperparameters:
     )
 
 
-CASES = ["maglev", "maglev_paper_kernel", "manipulator", "manipulator_paper_kernel", "chain_h4_n2", "chain_mixed"]
+CASES = [
+    "maglev",
+    "maglev_paper_kernel",
+    "manipulator",
+    "manipulator_paper_kernel",
+    "chain_h4_n2",
+    "chain_mixed",
+]
 
 
 def _case(name: str, gen: torch.Generator):
@@ -276,12 +291,22 @@ def _case(name: str, gen: torch.Generator):
     if name.startswith("manipulator"):
         man = manipulator_system()
         hp = _well_conditioned(4, 2) if name == "manipulator" else PAPER_HYPERPARAMETERS["manipulator_f2"]
-        return (man, _case_models(man, {2: hp}, 400), [1.6, 3.5], man.sample_uniform(40, generator=gen),
-                torch.tensor([-1.0, 2.0], dtype=DT))
+        return (
+            man,
+            _case_models(man, {2: hp}, 400),
+            [1.6, 3.5],
+            man.sample_uniform(40, generator=gen),
+            torch.tensor([-1.0, 2.0], dtype=DT),
+        )
     chain = nonlinear_chain()
     models = _chain_models(chain, gen, mixed=name == "chain_mixed")
-    return (chain, models, [2.0, 3.0, 4.0, 5.0], chain.sample_uniform(24, generator=gen),
-            torch.tensor([0.5, -0.5], dtype=DT))
+    return (
+        chain,
+        models,
+        [2.0, 3.0, 4.0, 5.0],
+        chain.sample_uniform(24, generator=gen),
+        torch.tensor([0.5, -0.5], dtype=DT),
+    )
 
 
 def _gp_scale(models, system, x: torch.Tensor) -> float:
@@ -295,14 +320,16 @@ def _gp_scale(models, system, x: torch.Tensor) -> float:
 
 
 def _atol(ref: torch.Tensor, scale: float, order: int = 0) -> float:
-    """``1e-12 max|ref|`` plus round-off of the GP means' terms (``S``, times ``10^order`` for derivatives)."""
+    """``1e-12 max|ref|`` plus round-off of the GP means' terms (``S``, ``10^order`` more for derivatives)."""
     return RTOL * float(ref.abs().max()) + STOL * scale * 10.0**order
 
 
 def test_auto_picks_taylor_with_gp_means_and_keeps_the_jvp_tower_otherwise():
     mag = maglev_system()
     x = torch.tensor([[1.5, 0.5, 7.0]], dtype=DT)
-    gp_ctrl = BacksteppingController(mag, _case_models(mag, {2: _hp(2, 1), 3: _hp(3, 1)}, 30), [1.5, 3.0, 12.0])
+    gp_ctrl = BacksteppingController(
+        mag, _case_models(mag, {2: _hp(2, 1), 3: _hp(3, 1)}, 30), [1.5, 3.0, 12.0]
+    )
     assert gp_ctrl._mode_for(x) == "taylor"
     exact = BacksteppingController.exact(mag, [1.5, 3.0, 12.0])
     assert exact._mode_for(x) == "reverse" and exact._mode_for(x.expand(600, 3)) == "forward"
@@ -314,7 +341,10 @@ def test_auto_picks_taylor_with_gp_means_and_keeps_the_jvp_tower_otherwise():
 def test_taylor_tower_equals_the_jvp_tower(name, gen):
     system, models, gains, x, v = _case(name, gen)
     h = system.h
-    ctrls = {m: BacksteppingController(system, models, gains, derivatives=m) for m in ("taylor", "forward", "reverse")}
+    ctrls = {
+        m: BacksteppingController(system, models, gains, derivatives=m)
+        for m in ("taylor", "forward", "reverse")
+    }
     scale = _gp_scale(models, system, x)
     ref = ctrls["forward"]
     needs = [h - i for i in range(1, h)] + [0]
@@ -357,8 +387,16 @@ def test_closed_loop_simulation_is_the_same_with_the_taylor_tower(gen):
     pairs = x[:8]
     partners = (pairs + 0.01 * torch.randn(pairs.shape, generator=gen, dtype=DT)).clamp_min(0.5)
     sims = {
-        m: simulate_pairs(system, BacksteppingController(system, models, gains, derivatives=m), pairs, partners,
-                          v, t_final=0.05, dt=5e-3, progress=False)
+        m: simulate_pairs(
+            system,
+            BacksteppingController(system, models, gains, derivatives=m),
+            pairs,
+            partners,
+            v,
+            t_final=0.05,
+            dt=5e-3,
+            progress=False,
+        )
         for m in ("taylor", "forward")
     }
     a, b = sims["taylor"], sims["forward"]
@@ -368,3 +406,21 @@ def test_closed_loop_simulation_is_the_same_with_the_taylor_tower(gen):
     scale = _gp_scale(models, system, pairs)
     assert_allclose(a.closeness[ok], b.closeness[ok], atol=_atol(b.closeness[ok], scale, 3), msg="closeness")
     assert_allclose(a.last_state, b.last_state, atol=_atol(b.last_state, scale, 3), msg="states")
+
+
+@pytest.mark.gpu
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+def test_fast_paths_on_cuda_equal_the_cpu(gen):
+    system, models, gains, x, v = _case("maglev", gen)
+    post = models[2]
+    derivs = [system.nu(x, 3), torch.randn(x.shape, generator=gen, dtype=DT)]
+    cpu_mean, cpu_jet = post.mean(derivs[0]), post.mean_jet(derivs)
+    ctrl = BacksteppingController(system, models, gains)
+    cpu_u, cpu_z = ctrl(x, v), ctrl.transform(x)
+    ctrl.to("cuda")
+    xc, vc = x.cuda(), v.cuda()
+    assert_allclose(post.mean(derivs[0].cuda()).cpu(), cpu_mean, rtol=1e-12, atol=1e-12)
+    for got, ref in zip(post.mean_jet([d.cuda() for d in derivs]), cpu_jet, strict=True):
+        assert_allclose(got.cpu(), ref, rtol=1e-12, atol=1e-12)
+    assert_allclose(ctrl(xc, vc).cpu(), cpu_u, atol=_atol(cpu_u, _gp_scale(models, system, x), system.h))
+    assert_allclose(ctrl.transform(xc).cpu(), cpu_z, atol=_atol(cpu_z, _gp_scale(models, system, x), 2))

@@ -389,7 +389,11 @@ class BacksteppingController(nn.Module):
         # highest: the jet opened at order a - 1 gives mu^(a) from nu^(a) alone.
         open_jets: dict[int, object] = {}
         constant: set[int] = set()  # models seen not to depend on their input (all derivatives 0)
-        plain = not (_inside_functorch(x) or (torch.is_grad_enabled() and self._tracks_grad(x)))
+        plain = not (
+            _inside_functorch(x)
+            or _fwad.unpack_dual(x).tangent is not None
+            or (torch.is_grad_enabled() and self._tracks_grad(x))
+        )
         for a in range(max(R) + 1):
             for i in range(1, h + 1):
                 if R[i - 1] < a:

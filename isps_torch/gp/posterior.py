@@ -62,10 +62,10 @@ except ImportError:  # pragma: no cover - older/newer torch: assume a transform 
         return True
 
 
-#: Elements (``n x rows x N``) of one block of the fast, no-grad path on the CPU: 2**16 float64 = 512 KiB,
+#: Elements (``n x rows x N``) of one block of the fast, no-grad path on the CPU: 2**17 float64 = 1 MiB,
 #: which stays in a core's L2 cache from the GEMM through ``exp`` to the mat-vec (measured fastest at
-#: 2**15-2**17 on a 2 MiB-L2 Xeon; the result does not depend on it).
-CPU_CHUNK_ELEMENTS = 2**16
+#: 2**16-2**17 on a 2 MiB-L2 Xeon; the result does not depend on it).
+CPU_CHUNK_ELEMENTS = 2**17
 #: The same on other devices (CUDA): in effect the whole batch at once, bounded for memory.
 DEVICE_CHUNK_ELEMENTS = 2**27
 
@@ -159,7 +159,6 @@ class ExactPosterior(torch.nn.Module):
         self.count_negative = True
         self._scaled_key: tuple | None = None
         self._scaled_value: _Scaled | None = None
-        self._workspace: Tensor | None = None
 
     # ------------------------------------------------------------------ constructors
     @classmethod
@@ -417,10 +416,7 @@ class ExactPosterior(torch.nn.Module):
         budget = CPU_CHUNK_ELEMENTS if rows[0].device.type == "cpu" else DEVICE_CHUNK_ELEMENTS
         slots = 2 * L + 1  # E^(0..L) and s^(1..L)
         chunk = max(1, min(M, budget // max(1, n * N * slots)))
-        ws = self._workspace
-        need = slots * n * chunk * N
-        if ws is None or ws.numel() < need or ws.dtype != rows[0].dtype or ws.device != rows[0].device:
-            ws = self._workspace = rows[0].new_empty(need)
+        ws = rows[0].new_empty(slots * n * chunk * N)  # per call (as fast as reusing one; thread-safe)
         g = [rows[0].new_empty(n, M, right.shape[-1]) for _ in range(L + 1)]
         for start in range(0, M, chunk):
             stop = min(start + chunk, M)

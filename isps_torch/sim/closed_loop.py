@@ -294,13 +294,16 @@ def _simulate_chunk(
     box_atol: float,
     stop_on_exit: bool,
     pbar,
+    closeness: Tensor,
 ) -> _ChunkResult:
+    """``closeness``: the ``(steps + 1, m)`` view of the result it fills in place (NaN where never written);
+    written directly so that ``P`` pairs never hold two ``(T, P)`` closeness arrays at once."""
     m, d = xa.shape
     device = xa.device
     n = system.n
     # (2m, d): the current state of each trajectory (a rows, then b rows); a frozen row keeps its last state
     x = torch.cat([xa, xb], dim=0).detach().clone()
-    closeness = torch.full((steps + 1, m), math.nan, dtype=torch.float64, device=device)
+    closeness.fill_(math.nan)
     states = torch.full((len(keep), record_local.shape[0], 2, d), math.nan, dtype=x.dtype, device=device)
     rec_rows = torch.stack([record_local, record_local + m], dim=-1)  # (k, 2)
 
@@ -541,9 +544,9 @@ def simulate_pairs(
                 box_atol=float(box_atol),
                 stop_on_exit=stop_on_exit,
                 pbar=pbar,
+                closeness=closeness[:, s:e],
             )
             m = e - s
-            closeness[:, s:e] = res.closeness
             exit_step[:, s:e] = res.exit_step.reshape(2, m)
             nonfinite_step[:, s:e] = res.nonfinite_step.reshape(2, m)
             dv_inf[s:e] = res.dv_inf
