@@ -33,38 +33,70 @@ def main(small: bool = False, out_dir: str | None = None) -> dict:
         name="custom_chain",
     )
     # 2. data and exact GPs (fitted by L-BFGS-B)
-    data = ip.collect_data(plant, source="uniform", samples=60 if small else 200, noise_std=0.01, generator=gen)
-    gps = {i: ip.fit_gp(d.inputs, d.targets, noise_std=0.01, restarts=1 if small else 3, progress=False)
-           for i, d in data.subsystems.items()}
+    data = ip.collect_data(
+        plant, source="uniform", samples=60 if small else 200, noise_std=0.01, generator=gen
+    )
+    gps = {
+        i: ip.fit_gp(d.inputs, d.targets, noise_std=0.01, restarts=1 if small else 3, progress=False)
+        for i, d in data.subsystems.items()
+    }
     # 3. error bounds: rho_bar, then the Monte Carlo inverse at a target probability
-    rho = {i: ip.max_posterior_std(gp.posterior, *plant.subsystem_box(i), starts=256, ascent_steps=20).norm
-           for i, gp in gps.items()}
+    rho = {
+        i: ip.max_posterior_std(gp.posterior, *plant.subsystem_box(i), starts=256, ascent_steps=20).norm
+        for i, gp in gps.items()
+    }
     means = {i: gp.posterior for i, gp in gps.items()}
-    inv = ip.monte_carlo_inverse(plant, means, rho, target=0.95, samples=5_000 if small else 50_000, generator=gen)
+    inv = ip.monte_carlo_inverse(
+        plant, means, rho, target=0.95, samples=5_000 if small else 50_000, generator=gen
+    )
     # 4. controller with automatic gains, and the certificate
     models = [plant.drifts[0], gps[2].posterior, gps[3].posterior]
     auto = ip.auto_gains(plant, models, samples=256 if small else 2048, ascent_steps=10 if small else 30)
     ctrl = ip.BacksteppingController(plant, models, auto.gains)
     bounds = [None, inv.error_bounds[2], inv.error_bounds[3]]
-    cert = ip.compute_certificate(auto.gains, auto.lipschitz, bounds, probability=inv.result.lower,
-                                  probability_source="Monte Carlo inverse (Clopper-Pearson lower limit)")
+    cert = ip.compute_certificate(
+        auto.gains,
+        auto.lipschitz,
+        bounds,
+        probability=inv.result.lower,
+        probability_source="Monte Carlo inverse (Clopper-Pearson lower limit)",
+    )
     # 5. simulate sampled pairs and count how often each bound is exceeded
-    pairs = ip.sample_pairs(plant, count=30 if small else 500, v_hat=torch.zeros(1, dtype=torch.float64),
-                            generator=gen)
-    sim = ip.simulate_pairs(plant, ctrl, pairs.x, pairs.x_prime, pairs.v_hat + 0.3, pairs.v_hat_prime + 0.3,
-                            t_final=2.0 if small else 10.0, dt=0.01, progress=False)
+    pairs = ip.sample_pairs(
+        plant, count=30 if small else 500, v_hat=torch.zeros(1, dtype=torch.float64), generator=gen
+    )
+    sim = ip.simulate_pairs(
+        plant,
+        ctrl,
+        pairs.x,
+        pairs.x_prime,
+        pairs.v_hat + 0.3,
+        pairs.v_hat_prime + 0.3,
+        t_final=2.0 if small else 10.0,
+        dt=0.01,
+        progress=False,
+    )
     paper = cert.bound_paper(sim.d0, sim.t, sim.dv_inf)
     corrected = cert.bound_corrected(sim.d0, sim.t, sim.dv_inf)
     ok = sim.ok_mask
-    exceeded = {name: int(((sim.closeness > b * (1 + 1e-9) + 1e-12).any(0) & ok).sum())
-                for name, b in (("paper", paper), ("corrected", corrected))}
+    exceeded = {
+        name: int(((sim.closeness > b * (1 + 1e-9) + 1e-12).any(0) & ok).sum())
+        for name, b in (("paper", paper), ("corrected", corrected))
+    }
     # 6. log to TensorBoard
     log_dir = Path(out_dir or tempfile.mkdtemp()) / "tb"
     with ip.TensorBoardLogger(log_dir) as tb:
         tb.log_closeness(sim.t, sim.closeness, paper, corrected, mask=ok)
-    summary = {"gains": list(auto.gains), "k": cert.k, "c_corrected": cert.c_corrected, "certified": cert.certified,
-               "probability": inv.result.lower, "pairs_ok": int(ok.sum()), "exceeded": exceeded,
-               "log_dir": str(log_dir)}
+    summary = {
+        "gains": list(auto.gains),
+        "k": cert.k,
+        "c_corrected": cert.c_corrected,
+        "certified": cert.certified,
+        "probability": inv.result.lower,
+        "pairs_ok": int(ok.sum()),
+        "exceeded": exceeded,
+        "log_dir": str(log_dir),
+    }
     print(summary)
     return summary
 

@@ -16,8 +16,14 @@ def _build_parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command", required=True)
     r = sub.add_parser("run", help="run a config through the whole data path and write a run folder")
     r.add_argument("config", help="YAML config file (see configs/)")
-    r.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                   help="override a config value, e.g. --set sim.pairs=2000 (repeatable; values are YAML)")
+    r.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a config value, e.g. --set sim.pairs=2000 (repeatable; values are YAML)",
+    )
     r.add_argument("--no-progress", action="store_true", help="no progress bars")
     r.add_argument("--debug", action="store_true", help="show the traceback of an unexpected error")
     i = sub.add_parser("inspect", help="say whether a run folder is complete, and summarize it")
@@ -37,16 +43,22 @@ def _summary(metrics: dict, run_dir: Path) -> str:
         f"{'hold' if metrics['gain_conditions_ok'] else 'FAIL'}",
     ]
     if metrics["certified"]:
-        lines.append(f"certificate: k = {metrics['k']:.6g}, c_tilde = {metrics['c_tilde']:.6g}, "
-                     f"c = {metrics['c_corrected']:.6g} (corrected), {metrics['c_paper']:.6g} (paper)")
+        lines.append(
+            f"certificate: k = {metrics['k']:.6g}, c_tilde = {metrics['c_tilde']:.6g}, "
+            f"c = {metrics['c_corrected']:.6g} (corrected), {metrics['c_paper']:.6g} (paper)"
+        )
     else:
         lines.append("certificate: NONE (k <= 0): the bounds are infinite")
-    lines.append(f"probability: [{mc['lower']:.6g}, {mc['upper']:.6g}] at confidence {mc['confidence']} "
-                 f"({mc['samples']} samples)")
+    lines.append(
+        f"probability: [{mc['lower']:.6g}, {mc['upper']:.6g}] at confidence {mc['confidence']} "
+        f"({mc['samples']} samples)"
+    )
     lines.append(f"pairs: {metrics['pairs']}, status {metrics['status_counts']}")
-    lines.append(f"violations over {v['pairs_counted']} finite pairs: paper bound {v['paper']}, corrected bound "
-                 f"{v['corrected']}; over the {v['pairs_in_box']} that stayed in X: {v['paper_in_box']}, "
-                 f"{v['corrected_in_box']}")
+    lines.append(
+        f"violations over {v['pairs_counted']} finite pairs: paper bound {v['paper']}, corrected bound "
+        f"{v['corrected']}; over the {v['pairs_in_box']} that stayed in X: {v['paper_in_box']}, "
+        f"{v['corrected_in_box']}"
+    )
     if metrics.get("final_closeness_max") is not None:
         lines.append(f"final closeness (max over ok pairs): {metrics['final_closeness_max']:.3e}")
     lines.append(f"run folder: {run_dir}")
@@ -88,8 +100,10 @@ def main(argv: list[str] | None = None) -> int:
         print(f"isps-torch: error: {exc}", file=sys.stderr)
         return 2
     except (DataError, ModelFittingError, DeterministicBoundError) as exc:
-        print(f"isps-torch: error: {exc}\n(the run folder, if one was made, is marked failed: no metrics.json)",
-              file=sys.stderr)
+        print(
+            f"isps-torch: error: {exc}\n(the run folder, if one was made, is marked failed: no metrics.json)",
+            file=sys.stderr,
+        )
         return 1
     except KeyboardInterrupt:
         print("isps-torch: interrupted (the run folder is incomplete)", file=sys.stderr)
@@ -97,9 +111,11 @@ def main(argv: list[str] | None = None) -> int:
     except Exception as exc:  # noqa: BLE001 - report, point at --debug
         if args.debug:
             raise
-        print(f"isps-torch: run failed: {type(exc).__name__}: {exc}\n"
-              "(the run folder, if one was made, is marked failed; rerun with --debug for the traceback)",
-              file=sys.stderr)
+        print(
+            f"isps-torch: run failed: {type(exc).__name__}: {exc}\n"
+            "(the run folder, if one was made, is marked failed; rerun with --debug for the traceback)",
+            file=sys.stderr,
+        )
         return 1
     print(_summary(result.metrics, result.run_dir))
     return 0

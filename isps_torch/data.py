@@ -200,8 +200,13 @@ def trajectory_dataset(
     x = torch.cat(xs)[:samples]
     dx = torch.cat(dxs)[:samples]
     ds = build_dataset(
-        system, x, dx, torch.zeros(samples, system.n, dtype=system.dtype), noise_std=noise_std,
-        generator=generator, source="trajectory",
+        system,
+        x,
+        dx,
+        torch.zeros(samples, system.n, dtype=system.dtype),
+        noise_std=noise_std,
+        generator=generator,
+        source="trajectory",
     )
     ds.meta["tau"] = tau
     return ds
@@ -232,7 +237,9 @@ def load_measurements(path: str | Path, system: StrictFeedbackSystem) -> tuple[T
         if inputs is None:
             inputs = np.zeros((states.shape[0], n))
         elif inputs.shape != (states.shape[0], n):
-            raise DataError(f"{str(path)!r}: inputs must have shape ({states.shape[0]}, {n}), got {inputs.shape}")
+            raise DataError(
+                f"{str(path)!r}: inputs must have shape ({states.shape[0]}, {n}), got {inputs.shape}"
+            )
         table = np.concatenate([states, derivs, inputs], axis=1).astype(np.float64)
     elif suffix == ".csv":
         lines = path.read_text().splitlines()
@@ -253,7 +260,9 @@ def load_measurements(path: str | Path, system: StrictFeedbackSystem) -> tuple[T
                     f"{2 * d + n} (with inputs) for d={d}, n={n}; got {len(values)}"
                 )
             if rows and len(values) != len(rows[0]):
-                raise DataError(f"{str(path)!r} line {lineno}: {len(values)} columns, earlier rows had {len(rows[0])}")
+                raise DataError(
+                    f"{str(path)!r} line {lineno}: {len(values)} columns, earlier rows had {len(rows[0])}"
+                )
             rows.append(values)
         if not rows:
             raise DataError(f"{str(path)!r} holds no data rows")
@@ -264,12 +273,16 @@ def load_measurements(path: str | Path, system: StrictFeedbackSystem) -> tuple[T
         raise DataError(f"data file {str(path)!r}: unknown type {suffix!r} (use .npz or .csv)")
     bad = np.nonzero(~np.isfinite(table).all(axis=1))[0]
     if bad.size:
-        raise DataError(f"{str(path)!r}: non-finite values in data row(s) {(bad[:10] + 1).tolist()} (1-based)")
+        raise DataError(
+            f"{str(path)!r}: non-finite values in data row(s) {(bad[:10] + 1).tolist()} (1-based)"
+        )
     t = torch.as_tensor(table, dtype=system.dtype)
     return t[:, :d], t[:, d : 2 * d], t[:, 2 * d :]
 
 
-def file_dataset(system: StrictFeedbackSystem, path: str | Path, *, samples: int | None = None) -> DriftDataset:
+def file_dataset(
+    system: StrictFeedbackSystem, path: str | Path, *, samples: int | None = None
+) -> DriftDataset:
     """Source (c): user measurements from a file; no noise is added (it is in the data)."""
     states, derivs, inputs = load_measurements(path, system)
     if samples is not None:

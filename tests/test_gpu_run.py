@@ -11,8 +11,15 @@ import torch
 from isps_torch.cli import main
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
-SMALL = ["data.samples=60", "gp.restarts=1", "bounds.samples=3000", "bounds.rho_bar.starts=128",
-         "controller.lipschitz.samples=128", "sim.pairs=16", "sim.t_final=1.0"]
+SMALL = [
+    "data.samples=60",
+    "gp.restarts=1",
+    "bounds.samples=3000",
+    "bounds.rho_bar.starts=128",
+    "controller.lipschitz.samples=128",
+    "sim.pairs=16",
+    "sim.t_final=1.0",
+]
 
 
 @pytest.mark.gpu

@@ -7,17 +7,25 @@ import pytest
 from isps_torch.experiment import report
 
 TINY = [
-    "data.samples=60", "gp.restarts=1", "bounds.samples=3000", "bounds.rho_bar.starts=128",
-    "bounds.rho_bar.ascent_steps=5", "controller.lipschitz.samples=128", "controller.lipschitz.ascent_steps=3",
-    "sim.pairs=8", "sim.t_final=0.4", "bounds.grid=false",
+    "data.samples=60",
+    "gp.restarts=1",
+    "bounds.samples=3000",
+    "bounds.rho_bar.starts=128",
+    "bounds.rho_bar.ascent_steps=5",
+    "controller.lipschitz.samples=128",
+    "controller.lipschitz.ascent_steps=3",
+    "sim.pairs=8",
+    "sim.t_final=0.4",
+    "bounds.grid=false",
 ]
 
 
 @pytest.mark.slow
 def test_reproduce_writes_a_table_beside_the_paper(tmp_path, monkeypatch):
     monkeypatch.setattr(report, "QUICK", TINY)
-    out = report.reproduce(out=tmp_path / "reproduction.md", quick=True, output_dir=str(tmp_path / "runs"),
-                           progress=False)
+    out = report.reproduce(
+        out=tmp_path / "reproduction.md", quick=True, output_dir=str(tmp_path / "runs"), progress=False
+    )
     text = out.read_text()
     for system in ("maglev", "manipulator"):
         assert f"## {system}" in text

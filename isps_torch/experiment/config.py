@@ -12,11 +12,9 @@ import copy
 import math
 import re
 from pathlib import Path
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 import yaml
-from typing import Annotated
-
 from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, ValidationError, model_validator
 
 
@@ -181,7 +179,9 @@ class SimConfig(_Strict):
     v_hat: list[float] | VHatConfig
     initial_states: list[list[list[float]]] = Field(default_factory=list)
     pairs: Int = Field(100, ge=1)
-    families: list[Literal["uniform", "near", "input"]] = Field(default_factory=lambda: ["uniform", "near", "input"])
+    families: list[Literal["uniform", "near", "input"]] = Field(
+        default_factory=lambda: ["uniform", "near", "input"]
+    )
     near_scale: list[float] = Field(default_factory=lambda: [1e-6, 1e-1])
     input_scale: list[float] = Field(default_factory=lambda: [1e-3, 1e1])
     save_every: Int = Field(10, ge=1)
@@ -220,13 +220,19 @@ class ExperimentConfig(_Strict):
 
     @model_validator(mode="after")
     def _bounds_needed(self):
-        if self.model != "exact" and self.bounds.error_bound is None and self.bounds.target_probability is None:
+        if (
+            self.model != "exact"
+            and self.bounds.error_bound is None
+            and self.bounds.target_probability is None
+        ):
             raise ValueError(
                 f"model {self.model!r} needs bounds.error_bound (a preset ||eta|| ||rho_bar||) or "
                 "bounds.target_probability (the Monte Carlo inverse)"
             )
         if not re.fullmatch(r"[A-Za-z0-9_.\-]+", self.name):
-            raise ValueError(f"name must use letters, digits, '_', '-', '.' only (it names the run folder): {self.name!r}")
+            raise ValueError(
+                f"name must use letters, digits, '_', '-', '.' only (it names the run folder): {self.name!r}"
+            )
         return self
 
 
@@ -236,7 +242,9 @@ def _fmt_loc(loc: tuple) -> str:
     for part in loc:
         if isinstance(part, int):
             out += f"[{part}]"
-        elif part in ("float", "int", "list[float]", "dict[int,float]", "literal['auto']") or "[" in str(part):
+        elif part in ("float", "int", "list[float]", "dict[int,float]", "literal['auto']") or "[" in str(
+            part
+        ):
             continue  # pydantic's union-branch labels
         elif part in {cls.__name__ for cls in _Strict.__subclasses__()}:
             continue  # the label of a union branch that is a section (e.g. sim.v_hat: list | VHatConfig)
@@ -264,8 +272,11 @@ def _format_errors(err: ValidationError, source: str) -> str:
         mismatch = e["type"].endswith(("_type", "_parsing")) or e["type"] == "literal_error"
         kind_only[loc] = kind_only.get(loc, True) and mismatch
     deeper = {loc for loc in by_loc if any(o.startswith((loc + ".", loc + "[")) for o in by_loc)}
-    lines = [f"  {loc}: " + "; or ".join(msgs) for loc, msgs in by_loc.items()
-             if not (kind_only[loc] and loc in deeper)]
+    lines = [
+        f"  {loc}: " + "; or ".join(msgs)
+        for loc, msgs in by_loc.items()
+        if not (kind_only[loc] and loc in deeper)
+    ]
     return f"invalid config {source}:\n" + "\n".join(lines)
 
 
@@ -299,10 +310,14 @@ def parse_overrides(overrides: list[str] | None) -> list[tuple[str, Any]]:
     return out
 
 
-def config_from_dict(data: Any, *, source: str = "(dict)", overrides: list[str] | None = None) -> ExperimentConfig:
+def config_from_dict(
+    data: Any, *, source: str = "(dict)", overrides: list[str] | None = None
+) -> ExperimentConfig:
     """Validate a plain dict (after applying ``--set`` overrides)."""
     if not isinstance(data, dict):
-        raise ConfigError(f"invalid config {source}: the top level must be a mapping, got {type(data).__name__}")
+        raise ConfigError(
+            f"invalid config {source}: the top level must be a mapping, got {type(data).__name__}"
+        )
     data = copy.deepcopy(data)
     for key, value in parse_overrides(overrides):
         _set_path(data, key, value)
@@ -316,8 +331,9 @@ def config_from_dict(data: Any, *, source: str = "(dict)", overrides: list[str] 
 def _reject_nonfinite(node: Any, path: str, source: str = "(dict)") -> None:
     # pydantic's allow_inf_nan covers float fields; this also covers dict[str, Any] kwargs and nested lists.
     if isinstance(node, float) and not math.isfinite(node):
-        raise ConfigError(f"invalid config {source}:\n  {path or '(top level)'}: must be a finite number "
-                          f"(got {node})")
+        raise ConfigError(
+            f"invalid config {source}:\n  {path or '(top level)'}: must be a finite number (got {node})"
+        )
     if isinstance(node, dict):
         for k, v in node.items():
             _reject_nonfinite(v, f"{path}.{k}" if path else str(k), source)

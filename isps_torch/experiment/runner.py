@@ -7,7 +7,6 @@ system → data → GP → bounds → controller → certificate → simulation 
 from __future__ import annotations
 
 import math
-import os
 import sys
 import time
 from collections.abc import Callable
@@ -20,10 +19,6 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from ..certificate import Certificate, compute_certificate
-from ..control import BacksteppingController, auto_gains, check_gain_conditions, estimate_psi_lipschitz
-from ..data import DriftDataset, collect_data
-from ..gp import DriftGP, GPHyperparameters, fit_gp
 from ..bounds import (
     DeterministicBoundError,
     deterministic_eta,
@@ -36,6 +31,10 @@ from ..bounds import (
     rkhs_eta,
     rkhs_norm_bound,
 )
+from ..certificate import Certificate, compute_certificate
+from ..control import BacksteppingController, auto_gains, check_gain_conditions, estimate_psi_lipschitz
+from ..data import DriftDataset, collect_data
+from ..gp import DriftGP, GPHyperparameters, fit_gp
 from ..sim import PairSimulation, TrajectoryStatus, simulate_pairs
 from ..sim.pairs import PairSet, concat_pairs, config_pairs, sample_pairs
 from ..sim.rk4 import num_steps, save_indices
@@ -93,7 +92,11 @@ def check_against_system(cfg: ExperimentConfig, system: StrictFeedbackSystem) ->
     base = cfg.sim.v_hat.constant if not isinstance(cfg.sim.v_hat, list) else cfg.sim.v_hat
     if len(base) != n:
         errors.append(f"sim.v_hat: expected {n} values (n = {n}), got {len(base)}")
-    if not isinstance(cfg.sim.v_hat, list) and cfg.sim.v_hat.amplitude is not None and len(cfg.sim.v_hat.amplitude) != n:
+    if (
+        not isinstance(cfg.sim.v_hat, list)
+        and cfg.sim.v_hat.amplitude is not None
+        and len(cfg.sim.v_hat.amplitude) != n
+    ):
         errors.append(f"sim.v_hat.amplitude: expected {n} values, got {len(cfg.sim.v_hat.amplitude)}")
     for p, pair in enumerate(cfg.sim.initial_states):
         if len(pair) != 2:
@@ -101,7 +104,9 @@ def check_against_system(cfg: ExperimentConfig, system: StrictFeedbackSystem) ->
             continue
         for q, state in enumerate(pair):
             if len(state) != d:
-                errors.append(f"sim.initial_states[{p}][{q}]: expected {d} values (d = h*n = {d}), got {len(state)}")
+                errors.append(
+                    f"sim.initial_states[{p}][{q}]: expected {d} values (d = h*n = {d}), got {len(state)}"
+                )
             elif not bool(system.contains(torch.tensor(state, dtype=F64))):
                 errors.append(f"sim.initial_states[{p}][{q}]: {state} is outside the box X")
     if cfg.controller.gains != "auto" and len(cfg.controller.gains) != h:
@@ -115,10 +120,14 @@ def check_against_system(cfg: ExperimentConfig, system: StrictFeedbackSystem) ->
                 errors.append(f"bounds.error_bound.{i}: subsystem {i} is not an unknown subsystem")
     for i, hp in cfg.gp.hyperparameters.items():
         if not 1 <= i <= h or not system.unknown[i - 1]:
-            errors.append(f"gp.hyperparameters.{i}: subsystem {i} is not an unknown subsystem of {system.name!r}")
+            errors.append(
+                f"gp.hyperparameters.{i}: subsystem {i} is not an unknown subsystem of {system.name!r}"
+            )
             continue
         if len(hp.signal_std) != n:
-            errors.append(f"gp.hyperparameters.{i}.signal_std: expected n = {n} values, got {len(hp.signal_std)}")
+            errors.append(
+                f"gp.hyperparameters.{i}.signal_std: expected n = {n} values, got {len(hp.signal_std)}"
+            )
         if len(hp.lengthscales) != n or any(len(row) != i * n for row in hp.lengthscales):
             errors.append(f"gp.hyperparameters.{i}.lengthscales: expected {n} rows of i*n = {i * n} values")
     if cfg.model == "gp" and not any(system.unknown):
@@ -227,8 +236,13 @@ def _run(cfg, system, run, device, *, progress, log, config_path) -> RunResult:
         with _timed(timings, "data"):
             if cfg.model == "gp" or cfg.data.source == "file" or any(system.unknown):
                 dataset: DriftDataset | None = collect_data(
-                    system, source=cfg.data.source, samples=cfg.data.samples, noise_std=cfg.data.noise_std,
-                    path=cfg.data.path, tau=cfg.data.tau, generator=stream_generator(cfg.seed, "data"),
+                    system,
+                    source=cfg.data.source,
+                    samples=cfg.data.samples,
+                    noise_std=cfg.data.noise_std,
+                    path=cfg.data.path,
+                    tau=cfg.data.tau,
+                    generator=stream_generator(cfg.seed, "data"),
                 )
             else:
                 dataset = None
@@ -252,22 +266,32 @@ def _run(cfg, system, run, device, *, progress, log, config_path) -> RunResult:
                 if hp_cfg is not None:
                     noise = hp_cfg.noise_std if hp_cfg.noise_std is not None else cfg.data.noise_std
                     hp = GPHyperparameters.from_dict(
-                        {"signal_std": hp_cfg.signal_std, "lengthscales": hp_cfg.lengthscales}, noise_std=noise
+                        {"signal_std": hp_cfg.signal_std, "lengthscales": hp_cfg.lengthscales},
+                        noise_std=noise,
                     )
-                log(f"GP f_{i}: {'fixed hyperparameters' if hp else f'fitting ({cfg.gp.restarts} restarts)'}, "
-                    f"N = {sub.size}")
+                log(
+                    f"GP f_{i}: {'fixed hyperparameters' if hp else f'fitting ({cfg.gp.restarts} restarts)'}, "
+                    f"N = {sub.size}"
+                )
                 gp = fit_gp(
-                    sub.inputs, sub.targets, hyperparameters=hp, noise_std=max(cfg.data.noise_std, 1e-6),
-                    learn_noise=cfg.gp.learn_noise, restarts=cfg.gp.restarts, max_iter=cfg.gp.max_iter,
-                    seed=int(stream_generator(cfg.seed, "gp").initial_seed() % (2**31)) + i, progress=progress,
+                    sub.inputs,
+                    sub.targets,
+                    hyperparameters=hp,
+                    noise_std=max(cfg.data.noise_std, 1e-6),
+                    learn_noise=cfg.gp.learn_noise,
+                    restarts=cfg.gp.restarts,
+                    max_iter=cfg.gp.max_iter,
+                    seed=int(stream_generator(cfg.seed, "gp").initial_seed() % (2**31)) + i,
+                    progress=progress,
                 )
                 gp.save(run.path(f"model/gp_f{i}.pt"))
                 gps[i] = gp
                 drift_models.append(gp.posterior)  # on the CPU for the bounds; moved with the controller
                 fr = gp.fit_result
                 # Wall-clock durations go to timings_s only, so that metrics.json is reproducible otherwise.
-                fit_info[str(i)] = (_split_durations(fr.to_dict(), timings, f"gp_fit_f{i}")
-                                    if fr is not None else None)
+                fit_info[str(i)] = (
+                    _split_durations(fr.to_dict(), timings, f"gp_fit_f{i}") if fr is not None else None
+                )
                 if tb is not None and fr is not None:
                     losses = [-r.mll for r in fr.restarts if r.mll is not None]
                     if losses:
@@ -279,48 +303,81 @@ def _run(cfg, system, run, device, *, progress, log, config_path) -> RunResult:
             for i, gp in gps.items():
                 lo, hi = system.subsystem_box(i)
                 rb = max_posterior_std(
-                    gp.posterior, lo, hi, starts=cfg.bounds.rho_bar.starts,
-                    ascent_steps=cfg.bounds.rho_bar.ascent_steps, seed=cfg.seed + i,
+                    gp.posterior,
+                    lo,
+                    hi,
+                    starts=cfg.bounds.rho_bar.starts,
+                    ascent_steps=cfg.bounds.rho_bar.ascent_steps,
+                    seed=cfg.seed + i,
                 )
                 rho_norm[i] = float(rb.norm)
                 rho_bar[i - 1] = {
-                    "norm": float(rb.norm), "values": [float(v) for v in rb.rho_bar],
+                    "norm": float(rb.norm),
+                    "values": [float(v) for v in rb.rho_bar],
                     "argmax": [[float(a) for a in row] for row in rb.argmax],
                 }
-        means = {i: (lambda nu, m=drift_models[i - 1], i=i: _mean_or_zero(m, nu, n))
-                 for i in range(1, h + 1) if system.unknown[i - 1]}
+        means = {
+            i: (lambda nu, m=drift_models[i - 1], i=i: _mean_or_zero(m, nu, n))
+            for i in range(1, h + 1)
+            if system.unknown[i - 1]
+        }
         error_bounds: list[float | None]
         mc: dict[str, Any]
         mc_gen = stream_generator(cfg.seed, "bounds")
         with _timed(timings, "monte_carlo"):
             if cfg.model == "exact" or not any(system.unknown):
                 error_bounds = [0.0 if u else None for u in system.unknown]
-                mc = {"lower": 1.0, "upper": 1.0, "confidence": cfg.bounds.confidence, "samples": 0,
-                      "note": "exact model: the drift models are the true f_i, no model error"}
+                mc = {
+                    "lower": 1.0,
+                    "upper": 1.0,
+                    "confidence": cfg.bounds.confidence,
+                    "samples": 0,
+                    "note": "exact model: the drift models are the true f_i, no model error",
+                }
                 prob_source = "exact model (no model error): the certificate holds deterministically"
                 prob_lower = 1.0
             else:
                 if cfg.bounds.target_probability is not None:
                     scales = {i: (rho_norm[i] if cfg.model == "gp" else 1.0) for i in means}
                     inv = monte_carlo_inverse(
-                        system, means, scales, target=cfg.bounds.target_probability, samples=cfg.bounds.samples,
-                        confidence=cfg.bounds.confidence, generator=mc_gen, grid=cfg.bounds.grid,
+                        system,
+                        means,
+                        scales,
+                        target=cfg.bounds.target_probability,
+                        samples=cfg.bounds.samples,
+                        confidence=cfg.bounds.confidence,
+                        generator=mc_gen,
+                        grid=cfg.bounds.grid,
                     )
-                    error_bounds = [inv.error_bounds.get(i) if system.unknown[i - 1] else None
-                                    for i in range(1, h + 1)]
+                    error_bounds = [
+                        inv.error_bounds.get(i) if system.unknown[i - 1] else None for i in range(1, h + 1)
+                    ]
                     result = inv.result
-                    how = (f"Monte Carlo inverse: smallest common eta with b_i = eta*||rho_bar_i|| whose "
-                           f"Clopper-Pearson lower limit reaches {cfg.bounds.target_probability}")
+                    how = (
+                        f"Monte Carlo inverse: smallest common eta with b_i = eta*||rho_bar_i|| whose "
+                        f"Clopper-Pearson lower limit reaches {cfg.bounds.target_probability}"
+                    )
                 else:
                     error_bounds = _error_bounds_from_config(cfg, system)
                     result = monte_carlo_probability(
-                        system, means, {i: error_bounds[i - 1] for i in means}, samples=cfg.bounds.samples,
-                        confidence=cfg.bounds.confidence, generator=mc_gen, grid=cfg.bounds.grid,
+                        system,
+                        means,
+                        {i: error_bounds[i - 1] for i in means},
+                        samples=cfg.bounds.samples,
+                        confidence=cfg.bounds.confidence,
+                        generator=mc_gen,
+                        grid=cfg.bounds.grid,
                     )
                     how = "preset error bound (bounds.error_bound)"
-                mc = {"lower": float(result.lower), "upper": float(result.upper),
-                      "confidence": cfg.bounds.confidence, "samples": int(result.samples),
-                      "successes": int(result.successes), "grid": cfg.bounds.grid, "how": how}
+                mc = {
+                    "lower": float(result.lower),
+                    "upper": float(result.upper),
+                    "confidence": cfg.bounds.confidence,
+                    "samples": int(result.samples),
+                    "successes": int(result.successes),
+                    "grid": cfg.bounds.grid,
+                    "how": how,
+                }
                 prob_lower = float(result.lower)
                 prob_source = (
                     f"Monte Carlo (Remark 4.3): P(||f_i - mu_i|| <= b_i on X for all i) >= {prob_lower:.6g} "
@@ -329,14 +386,24 @@ def _run(cfg, system, run, device, *, progress, log, config_path) -> RunResult:
         extra_bounds = _optional_bounds(cfg, system, gps, rho_norm, timings)
         # ---------------------------------------------------------------- controller and certificate
         with _timed(timings, "controller"):
-            lip_kw = {"samples": cfg.controller.lipschitz.samples, "ascent_steps": cfg.controller.lipschitz.ascent_steps,
-                      "margin": cfg.controller.lipschitz.margin}
+            lip_kw = {
+                "samples": cfg.controller.lipschitz.samples,
+                "ascent_steps": cfg.controller.lipschitz.ascent_steps,
+                "margin": cfg.controller.lipschitz.margin,
+            }
             gains_cfg = cfg.controller.gains
             if gains_cfg == "auto" or any(g is None for g in gains_cfg):
                 fixed = None if gains_cfg == "auto" else list(gains_cfg)
-                auto = auto_gains(system, drift_models, margin=cfg.controller.margin, fixed=fixed,
-                                  seed=cfg.seed, samples=lip_kw["samples"], ascent_steps=lip_kw["ascent_steps"],
-                                  lipschitz_margin=lip_kw["margin"])
+                auto = auto_gains(
+                    system,
+                    drift_models,
+                    margin=cfg.controller.margin,
+                    fixed=fixed,
+                    seed=cfg.seed,
+                    samples=lip_kw["samples"],
+                    ascent_steps=lip_kw["ascent_steps"],
+                    lipschitz_margin=lip_kw["margin"],
+                )
                 gains = [float(g) for g in auto.gains]
                 lipschitz = auto.lipschitz
             else:
@@ -346,16 +413,25 @@ def _run(cfg, system, run, device, *, progress, log, config_path) -> RunResult:
             if lipschitz is None:
                 lipschitz = estimate_psi_lipschitz(controller, seed=cfg.seed, **lip_kw)
             check = check_gain_conditions(gains, lipschitz)
-            cert = compute_certificate(gains, lipschitz, error_bounds, probability=prob_lower,
-                                       probability_source=prob_source)
+            cert = compute_certificate(
+                gains, lipschitz, error_bounds, probability=prob_lower, probability_source=prob_source
+            )
         log(_certificate_line(cert, check))
         # ---------------------------------------------------------------- simulation
         v_fn, v0, varying = _v_hat_function(cfg, device)
         with _timed(timings, "pairs"):
-            explicit = config_pairs(cfg.sim.initial_states, torch.zeros(n, dtype=F64)) if cfg.sim.initial_states else None
+            explicit = (
+                config_pairs(cfg.sim.initial_states, torch.zeros(n, dtype=F64))
+                if cfg.sim.initial_states
+                else None
+            )
             sampled = sample_pairs(
-                system, count=cfg.sim.pairs, v_hat=torch.zeros(n, dtype=F64), families=tuple(cfg.sim.families),
-                generator=stream_generator(cfg.seed, "pairs"), near_scale=tuple(cfg.sim.near_scale),
+                system,
+                count=cfg.sim.pairs,
+                v_hat=torch.zeros(n, dtype=F64),
+                families=tuple(cfg.sim.families),
+                generator=stream_generator(cfg.seed, "pairs"),
+                near_scale=tuple(cfg.sim.near_scale),
                 input_scale=tuple(cfg.sim.input_scale),
             )
             pairs: PairSet = concat_pairs([explicit, sampled]) if explicit is not None else sampled
@@ -370,13 +446,24 @@ def _run(cfg, system, run, device, *, progress, log, config_path) -> RunResult:
         # Fitting, bounds and gains ran on the CPU; the hot loop runs on the configured device.
         controller = controller.to(device)
         n_cfg = len(cfg.sim.initial_states)
-        log(f"simulating {pairs.x.shape[0]} pairs ({n_cfg} from the config), t_final = {cfg.sim.t_final}, "
-            f"dt = {cfg.sim.dt}")
+        log(
+            f"simulating {pairs.x.shape[0]} pairs ({n_cfg} from the config), t_final = {cfg.sim.t_final}, "
+            f"dt = {cfg.sim.dt}"
+        )
         with _timed(timings, "simulation"):
             sim = simulate_pairs(
-                system, controller, pairs.x.to(device), pairs.x_prime.to(device), v_a, v_b,
-                t_final=cfg.sim.t_final, dt=cfg.sim.dt, record_states=tuple(range(n_cfg)),
-                state_every=cfg.sim.save_every, chunk_size=cfg.sim.chunk_size, progress=progress,
+                system,
+                controller,
+                pairs.x.to(device),
+                pairs.x_prime.to(device),
+                v_a,
+                v_b,
+                t_final=cfg.sim.t_final,
+                dt=cfg.sim.dt,
+                record_states=tuple(range(n_cfg)),
+                state_every=cfg.sim.save_every,
+                chunk_size=cfg.sim.chunk_size,
+                progress=progress,
             )
         # ---------------------------------------------------------------- falsification
         with _timed(timings, "report"):
@@ -387,7 +474,9 @@ def _run(cfg, system, run, device, *, progress, log, config_path) -> RunResult:
             status = sim.status.detach().cpu().clone()
             # A pair whose closeness is NaN while both states stayed finite (phi itself failed, e.g. a user model
             # that blows up in X) is counted as non-finite, never passed off as ok nor fed to the bounds.
-            phi_failed = (torch.isnan(clos).any(0) | ~torch.isfinite(d0)) & (status != int(TrajectoryStatus.NON_FINITE))
+            phi_failed = (torch.isnan(clos).any(0) | ~torch.isfinite(d0)) & (
+                status != int(TrajectoryStatus.NON_FINITE)
+            )
             status[phi_failed] = int(TrajectoryStatus.NON_FINITE)
             d0_safe = torch.where(torch.isfinite(d0), d0, torch.zeros_like(d0))
             b_paper = cert.bound_paper(d0_safe, t, dv)
@@ -417,7 +506,9 @@ def _run(cfg, system, run, device, *, progress, log, config_path) -> RunResult:
             for fam in sorted(set(families)):
                 m = torch.from_numpy(fam_arr == fam)
                 by_family[fam] = {
-                    "pairs": int(m.sum()), "ok": int((m & ok).sum()), "finite": int((m & finite_pairs).sum()),
+                    "pairs": int(m.sum()),
+                    "ok": int((m & ok).sum()),
+                    "finite": int((m & finite_pairs).sum()),
                     "paper": int((viol_paper_pair & finite_pairs & m).sum()),
                     "corrected": int((viol_corr_pair & finite_pairs & m).sum()),
                     "paper_in_box": int((viol_paper_pair & ok & m).sum()),
@@ -427,41 +518,65 @@ def _run(cfg, system, run, device, *, progress, log, config_path) -> RunResult:
             keep = save_indices(sim.steps, cfg.sim.save_every)
             status_labels = np.array([TrajectoryStatus(int(s)).label for s in status])
             run.write_npz(
-                "closeness.npz", t=t[keep].numpy(), closeness=clos[keep].numpy(), bound_paper=b_paper[keep].numpy(),
-                bound_corrected=b_corr[keep].numpy(), family=fam_arr, status=status_labels,
-                d0=d0.numpy(), dv_inf=dv.numpy(),
-                exit_step=sim.exit_step.cpu().numpy(), nonfinite_step=sim.nonfinite_step.cpu().numpy(),
-                exceeds_paper=viol_paper_pair.numpy(), exceeds_corrected=viol_corr_pair.numpy(),
+                "closeness.npz",
+                t=t[keep].numpy(),
+                closeness=clos[keep].numpy(),
+                bound_paper=b_paper[keep].numpy(),
+                bound_corrected=b_corr[keep].numpy(),
+                family=fam_arr,
+                status=status_labels,
+                d0=d0.numpy(),
+                dv_inf=dv.numpy(),
+                exit_step=sim.exit_step.cpu().numpy(),
+                nonfinite_step=sim.nonfinite_step.cpu().numpy(),
+                exceeds_paper=viol_paper_pair.numpy(),
+                exceeds_corrected=viol_corr_pair.numpy(),
             )
             # per-config-pair details
             config_pair_info = []
             for p in range(n_cfg):
                 info = {
-                    "x": cfg.sim.initial_states[p][0], "x_prime": cfg.sim.initial_states[p][1],
-                    "status": status_labels[p], "status_x": TrajectoryStatus(int(sim.status_a[p])).label,
+                    "x": cfg.sim.initial_states[p][0],
+                    "x_prime": cfg.sim.initial_states[p][1],
+                    "status": status_labels[p],
+                    "status_x": TrajectoryStatus(int(sim.status_a[p])).label,
                     "status_x_prime": TrajectoryStatus(int(sim.status_b[p])).label,
                     "exit_step": _step(sim.exit_step[p]),
                     "exit_time": _time(sim.exit_step[p], cfg.sim.dt),
                     "nonfinite_step": _step(sim.nonfinite_step[p]),
                     "nonfinite_time": _time(sim.nonfinite_step[p], cfg.sim.dt),
-                    "d0": float(d0[p]), "final_closeness": _json_float(final[p]),
-                    "exceeds_paper_bound": bool(viol_paper_pair[p]), "exceeds_corrected_bound": bool(viol_corr_pair[p]),
+                    "d0": float(d0[p]),
+                    "final_closeness": _json_float(final[p]),
+                    "exceeds_paper_bound": bool(viol_paper_pair[p]),
+                    "exceeds_corrected_bound": bool(viol_corr_pair[p]),
                 }
                 config_pair_info.append(info)
             figures = []
             if cfg.output.figures:
                 names = _state_names(system)
                 for p in range(n_cfg):
-                    figures.append(plot_states(
-                        sim.state_t.cpu(), sim.states[:, p].cpu(), run.path(f"figures/states_pair{p}.png"),
-                        state_names=names, title=f"{system.name}: states from the config's pair {p}"
-                                                 + (f" ({config_pair_info[p]['status']})" if not bool(ok[p]) else ""),
-                    ))
-                    figures.append(plot_closeness(
-                        t, clos[:, p], run.path(f"figures/closeness_pair{p}.png"), bound_paper=b_paper[:, p],
-                        bound_corrected=b_corr[:, p], c_paper=_json_float(cert.c_paper),
-                        c_corrected=_json_float(cert.c_corrected), title=f"{system.name}: closeness, pair {p}",
-                    ))
+                    figures.append(
+                        plot_states(
+                            sim.state_t.cpu(),
+                            sim.states[:, p].cpu(),
+                            run.path(f"figures/states_pair{p}.png"),
+                            state_names=names,
+                            title=f"{system.name}: states from the config's pair {p}"
+                            + (f" ({config_pair_info[p]['status']})" if not bool(ok[p]) else ""),
+                        )
+                    )
+                    figures.append(
+                        plot_closeness(
+                            t,
+                            clos[:, p],
+                            run.path(f"figures/closeness_pair{p}.png"),
+                            bound_paper=b_paper[:, p],
+                            bound_corrected=b_corr[:, p],
+                            c_paper=_json_float(cert.c_paper),
+                            c_corrected=_json_float(cert.c_corrected),
+                            title=f"{system.name}: closeness, pair {p}",
+                        )
+                    )
                 sampled_mask = torch.zeros_like(ok)
                 sampled_mask[n_cfg:] = True
                 env_mask, env_title = ok & sampled_mask, "status ok: stayed in X"
@@ -469,13 +584,28 @@ def _run(cfg, system, run, device, *, progress, log, config_path) -> RunResult:
                     # e.g. the manipulator, whose velocity box is left at once: show the finite pairs, and say so
                     env_mask = finite_pairs & sampled_mask
                     env_title = "none stayed in X: all finite pairs shown, the certificate does not apply"
-                figures.append(plot_envelope(
-                    t, clos, run.path("figures/closeness_envelope.png"), bound_paper=b_paper, bound_corrected=b_corr,
-                    mask=env_mask, title=f"{system.name}: {int(env_mask.sum())} sampled pairs ({env_title})",
-                ))
-                figures.append(plot_violations(
-                    t, clos, b_paper, b_corr, run.path("figures/violations.png"), d0=d0, mask=ok,
-                ))
+                figures.append(
+                    plot_envelope(
+                        t,
+                        clos,
+                        run.path("figures/closeness_envelope.png"),
+                        bound_paper=b_paper,
+                        bound_corrected=b_corr,
+                        mask=env_mask,
+                        title=f"{system.name}: {int(env_mask.sum())} sampled pairs ({env_title})",
+                    )
+                )
+                figures.append(
+                    plot_violations(
+                        t,
+                        clos,
+                        b_paper,
+                        b_corr,
+                        run.path("figures/violations.png"),
+                        d0=d0,
+                        mask=ok,
+                    )
+                )
             if tb is not None:
                 tb.log_closeness(t, clos, b_paper, b_corr, mask=ok)  # where the certificate applies
                 tb.log_closeness(t, clos, b_paper, b_corr, mask=finite_pairs, prefix="all_finite/")
@@ -487,8 +617,10 @@ def _run(cfg, system, run, device, *, progress, log, config_path) -> RunResult:
                 for fig in figures:
                     tb.log_figure(f"figures/{Path(fig).stem}", fig)
         # ---------------------------------------------------------------- metrics (last)
-        status_counts = {label: int((status == int(code)).sum()) for code, label in
-                         ((s_, s_.label) for s_ in TrajectoryStatus)}
+        status_counts = {
+            label: int((status == int(code)).sum())
+            for code, label in ((s_, s_.label) for s_ in TrajectoryStatus)
+        }
         fcm = final[ok]
         metrics = {
             "system": system.name,
@@ -508,7 +640,9 @@ def _run(cfg, system, run, device, *, progress, log, config_path) -> RunResult:
             "lipschitz": _lipschitz_dict(lipschitz),
             "rho_bar": [None if r is None else r["norm"] for r in rho_bar],
             "rho_bar_detail": rho_bar,
-            "negative_variances_clamped": {str(i): int(gp.posterior.negative_variance_count) for i, gp in gps.items()},
+            "negative_variances_clamped": {
+                str(i): int(gp.posterior.negative_variance_count) for i, gp in gps.items()
+            },
             "error_bound": [None if b is None else float(b) for b in error_bounds],
             "mc_probability": mc,
             **extra_bounds,
@@ -527,17 +661,29 @@ def _run(cfg, system, run, device, *, progress, log, config_path) -> RunResult:
         }
         if tb is not None:
             tb.log_certificate(
-                {"system": system.name, "model": cfg.model, "pairs": metrics["pairs"],
-                 **{f"lambda_{i + 1}": g for i, g in enumerate(gains)}},
-                {"k": metrics["k"], "c_tilde": metrics["c_tilde"], "c_corrected": metrics["c_corrected"],
-                 "c_paper": metrics["c_paper"], "violations_paper": violations["paper"],
-                 "violations_corrected": violations["corrected"], "mc_lower": mc["lower"]},
+                {
+                    "system": system.name,
+                    "model": cfg.model,
+                    "pairs": metrics["pairs"],
+                    **{f"lambda_{i + 1}": g for i, g in enumerate(gains)},
+                },
+                {
+                    "k": metrics["k"],
+                    "c_tilde": metrics["c_tilde"],
+                    "c_corrected": metrics["c_corrected"],
+                    "c_paper": metrics["c_paper"],
+                    "violations_paper": violations["paper"],
+                    "violations_corrected": violations["corrected"],
+                    "mc_lower": mc["lower"],
+                },
             )
     finally:
         if tb is not None:
             tb.close()
     run.finalize(metrics)
-    return RunResult(run_dir=Path(run.root), metrics=metrics, certificate=cert, controller=controller, simulation=sim)
+    return RunResult(
+        run_dir=Path(run.root), metrics=metrics, certificate=cert, controller=controller, simulation=sim
+    )
 
 
 # ------------------------------------------------------------------------------------------------ pieces
@@ -575,7 +721,11 @@ def _exceeds(closeness: Tensor, bound: Tensor, *, rtol: float = 1e-9, atol: floa
 
 
 def _state_names(system: StrictFeedbackSystem) -> list[str]:
-    return [f"xi_{i}" + (f"[{j + 1}]" if system.n > 1 else "") for i in range(1, system.h + 1) for j in range(system.n)]
+    return [
+        f"xi_{i}" + (f"[{j + 1}]" if system.n > 1 else "")
+        for i in range(1, system.h + 1)
+        for j in range(system.n)
+    ]
 
 
 def _lipschitz_dict(lip) -> dict:
@@ -584,10 +734,14 @@ def _lipschitz_dict(lip) -> dict:
 
 def _certificate_line(cert: Certificate, check) -> str:
     if not cert.certified:
-        return (f"certificate: NONE (k = {cert.k:.4g} <= 0); gain conditions "
-                f"{'hold' if check.ok else 'fail'}: the bounds are infinite")
-    return (f"certificate: k = {cert.k:.4g}, c_tilde = {cert.c_tilde:.4g}, c (corrected) = {cert.c_corrected:.4g}, "
-            f"c (paper) = {cert.c_paper:.4g}")
+        return (
+            f"certificate: NONE (k = {cert.k:.4g} <= 0); gain conditions "
+            f"{'hold' if check.ok else 'fail'}: the bounds are infinite"
+        )
+    return (
+        f"certificate: k = {cert.k:.4g}, c_tilde = {cert.c_tilde:.4g}, c (corrected) = {cert.c_corrected:.4g}, "
+        f"c (paper) = {cert.c_paper:.4g}"
+    )
 
 
 def _optional_bounds(cfg, system, gps, rho_norm, timings) -> dict:
@@ -604,20 +758,35 @@ def _optional_bounds(cfg, system, gps, rho_norm, timings) -> dict:
                     holder = [float(given)] * system.n
                     how = "given (bounds.deterministic.holder_constant)"
                 else:
-                    est = estimate_holder_constant(system.drifts[i - 1], lo, hi,
-                                                   samples=cfg.bounds.deterministic.samples, seed=cfg.seed + i)
+                    est = estimate_holder_constant(
+                        system.drifts[i - 1],
+                        lo,
+                        hi,
+                        samples=cfg.bounds.deterministic.samples,
+                        seed=cfg.seed + i,
+                    )
                     holder = list(est.constants)
                     how = f"estimated from {est.samples} samples of the true f_{i} (a lower estimate of L)"
                 entry: dict[str, Any] = {"holder_constant": holder, "holder_constant_source": how}
                 try:
-                    B = [rkhs_norm_bound(holder[j], kernel_gradient_sup(float(post.signal_variance[j]),
-                                                                        post.lengthscales[j], lo, hi))
-                         for j in range(system.n)]
+                    B = [
+                        rkhs_norm_bound(
+                            holder[j],
+                            kernel_gradient_sup(float(post.signal_variance[j]), post.lengthscales[j], lo, hi),
+                        )
+                        for j in range(system.n)
+                    ]
                     etas = deterministic_eta(B, gp.train_y.T.contiguous(), post.cholesky)
                     etas = [float(e) for e in (etas if isinstance(etas, tuple) else (etas,))]
                     norm = float(np.linalg.norm(etas))
-                    entry.update({"rkhs_norm_bound": B, "eta_tilde": etas, "eta_tilde_norm": norm,
-                                  "bound": norm * rho_norm[i]})
+                    entry.update(
+                        {
+                            "rkhs_norm_bound": B,
+                            "eta_tilde": etas,
+                            "eta_tilde_norm": norm,
+                            "bound": norm * rho_norm[i],
+                        }
+                    )
                 except DeterministicBoundError as exc:
                     entry["error"] = str(exc)
                 det[str(i)] = entry
@@ -632,7 +801,9 @@ def _optional_bounds(cfg, system, gps, rho_norm, timings) -> dict:
                     rk[str(i)] = {"error": f"bounds.rkhs.rkhs_norm has no value for subsystem {i}"}
                     continue
                 lo, hi = system.subsystem_box(i)
-                cand = lo + (hi - lo) * torch.rand(cfg.bounds.rkhs.candidates, lo.numel(), generator=gen, dtype=F64)
+                cand = lo + (hi - lo) * torch.rand(
+                    cfg.bounds.rkhs.candidates, lo.numel(), generator=gen, dtype=F64
+                )
                 etas, gammas = [], []
                 for j in range(system.n):
                     # gamma is the information gain of N observations (Lemma 3.2): budget N unless set
@@ -640,10 +811,18 @@ def _optional_bounds(cfg, system, gps, rho_norm, timings) -> dict:
                     ig = greedy_information_gain(gp.posterior, cand, output=j, budget=budget)
                     gammas.append(float(ig.upper_estimate))
                     sigma = cfg.data.noise_std or math.sqrt(float(gp.posterior.noise_variance[j]))
-                    etas.append(float(rkhs_eta(B, sigma, ig.upper_estimate, system.n, system.h,
-                                               cfg.bounds.rkhs.epsilon)))
+                    etas.append(
+                        float(
+                            rkhs_eta(B, sigma, ig.upper_estimate, system.n, system.h, cfg.bounds.rkhs.epsilon)
+                        )
+                    )
                 norm = float(np.linalg.norm(etas))
-                rk[str(i)] = {"gamma_upper": gammas, "eta": etas, "eta_norm": norm, "bound": norm * rho_norm[i],
-                              "note": ig.scope}
+                rk[str(i)] = {
+                    "gamma_upper": gammas,
+                    "eta": etas,
+                    "eta_norm": norm,
+                    "bound": norm * rho_norm[i],
+                    "note": ig.scope,
+                }
             out["rkhs_bound"] = rk
     return out

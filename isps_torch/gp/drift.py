@@ -8,8 +8,8 @@ A :class:`DriftGP` holds the training data, the hyperparameters, the GPyTorch mo
 from __future__ import annotations
 
 import os
-import secrets
 import pickle
+import secrets
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any

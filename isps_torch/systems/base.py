@@ -91,7 +91,9 @@ class StrictFeedbackSystem:
                 f"(lower={lo[bad].tolist()}, upper={hi[bad].tolist()})"
             )
         if isinstance(input_gain, bool) or not (callable(input_gain) or isinstance(input_gain, (int, float))):
-            raise TypeError(f"input_gain must be a float or a callable of the state, got {type(input_gain).__name__}")
+            raise TypeError(
+                f"input_gain must be a float or a callable of the state, got {type(input_gain).__name__}"
+            )
         if not callable(input_gain):
             g = float(input_gain)
             if not math.isfinite(g) or g == 0.0:
@@ -175,7 +177,9 @@ class StrictFeedbackSystem:
         return self.drift_field(x) + self.known_terms(x, u)
 
     # ------------------------------------------------------------------ the box X
-    def box(self, device: torch.device | str | None = None, dtype: torch.dtype | None = None) -> tuple[Tensor, Tensor]:
+    def box(
+        self, device: torch.device | str | None = None, dtype: torch.dtype | None = None
+    ) -> tuple[Tensor, Tensor]:
         """``(lower, upper)`` of ``X`` on the given device/dtype."""
         return (
             self.lower.to(device=device, dtype=dtype or self.dtype),
@@ -212,7 +216,9 @@ class StrictFeedbackSystem:
             try:
                 y = f(self.nu(x, i))
             except Exception as exc:  # noqa: BLE001 - re-raised with context
-                raise ValueError(f"drift f_{i} failed on a batch of states of shape (2, {i * self.n}): {exc}") from exc
+                raise ValueError(
+                    f"drift f_{i} failed on a batch of states of shape (2, {i * self.n}): {exc}"
+                ) from exc
             if not isinstance(y, Tensor) or tuple(y.shape) != (2, self.n):
                 shape = tuple(y.shape) if isinstance(y, Tensor) else type(y).__name__
                 raise ValueError(
@@ -223,7 +229,9 @@ class StrictFeedbackSystem:
             try:
                 g = self.input_gain(x)
             except Exception as exc:  # noqa: BLE001
-                raise ValueError(f"input_gain failed on a batch of states of shape (2, {self.d}): {exc}") from exc
+                raise ValueError(
+                    f"input_gain failed on a batch of states of shape (2, {self.d}): {exc}"
+                ) from exc
             if not isinstance(g, Tensor) or tuple(g.shape) not in {(2,), (2, self.n, self.n)}:
                 shape = tuple(g.shape) if isinstance(g, Tensor) else type(g).__name__
                 raise ValueError(

@@ -40,7 +40,9 @@ def load_factory(ref: str, *, base_dir: str | Path | None = None):
     return func
 
 
-def build_from_factory(ref: str, kwargs: dict[str, Any] | None = None, *, base_dir=None) -> StrictFeedbackSystem:
+def build_from_factory(
+    ref: str, kwargs: dict[str, Any] | None = None, *, base_dir=None
+) -> StrictFeedbackSystem:
     """Call the factory with ``kwargs`` and check that it returns a :class:`StrictFeedbackSystem`."""
     func = load_factory(ref, base_dir=base_dir)
     try:

@@ -62,9 +62,12 @@ def maglev_system(
     )
 
 
-def maglev_equilibrium(v_hat: float, gains: Sequence[float], *, mass: float = 1.0, gravity: float = 9.81,
-                       alpha: float = 0.5) -> Tensor:
+def maglev_equilibrium(
+    v_hat: float, gains: Sequence[float], *, mass: float = 1.0, gravity: float = 9.81, alpha: float = 0.5
+) -> Tensor:
     """Equilibrium of the exact-model closed loop under constant ``v_hat`` when ``b_1 = b_2 = 1``:
     ``xi_1 = v_hat / (l1 + l3 (1 + l1 l2))``, ``xi_2 = 0``, ``xi_3 = 2 alpha M g`` (SPEC §10)."""
     l1, l2, l3 = gains
-    return torch.tensor([v_hat / (l1 + l3 * (1 + l1 * l2)), 0.0, 2 * alpha * mass * gravity], dtype=torch.float64)
+    return torch.tensor(
+        [v_hat / (l1 + l3 * (1 + l1 * l2)), 0.0, 2 * alpha * mass * gravity], dtype=torch.float64
+    )
