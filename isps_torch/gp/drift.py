@@ -127,6 +127,15 @@ class DriftGP:
     def __call__(self, x: Tensor) -> Tensor:
         return self.posterior.mean(x)
 
+    def mean_jet(self, derivatives):
+        """Closed-form derivatives of ``mu_i`` along a curve (see :meth:`ExactPosterior.mean_jet`): lets the
+        controller take its analytic fast path when given a ``DriftGP`` rather than its ``.posterior``."""
+        return self.posterior.mean_jet(derivatives)
+
+    def mean_jet_partial(self, derivatives):
+        """See :meth:`ExactPosterior.mean_jet_partial`."""
+        return self.posterior.mean_jet_partial(derivatives)
+
     def predict_gpytorch(self, x: Tensor) -> tuple[Tensor, Tensor]:
         """GPyTorch's own latent predictive ``(mean, variance)``, ``(M, n)`` each, exact Cholesky path."""
         return self.model.predict(x)
