@@ -119,6 +119,8 @@ class ControllerConfig(_Strict):
     gains: Literal["auto"] | list[float | None] = "auto"
     margin: float = Field(0.5, gt=0)
     lipschitz: LipschitzConfig = Field(default_factory=LipschitzConfig)
+    #: how the controller differentiates psi along the nominal drift (all exact; "auto" picks the fastest)
+    derivatives: Literal["auto", "taylor", "forward", "reverse"] = "auto"
 
 
 class RhoBarConfig(_Strict):

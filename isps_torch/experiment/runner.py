@@ -403,13 +403,16 @@ def _run(cfg, system, run, device, *, progress, log, config_path) -> RunResult:
                     samples=lip_kw["samples"],
                     ascent_steps=lip_kw["ascent_steps"],
                     lipschitz_margin=lip_kw["margin"],
+                    derivatives=cfg.controller.derivatives,
                 )
                 gains = [float(g) for g in auto.gains]
                 lipschitz = auto.lipschitz
             else:
                 gains = [float(g) for g in gains_cfg]
                 lipschitz = None
-            controller = BacksteppingController(system, drift_models, gains)
+            controller = BacksteppingController(
+                system, drift_models, gains, derivatives=cfg.controller.derivatives
+            )
             if lipschitz is None:
                 lipschitz = estimate_psi_lipschitz(controller, seed=cfg.seed, **lip_kw)
             check = check_gain_conditions(gains, lipschitz)
@@ -586,11 +589,13 @@ def _run(cfg, system, run, device, *, progress, log, config_path) -> RunResult:
                     env_title = "none stayed in X: all finite pairs shown, the certificate does not apply"
                 figures.append(
                     plot_envelope(
-                        t,
-                        clos,
+                        t[
+                            keep
+                        ],  # the saved grid: quantiles over (T, P) at full resolution cost GiBs at 10k pairs
+                        clos[keep],
                         run.path("figures/closeness_envelope.png"),
-                        bound_paper=b_paper,
-                        bound_corrected=b_corr,
+                        bound_paper=b_paper[keep],
+                        bound_corrected=b_corr[keep],
                         mask=env_mask,
                         title=f"{system.name}: {int(env_mask.sum())} sampled pairs ({env_title})",
                     )
@@ -607,10 +612,12 @@ def _run(cfg, system, run, device, *, progress, log, config_path) -> RunResult:
                     )
                 )
             if tb is not None:
-                tb.log_closeness(t, clos, b_paper, b_corr, mask=ok)  # where the certificate applies
-                tb.log_closeness(t, clos, b_paper, b_corr, mask=finite_pairs, prefix="all_finite/")
+                # summaries on the saved grid (violations were counted on every step above)
+                tk, ck, bpk, bck = t[keep], clos[keep], b_paper[keep], b_corr[keep]
+                tb.log_closeness(tk, ck, bpk, bck, mask=ok)  # where the certificate applies
+                tb.log_closeness(tk, ck, bpk, bck, mask=finite_pairs, prefix="all_finite/")
                 for p in range(n_cfg):
-                    tb.log_pair(p, t, clos[:, p], b_paper[:, p], b_corr[:, p])
+                    tb.log_pair(p, tk, ck[:, p], bpk[:, p], bck[:, p])
                 fin = final[ok & torch.isfinite(final) & (final > 0)]
                 if fin.numel():
                     tb.log_histogram("final_closeness/log10", torch.log10(fin))
