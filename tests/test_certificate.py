@@ -16,13 +16,6 @@ from isps_torch.control import BacksteppingController, auto_gains
 DT = torch.float64
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
 
 TABLE = [(1.0,), (2.0, 0.5)]
 

@@ -22,14 +22,6 @@ from isps_torch.control import BacksteppingController
 DT = torch.float64
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    """Small batches are dominated by thread start-up on a loaded 2-core machine: run them on one thread."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
 
 def assert_close(actual, expected, *, atol: float, rtol: float = 0.0, what: str = "") -> None:
     a = torch.as_tensor(actual, dtype=DT)

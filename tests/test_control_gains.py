@@ -19,14 +19,6 @@ from isps_torch.control import (
 )
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
-
 def test_thresholds_by_hand():
     table = [(2.0,), (3.0, 0.5), (1.0, 1.0, 1.0)]
     h = 4

@@ -15,13 +15,6 @@ from isps_torch.control import BacksteppingController, PsiLipschitz, estimate_ps
 DT = torch.float64
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
 
 def test_linear_chain_constants_are_exact():
     """psi_j = P_j x: the estimate equals the spectral norms of the blocks of P_j, margin on top."""
