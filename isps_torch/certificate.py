@@ -95,6 +95,13 @@ class Certificate:
             out.append(t)
         return out
 
+    def _curve_inputs(self, d0: ArrayLike, t: ArrayLike, dv_inf: ArrayLike):
+        """Validated ``d0``, ``dv`` (broadcast together), ``t`` on the time axis, and the ``(T, P)`` shape."""
+        d0, t, dv = self._tensors(d0, t, dv_inf)
+        d0, dv = torch.broadcast_tensors(d0, dv)
+        tt = self._grid(t, d0)
+        return d0, tt, dv, torch.broadcast_shapes(tt.shape, d0.shape)
+
     @staticmethod
     def _grid(t: Tensor, other: Tensor) -> Tensor:
         """``t`` ``(T,)`` against ``other`` ``(P,)``: ``t`` gets trailing singleton dims -> ``(T, P)``."""
@@ -133,10 +140,7 @@ class Certificate:
         Returns:
             ``(T, P)`` (``t.shape + broadcast(d0, dv_inf).shape``); ``+inf`` everywhere if not certified.
         """
-        d0, t, dv = self._tensors(d0, t, dv_inf)
-        d0, dv = torch.broadcast_tensors(d0, dv)
-        tt = self._grid(t, d0)
-        shape = torch.broadcast_shapes(tt.shape, d0.shape)
+        d0, tt, dv, shape = self._curve_inputs(d0, t, dv_inf)
         if not self.certified:
             return torch.full(shape, math.inf, dtype=torch.float64, device=d0.device)
         decay = torch.exp(-self.k * tt)
@@ -166,10 +170,7 @@ class Certificate:
 
         Shapes as :meth:`bound_corrected`; ``+inf`` everywhere if not certified.
         """
-        d0, t, dv = self._tensors(d0, t, dv_inf)
-        d0, dv = torch.broadcast_tensors(d0, dv)
-        tt = self._grid(t, d0)
-        shape = torch.broadcast_shapes(tt.shape, d0.shape)
+        d0, tt, dv, shape = self._curve_inputs(d0, t, dv_inf)
         if not self.certified:
             return torch.full(shape, math.inf, dtype=torch.float64, device=d0.device)
         ek = math.e * self.k

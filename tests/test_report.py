@@ -3,21 +3,12 @@
 from __future__ import annotations
 
 import pytest
+from test_experiment_e2e import SMALL
 
 from isps_torch.experiment import report
 
-TINY = [
-    "data.samples=60",
-    "gp.restarts=1",
-    "bounds.samples=3000",
-    "bounds.rho_bar.starts=128",
-    "bounds.rho_bar.ascent_steps=5",
-    "controller.lipschitz.samples=128",
-    "controller.lipschitz.ascent_steps=3",
-    "sim.pairs=8",
-    "sim.t_final=0.4",
-    "bounds.grid=false",
-]
+# the end-to-end tests' small settings, with fewer pairs and a shorter horizon (later --set values win)
+TINY = [*SMALL, "sim.pairs=8", "sim.t_final=0.4", "sim.save_every=10", "bounds.grid=false"]
 
 
 @pytest.mark.slow
