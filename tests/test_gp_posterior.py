@@ -247,3 +247,78 @@ def test_mean_jet_matches_nested_jvp():
         ref.append(f(p))
     for a in range(4):
         torch.testing.assert_close(jet[a], ref[a], rtol=1e-10, atol=1e-10)
+
+
+def test_training_kernel_from_differences_matches_gemm_form_and_is_symmetric():
+    from isps_torch.gp._linalg import se_kernel, se_kernel_train
+
+    x, _ = _data(57, 3, 2)
+    hp = _hp(3, 2)
+    ls, sv = hp.lengthscale_tensor(dtype=DT), hp.signal_variance(dtype=DT)
+    k = se_kernel_train(x, ls, sv)
+    assert torch.equal(k, k.transpose(-1, -2))
+    assert torch.allclose(k, se_kernel(x, x, ls, sv, x.mean(0)), rtol=1e-12, atol=1e-14)
+    # row blocks of any size give the same matrix, bit for bit
+    assert torch.equal(se_kernel_train(x, ls, sv, max_elements=7), k)
+
+
+def _cholesky_solve_longdouble(a, y):
+    """Solve with a Cholesky in NumPy's extended precision (x87 80-bit on x86)."""
+    import numpy as np
+
+    num = a.shape[0]
+    L = np.zeros_like(a)
+    for j in range(num):
+        L[j, j] = np.sqrt(a[j, j] - L[j, :j] @ L[j, :j])
+        L[j + 1 :, j] = (a[j + 1 :, j] - L[j + 1 :, :j] @ L[j, :j]) / L[j, j]
+    z = np.zeros(num, dtype=a.dtype)
+    for i in range(num):
+        z[i] = (y[i] - L[i, :i] @ z[:i]) / L[i, i]
+    out = np.zeros(num, dtype=a.dtype)
+    for i in reversed(range(num)):
+        out[i] = (z[i] - L[i + 1 :, i] @ out[i + 1 :]) / L[i, i]
+    return out
+
+
+def test_refined_alpha_is_closer_to_extended_precision_on_an_ill_conditioned_kernel():
+    """With the paper's manipulator kernel (lengthscales 190 and 356 on velocities in [-0.1, 0.1]:
+    cond(K + rho_f^2 I) ~ 1e10) a plain float64 Cholesky solve is ~1e-7 off in the mean; the exported
+    posterior (difference-form K, refined alpha) must be closer to an 80-bit reference than that plain solve,
+    and its residual no larger."""
+    import numpy as np
+
+    if np.finfo(np.longdouble).eps > 1e-18:
+        pytest.skip("numpy's longdouble is not extended precision on this platform")
+    from isps_torch.gp import PAPER_HYPERPARAMETERS
+    from isps_torch.gp._linalg import se_kernel
+
+    hp = PAPER_HYPERPARAMETERS["manipulator_f2"]
+    g = torch.Generator().manual_seed(3)
+    lo = torch.tensor([-3.0, -3.0, -0.1, -0.1], dtype=DT)
+    x = lo + 2.0 * lo.abs() * torch.rand(300, 4, generator=g, dtype=DT)
+    y = torch.stack([50.0 * torch.sin(x[:, 0]) * torch.cos(x[:, 1]), 20.0 * torch.cos(x[:, 0] + x[:, 1])], -1)
+    y = y + 0.01 * torch.randn(300, 2, generator=g, dtype=DT)
+    post = ExactPosterior.from_data(x, y, hp)
+    q = lo + 2.0 * lo.abs() * torch.rand(200, 4, generator=g, dtype=DT)
+    ls, sv, nv = post.lengthscales, post.signal_variance, post.noise_variance
+    eye = torch.eye(300, dtype=DT)
+    plain_k = se_kernel(x, x, ls, sv, x.mean(0)) + nv[:, None, None] * eye
+    plain_alpha = torch.cholesky_solve(y.T.unsqueeze(-1), torch.linalg.cholesky(plain_k)).squeeze(-1)
+    ld = np.longdouble
+    X, Q = x.numpy().astype(ld), q.numpy().astype(ld)
+    for j in range(2):
+        ell = ls[j].numpy().astype(ld)
+        d = (X[:, None] - X[None]) / ell
+        a = ld(float(sv[j])) * np.exp(-0.5 * (d * d).sum(-1)) + ld(float(nv[j])) * np.eye(300, dtype=ld)
+        exact_alpha = _cholesky_solve_longdouble(a, y[:, j].numpy().astype(ld))
+        dq = (Q[:, None] - X[None]) / ell
+        kq = ld(float(sv[j])) * np.exp(-0.5 * (dq * dq).sum(-1))
+        exact = kq @ exact_alpha
+        scale = float(np.abs(exact).max())
+        ours = float(np.abs(post.mean(q)[:, j].numpy() - exact).max()) / scale
+        plain = float(np.abs(kq @ plain_alpha[j].numpy().astype(ld) - exact).max()) / scale
+        assert ours <= plain, (j, ours, plain)
+        assert ours < 1e-7, (j, ours)
+        res_ours = float(np.abs(a @ post.alpha[j].numpy().astype(ld) - y[:, j].numpy()).max())
+        res_plain = float(np.abs(a @ plain_alpha[j].numpy().astype(ld) - y[:, j].numpy()).max())
+        assert res_ours <= res_plain, (j, res_ours, res_plain)

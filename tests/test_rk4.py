@@ -71,3 +71,23 @@ def test_decimation_keeps_endpoints_and_observe_reduces():
 def test_bad_time_grid_is_an_error(t_final, dt):
     with pytest.raises(TimeGridError):
         odeint_rk4(linear, torch.ones(1, 3, dtype=F64), t_final=t_final, dt=dt)
+
+
+def test_gradients_flow_through_the_saved_grid():
+    """The saved grid is one preallocated tensor written step by step: autograd must see through it,
+    for states and for observations, and match the closed form d/dx0 of expm(A t) x0 (linear field)."""
+    x0 = torch.tensor([[0.3, -0.2, 0.5], [1.0, 0.1, -0.4]], dtype=F64, requires_grad=True)
+
+    def saved(x):
+        return odeint_rk4(lambda t, z: torch.sin(z) @ A.T, x, t_final=0.1, dt=0.01, save_every=3).y
+
+    def observed(x):
+        return odeint_rk4(linear, x, t_final=0.1, dt=0.01, observe=lambda t, z: z.norm(dim=-1)).y
+
+    assert torch.autograd.gradcheck(saved, (x0,))
+    assert torch.autograd.gradcheck(observed, (x0,))
+    y = odeint_rk4(linear, x0, t_final=0.5, dt=1e-3).y[-1]
+    (jac,) = torch.autograd.grad(y[0].sum(), x0)
+    expect = expm(A.numpy() * 0.5).sum(0)  # d/dx0 of sum_i (e^{At} x0)_i
+    assert_allclose(jac[0], torch.from_numpy(expect), atol=1e-10)
+    assert float(jac[1].abs().max()) == 0.0

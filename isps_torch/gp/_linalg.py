@@ -56,6 +56,50 @@ def se_kernel(
     return signal_variance[:, None, None] * torch.exp(-0.5 * r2)
 
 
+def se_kernel_train(
+    x: Tensor, lengthscales: Tensor, signal_variance: Tensor, *, max_elements: int = 1 << 23
+) -> Tensor:
+    """The training kernel matrix ``K(X, X)`` ``(n, N, N)`` with each squared distance summed from the
+    coordinate differences, in row blocks of at most ``max_elements`` entries of ``(n, rows, N, D)``.
+
+    This is the matrix that is factorized, and its conditioning amplifies every error in its entries: with the
+    paper's manipulator kernel, ``cond(K + rho_f^2 I) ~ 5e10``. The GEMM form of :func:`scaled_sqdist` (right
+    for cross-covariances, where speed matters and the error is not amplified) carries an absolute error of
+    about ``eps * ||z||^2`` per entry; differences carry ``eps * |z_a - z_b|^2``. The result is exactly
+    symmetric (``(a - b)^2 == (b - a)^2`` in floating point).
+    """
+    n, (num, dim) = lengthscales.shape[0], x.shape
+    out = x.new_empty((n, num, num))
+    inv_ls = (1.0 / lengthscales)[:, None, None, :]  # (n, 1, 1, D)
+    rows = max(1, max_elements // max(1, n * num * dim))
+    for r0 in range(0, num, rows):
+        z = (x[r0 : r0 + rows, None, :] - x[None, :, :]) * inv_ls  # (n, r, N, D)
+        out[:, r0 : r0 + rows] = torch.exp(-0.5 * (z * z).sum(-1))
+    return out * signal_variance[:, None, None]
+
+
+def refined_cholesky_solve(a: Tensor, L: Tensor, y: Tensor, *, steps: int = 3) -> Tensor:
+    """``a^{-1} y`` from the Cholesky factor ``L`` of ``a``, with ``steps`` rounds of iterative refinement
+    (``x += L^{-T} L^{-1} (y - a x)``), keeping per batch member the iterate of smallest residual.
+
+    For an ill-conditioned ``a`` (``cond * eps`` near ``1e-6``) a plain Cholesky solve leaves a residual well
+    above round-off; refinement brings the posterior mean ``k^T a^{-1} y`` several times closer to its
+    extended-precision value (``benchmarks/run_benchmarks.py``, item 1). Shapes: ``a``, ``L`` ``(n, N, N)``,
+    ``y`` ``(n, N, 1)``.
+    """
+    x = torch.cholesky_solve(y, L)
+    r = y - a @ x
+    best, best_norm = x, r.abs().amax((-2, -1))
+    for _ in range(steps):
+        x = x + torch.cholesky_solve(r, L)
+        r = y - a @ x
+        norm = r.abs().amax((-2, -1))
+        better = norm < best_norm
+        best = torch.where(better[:, None, None], x, best)
+        best_norm = torch.minimum(norm, best_norm)
+    return best
+
+
 def robust_cholesky(
     a: Tensor, *, relative_jitters: tuple[float, ...] = RELATIVE_JITTERS
 ) -> tuple[Tensor, Tensor]:

@@ -43,7 +43,7 @@ import torch
 import torch.autograd.forward_ad as _fwad
 from torch import Tensor
 
-from ._linalg import RELATIVE_JITTERS, robust_cholesky, se_kernel
+from ._linalg import RELATIVE_JITTERS, refined_cholesky_solve, robust_cholesky, se_kernel, se_kernel_train
 from .model import BatchedExactGP, GPHyperparameters
 
 try:  # private but stable: lets the negative-variance counter skip tensors traced by torch.func
@@ -173,8 +173,9 @@ class ExactPosterior(torch.nn.Module):
         """Posterior of the GP with ``hyperparameters`` given data ``train_x`` ``(N, D)``, ``train_y``
         ``(N, n)``.
 
-        Cholesky of ``K + rho_f^2 I`` in the inputs' dtype (float64 by default); a jitter is added only if
-        that fails (``relative_jitters`` times the mean diagonal, tried in order; ``()`` forbids any) and is
+        Cholesky of ``K + rho_f^2 I`` in the inputs' dtype (float64 by default), ``K`` from coordinate
+        differences (:func:`~isps_torch.gp._linalg.se_kernel_train`) and ``alpha`` refined iteratively
+        (:func:`~isps_torch.gp._linalg.refined_cholesky_solve`); a jitter is added only if that fails (``relative_jitters`` times the mean diagonal, tried in order; ``()`` forbids any) and is
         recorded in :attr:`jitter`.
 
         Raises:
@@ -191,13 +192,13 @@ class ExactPosterior(torch.nn.Module):
                 f"hyperparameters are for n={hyperparameters.num_outputs}, D={hyperparameters.input_dim}; "
                 f"the data have n={train_y.shape[-1]}, D={train_x.shape[-1]}"
             )
-        center = train_x.mean(0)
         with torch.no_grad():
-            k = se_kernel(train_x, train_x, ls, sv, center)
+            k = se_kernel_train(train_x, ls, sv)
             eye = torch.eye(train_x.shape[0], **kw)
             L, jitter = robust_cholesky(k + nv[:, None, None] * eye, relative_jitters=tuple(relative_jitters))
             y = train_y.transpose(0, 1).unsqueeze(-1).to(train_x.dtype)  # (n, N, 1)
-            alpha = torch.cholesky_solve(y, L).squeeze(-1)
+            a = k + (nv + jitter)[:, None, None] * eye  # the matrix L factorizes
+            alpha = refined_cholesky_solve(a, L, y).squeeze(-1)
         return cls(train_x, alpha, L, ls, sv, nv, jitter)
 
     @classmethod

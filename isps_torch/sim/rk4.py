@@ -60,11 +60,15 @@ def rk4_step(func: VectorField, t: float | Tensor, x: Tensor, dt: float) -> Tens
     grids, so that a time-varying input sees exact stage times).
     """
     half = 0.5 * dt
+    # fused ``x + a*k`` (one kernel each) and in-place accumulation into a fresh tensor: 7 elementwise
+    # passes per step instead of 13, and autograd-safe (``add`` saves nothing for backward)
     k1 = func(t, x)
-    k2 = func(t + half, x + half * k1)
-    k3 = func(t + half, x + half * k2)
-    k4 = func(t + dt, x + dt * k3)
-    return x + (dt / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+    k2 = func(t + half, torch.add(x, k1, alpha=half))
+    k3 = func(t + half, torch.add(x, k2, alpha=half))
+    k4 = func(t + dt, torch.add(x, k3, alpha=dt))
+    acc = torch.add(k1, k2, alpha=2.0)
+    acc.add_(k3, alpha=2.0).add_(k4)
+    return torch.add(x, acc, alpha=dt / 6.0)
 
 
 @dataclass(frozen=True)
@@ -107,24 +111,24 @@ class RK4:
         observe: Callable[[Tensor, Tensor], Tensor] | None = None,
     ) -> RK4Solution:
         steps = num_steps(t_final, dt, t0)
-        keep = set(save_indices(steps, save_every))
-        x = x0
-        times: list[float] = []
-        out: list[Tensor] = []
+        idx = save_indices(steps, save_every)
+        times = [t0 + k * dt for k in idx]
 
-        def record(k: int, x: Tensor) -> None:
-            tk = t0 + k * dt
-            times.append(tk)
-            out.append(observe(torch.as_tensor(tk, dtype=x.dtype), x) if observe is not None else x)
+        def observed(k: int, x: Tensor) -> Tensor:
+            return observe(torch.as_tensor(times[k], dtype=x.dtype), x) if observe is not None else x
 
-        record(0, x)
+        # the saved grid is written into one preallocated tensor (no list + stack: that would hold every
+        # saved state twice at the end, which is what bounds memory at 10,000 pairs)
+        first = observed(0, x0)
+        out = first.new_empty((len(idx), *first.shape))
+        out[0] = first
+        x, j = x0, 1
         for k in range(steps):
             x = rk4_step(func, t0 + k * dt, x, dt)
-            if k + 1 in keep:
-                record(k + 1, x)
-        return RK4Solution(
-            t=torch.tensor(times, dtype=x0.dtype, device=x0.device), y=torch.stack(out, dim=0), steps=steps
-        )
+            if j < len(idx) and idx[j] == k + 1:
+                out[j] = observed(j, x)
+                j += 1
+        return RK4Solution(t=torch.tensor(times, dtype=x0.dtype, device=x0.device), y=out, steps=steps)
 
 
 def odeint_rk4(

@@ -17,6 +17,7 @@ import torch
 from torch import Tensor
 
 from .._types import DEFAULT_DTYPE
+from ._linalg import small_solve
 
 InputGain = float | Callable[[Tensor], Tensor]
 
@@ -154,7 +155,7 @@ class StrictFeedbackSystem:
         """``u`` with ``G(nu_h) u = r`` — a linear solve for a matrix gain, never an explicit inverse."""
         g = self.input_gain(x)
         if self._gain_is_matrix(g, x):
-            return torch.linalg.solve(g, r.unsqueeze(-1)).squeeze(-1)
+            return small_solve(g, r)
         return r / g.unsqueeze(-1)
 
     # ------------------------------------------------------------------ dynamics

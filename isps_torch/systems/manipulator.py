@@ -13,6 +13,7 @@ from collections.abc import Sequence
 import torch
 from torch import Tensor
 
+from ._linalg import small_inv, small_solve
 from .base import StrictFeedbackSystem
 
 
@@ -62,10 +63,10 @@ def manipulator_system(
     def f2(nu2: Tensor) -> Tensor:
         theta, dtheta = nu2[..., :2], nu2[..., 2:4]
         rhs = -coriolis_vector(theta, dtheta, **kw) - gravity_vector(theta, gravity=gravity, **kw)
-        return torch.linalg.solve(inertia_matrix(theta, **kw), rhs.unsqueeze(-1)).squeeze(-1)
+        return small_solve(inertia_matrix(theta, **kw), rhs)
 
     def gain(x: Tensor) -> Tensor:
-        return torch.linalg.inv(inertia_matrix(x[..., :2], **kw))
+        return small_inv(inertia_matrix(x[..., :2], **kw))
 
     return StrictFeedbackSystem(
         n=2,
