@@ -46,9 +46,24 @@ CASES = {
 
 #: SPEC §11: the keys others rely on.
 METRICS_KEYS = {
-    "system", "h", "n", "gains", "gain_conditions_ok", "k", "c_tilde", "c_paper", "c_corrected",
-    "rho_bar", "error_bound", "mc_probability", "pairs", "final_closeness_max", "violations",
-    "status_counts", "timings_s", "certified",
+    "system",
+    "h",
+    "n",
+    "gains",
+    "gain_conditions_ok",
+    "k",
+    "c_tilde",
+    "c_paper",
+    "c_corrected",
+    "rho_bar",
+    "error_bound",
+    "mc_probability",
+    "pairs",
+    "final_closeness_max",
+    "violations",
+    "status_counts",
+    "timings_s",
+    "certified",
 }
 STATUSES = {"ok", "left_box", "non_finite"}
 
@@ -116,6 +131,15 @@ def check_run_folder(run_dir: Path, *, model: str = "gp") -> dict:
         assert m["c_paper"] is None and m["c_corrected"] is None
     assert m["timings_s"]["total"] >= 0
     unknown = [b is not None for b in m["error_bound"]]
+    # the float64 round-off of each fitted mean, and a warning wherever it is >= 1 % of the error bound
+    assert isinstance(m["gp_roundoff_warnings"], list)
+    if model == "gp":
+        for i, r in m["gp_mean_roundoff"].items():
+            assert len(r) == n and all(0.0 < v < float("inf") for v in r)
+            b = m["error_bound"][int(i) - 1]
+            assert any(f"f_{i}:" in w for w in m["gp_roundoff_warnings"]) == (
+                b is not None and max(r) > 0.01 * b
+            )
 
     # --- closeness.npz: (T,) time grid with 0 and t_final; (T, pairs) columns, config pairs first
     with np.load(run_dir / "closeness.npz") as z:
@@ -287,9 +311,15 @@ def test_paper_bound_fails_corrected_bound_holds_maglev_auto(tmp_path):
     corrected bound equals ``d0`` at ``t = 0`` and is a sound comparison-lemma bound afterwards.
     """
     rc, stdout, stderr = run_cli(
-        CONFIGS / "maglev_auto.yaml", tmp_path, *SMALL,
-        "sim.t_final=1.0", "sim.save_every=10", "sim.pairs=30", "sim.families=[near, input]",
-        "sim.near_scale=[1.0e-4, 1.0e-3]", "seed=0",
+        CONFIGS / "maglev_auto.yaml",
+        tmp_path,
+        *SMALL,
+        "sim.t_final=1.0",
+        "sim.save_every=10",
+        "sim.pairs=30",
+        "sim.families=[near, input]",
+        "sim.near_scale=[1.0e-4, 1.0e-3]",
+        "seed=0",
     )
     assert rc == 0, stderr
     run_dir = printed_run_dir(stdout)
@@ -314,7 +344,10 @@ def test_paper_bound_fails_corrected_bound_holds_maglev_auto(tmp_path):
 def test_time_varying_v_hat(tmp_path):
     """``sim.v_hat: {constant, amplitude, frequency}`` runs end to end and metrics say so."""
     rc, stdout, stderr = run_cli(
-        CONFIGS / "maglev_auto.yaml", tmp_path, *SMALL, "sim.t_final=1.0",
+        CONFIGS / "maglev_auto.yaml",
+        tmp_path,
+        *SMALL,
+        "sim.t_final=1.0",
         "sim.v_hat={constant: [200.0], amplitude: [5.0], frequency: 0.5}",
     )
     assert rc == 0, stderr
@@ -338,7 +371,11 @@ def test_constant_v_hat_is_not_time_varying(case_runs, name):
 def test_model_exact(tmp_path):
     """``model: exact``: mu = the true f_i, no GP; error bounds 0, c_tilde 0, probability 1."""
     rc, stdout, stderr = run_cli(
-        CONFIGS / "maglev_auto.yaml", tmp_path, *SMALL, "sim.t_final=1.0", "model=exact",
+        CONFIGS / "maglev_auto.yaml",
+        tmp_path,
+        *SMALL,
+        "sim.t_final=1.0",
+        "model=exact",
         "bounds.target_probability=null",
     )
     assert rc == 0, stderr
@@ -354,7 +391,11 @@ def test_model_exact(tmp_path):
 def test_model_zero(tmp_path):
     """``model: zero``: mu = 0, the error bound from the Monte Carlo inverse (or a preset)."""
     rc, stdout, stderr = run_cli(
-        CONFIGS / "maglev_auto.yaml", tmp_path, *SMALL, "sim.t_final=1.0", "model=zero",
+        CONFIGS / "maglev_auto.yaml",
+        tmp_path,
+        *SMALL,
+        "sim.t_final=1.0",
+        "model=zero",
     )
     assert rc == 0, stderr
     m = check_run_folder(printed_run_dir(stdout), model="zero")
@@ -366,9 +407,19 @@ def test_model_zero(tmp_path):
 
 def test_model_zero_needs_an_error_bound(tmp_path, capsys):
     """``model: zero`` with neither ``bounds.error_bound`` nor ``bounds.target_probability``: exit 2."""
-    rc = cli.main(["run", str(CONFIGS / "maglev_auto.yaml"), "--no-progress",
-                   "--set", f"output.dir={tmp_path}", "--set", "model=zero",
-                   "--set", "bounds.target_probability=null"])
+    rc = cli.main(
+        [
+            "run",
+            str(CONFIGS / "maglev_auto.yaml"),
+            "--no-progress",
+            "--set",
+            f"output.dir={tmp_path}",
+            "--set",
+            "model=zero",
+            "--set",
+            "bounds.target_probability=null",
+        ]
+    )
     err = capsys.readouterr().err
     assert rc == 2 and "Traceback" not in err
     assert "bounds.error_bound" in err and "bounds.target_probability" in err

@@ -176,3 +176,23 @@ def test_invalid_data_is_refused():
         fit_gp(torch.full((5, 2), float("nan"), dtype=DT), torch.rand(5, 1, dtype=DT), progress=False)
     with pytest.raises(ValueError, match="restarts"):
         fit_gp(torch.rand(5, 2, dtype=DT), torch.rand(5, 1, dtype=DT), restarts=0, progress=False)
+
+
+def test_signal_cap_keeps_the_maglev_f3_fit_out_of_the_flat_limit():
+    """The maglev f_3 targets are nearly polynomial: uncapped, the likelihood pulls sigma_k and the
+    lengthscales up together until float64 round-off in mu_3 is ~1e-2 (as large as the model error). The
+    signal cap keeps sigma_k <= SIGNAL_STD_CAP max|y| and the round-off orders of magnitude below the error."""
+    from isps_torch import maglev_system
+    from isps_torch.data import collect_data
+    from isps_torch.gp.fit import SIGNAL_STD_CAP
+
+    system = maglev_system()
+    sub = collect_data(system, samples=200, noise_std=0.01, generator=torch.Generator().manual_seed(1))[3]
+    gp = fit_gp(sub.inputs, sub.targets, noise_std=0.01, restarts=2, max_iter=200, seed=5, progress=False)
+    y_max = float(sub.targets.abs().max())
+    assert gp.hyperparameters.signal_std[0] <= SIGNAL_STD_CAP * y_max * (1 + 1e-9)
+    xs = system.sample_uniform(20000, generator=torch.Generator().manual_seed(7))
+    xs[:, 2] = xs[:, 2].clamp_min(1e-3)
+    err = float((gp.posterior.mean(system.nu(xs, 3)) - system.drift(3, xs)).abs().max())
+    assert err < 0.05  # the model is as good as uncapped (max error ~2.4e-2 either way)
+    assert float(gp.posterior.mean_roundoff().max()) < 1e-3 * err

@@ -322,3 +322,30 @@ def test_refined_alpha_is_closer_to_extended_precision_on_an_ill_conditioned_ker
         res_ours = float(np.abs(a @ post.alpha[j].numpy().astype(ld) - y[:, j].numpy()).max())
         res_plain = float(np.abs(a @ plain_alpha[j].numpy().astype(ld) - y[:, j].numpy()).max())
         assert res_ours <= res_plain, (j, res_ours, res_plain)
+
+
+def test_mean_roundoff_is_eps_sigma2_alpha1_and_sizes_the_real_round_off():
+    """``mean_roundoff`` is ``eps sigma_k^2 ||alpha||_1``; it is tiny for a well-conditioned kernel, large
+    for the paper's manipulator kernel, and bounds (within 10x) how far two float64 evaluations of the same
+    sum, in different orders, land apart."""
+    from isps_torch.gp import PAPER_HYPERPARAMETERS
+
+    x, y = _data(80, 3, 2)
+    well = ExactPosterior.from_data(x, y, _hp(3, 2))
+    eps = torch.finfo(DT).eps
+    assert torch.equal(well.mean_roundoff(), eps * well.signal_variance * well.alpha.abs().sum(-1))
+    assert float(well.mean_roundoff().max()) < 1e-11
+
+    g = torch.Generator().manual_seed(5)
+    lo = torch.tensor([-3.0, -3.0, -0.1, -0.1], dtype=DT)
+    x4 = lo + 2.0 * lo.abs() * torch.rand(300, 4, generator=g, dtype=DT)
+    y4 = torch.stack([torch.sin(x4[:, 0]), torch.cos(x4[:, 1])], -1) * 30.0
+    ill = ExactPosterior.from_data(x4, y4, PAPER_HYPERPARAMETERS["manipulator_f2"])
+    r = ill.mean_roundoff()
+    assert float(r.min()) > 1e3 * float(well.mean_roundoff().max())
+    q = lo + 2.0 * lo.abs() * torch.rand(500, 4, generator=g, dtype=DT)
+    k = ill.cross_covariance(q)  # (n, M, N)
+    fwd = (k * ill.alpha[:, None, :]).sum(-1)
+    rev = (k.flip(-1) * ill.alpha.flip(-1)[:, None, :]).sum(-1)
+    spread = (ill.mean(q).T - fwd).abs().amax(-1).maximum((fwd - rev).abs().amax(-1))
+    assert bool((spread <= 10.0 * r).all()), (spread, r)

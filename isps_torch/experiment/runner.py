@@ -286,6 +286,10 @@ def _run(cfg, system, run, device, *, progress, log, config_path) -> RunResult:
                 )
                 gp.save(run.path(f"model/gp_f{i}.pt"))
                 gps[i] = gp
+                roundoff = gp.posterior.mean_roundoff().tolist()
+                log(
+                    f"GP f_{i}: float64 round-off in mu_{i} about {max(roundoff):.1e} (eps sigma_k^2 ||alpha||_1)"
+                )
                 drift_models.append(gp.posterior)  # on the CPU for the bounds; moved with the controller
                 fr = gp.fit_result
                 # Wall-clock durations go to timings_s only, so that metrics.json is reproducible otherwise.
@@ -384,6 +388,18 @@ def _run(cfg, system, run, device, *, progress, log, config_path) -> RunResult:
                     f"with confidence {cfg.bounds.confidence} ({result.samples} samples; {how})"
                 )
         extra_bounds = _optional_bounds(cfg, system, gps, rho_norm, timings)
+        # The Monte Carlo bound is on ||f_i - mu_i|| as computed, round-off included; but round-off above 1 %
+        # of b_i also perturbs the controller's derivatives of mu_i: say so (degenerate hyperparameters).
+        roundoff_notes = []
+        for i, gp in gps.items():
+            r, b = float(gp.posterior.mean_roundoff().max()), error_bounds[i - 1]
+            if b is not None and r > 0.01 * b:
+                roundoff_notes.append(
+                    f"f_{i}: float64 round-off in mu_{i} ({r:.1e}) is {r / b:.0%} of its error bound {b:.3g}; "
+                    "the kernel matrix is ill conditioned (signal std and lengthscales far above the data's "
+                    "scales): fix or bound the hyperparameters (gp.hyperparameters)"
+                )
+                log("warning: " + roundoff_notes[-1])
         # ---------------------------------------------------------------- controller and certificate
         with _timed(timings, "controller"):
             lip_kw = {
@@ -647,6 +663,8 @@ def _run(cfg, system, run, device, *, progress, log, config_path) -> RunResult:
             "lipschitz": _lipschitz_dict(lipschitz),
             "rho_bar": [None if r is None else r["norm"] for r in rho_bar],
             "rho_bar_detail": rho_bar,
+            "gp_mean_roundoff": {str(i): gp.posterior.mean_roundoff().tolist() for i, gp in gps.items()},
+            "gp_roundoff_warnings": roundoff_notes,
             "negative_variances_clamped": {
                 str(i): int(gp.posterior.negative_variance_count) for i, gp in gps.items()
             },

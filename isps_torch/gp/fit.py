@@ -37,6 +37,9 @@ from .model import (
 from .results import FitResult, ModelFittingError, RestartRecord, RestartStatus
 
 _LOG_2PI = math.log(2.0 * math.pi)
+#: Upper bound of the fitted signal std, relative to ``max|y|`` (see :func:`_box`).
+SIGNAL_STD_CAP = 10.0
+
 #: Relative margin kept above each constraint's floor (its inverse transform is -inf exactly at the floor).
 _FLOOR_MARGIN = 1.0 + 1e-6
 
@@ -147,16 +150,25 @@ def _box(train_x: Tensor, y: np.ndarray) -> _Box:
     """Bounds and default start of one output ``y`` ``(N,)``.
 
     Lower bounds are the model's constraints (:data:`SIGNAL_VARIANCE_FLOOR`, :data:`LENGTHSCALE_FLOOR`,
-    :data:`NOISE_VARIANCE_FLOOR`) with a tiny margin; upper bounds are wide data-scaled caps (signal std
-    ``<= 1e3 max|y|``, lengthscale ``<= 1e5 range_d``, noise std ``<= 10 max|y|``) that keep the optimizer
-    away from overflow. Default: ``sigma_k = std(y)``, ``l_d = range_d / 2``, ``rho_f = 0.3 std(y)``.
+    :data:`NOISE_VARIANCE_FLOOR`) with a tiny margin; upper bounds are data-scaled caps: signal std
+    ``<= 10 max|y|``, lengthscale ``<= 1e5 range_d``, noise std ``<= 10 max|y|``. Default: ``sigma_k = std(y)``,
+    ``l_d = range_d / 2``, ``rho_f = 0.3 std(y)``.
+
+    Why the signal cap is tight: on smooth, nearly polynomial targets (the maglev ``f_3``) the marginal
+    likelihood keeps rising along the SE kernel's "flat limit" ``sigma_k, l -> inf``, where ``K`` is
+    numerically singular and ``mu`` is a sum of huge terms of both signs. With the former cap ``1e3 max|y|``
+    the fitted ``sigma_k`` was ``~400 max|y|`` and the float64 round-off in ``mu_3`` (``eps sigma_k^2
+    ||alpha||_1``) ``~1e-2``, as large as the model error itself; at ``10 max|y|`` it is ``~1e-5`` and the
+    error ``|f_3 - mu_3|`` on ``1e5`` samples is unchanged (max ``2.4e-2`` either way). A prior std ten times the
+    largest target is still a weak prior. A long lengthscale alone (an input the target ignores) does not
+    harm the conditioning, so that cap stays wide.
     """
     x = train_x.cpu().numpy()
     x_range = x.max(0) - x.min(0)
     x_range = np.where(x_range > 1e-12, x_range, 1.0)  # a constant input dimension: any scale
     y_scale = max(float(np.abs(y).max()), 1e-6)
     y_std = max(float(y.std()), 1e-6 * y_scale)
-    sig = (0.5 * math.log(SIGNAL_VARIANCE_FLOOR * _FLOOR_MARGIN), math.log(1e3 * y_scale))
+    sig = (0.5 * math.log(SIGNAL_VARIANCE_FLOOR * _FLOOR_MARGIN), math.log(SIGNAL_STD_CAP * y_scale))
     ls = tuple((math.log(LENGTHSCALE_FLOOR * _FLOOR_MARGIN), math.log(1e5 * r)) for r in x_range)
     noise = (0.5 * math.log(NOISE_VARIANCE_FLOOR * _FLOOR_MARGIN), math.log(10.0 * y_scale))
     default = np.concatenate([[math.log(y_std)], np.log(x_range / 2.0), [math.log(0.3 * y_std)]])

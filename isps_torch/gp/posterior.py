@@ -231,6 +231,18 @@ class ExactPosterior(torch.nn.Module):
         """``N``."""
         return self.train_x.shape[0]
 
+    def mean_roundoff(self) -> Tensor:
+        """``(n,)`` the size of the floating-point round-off in ``mu_j(x)``: ``eps * sigma_k^2 * ||alpha_j||_1``.
+
+        ``mu_j(x) = sum_k alpha_jk k_j(x, X_k)`` with ``|k_j| <= sigma_k^2``; when the kernel matrix is ill
+        conditioned the ``alpha_jk`` are huge and of both signs, the sum cancels, and its round-off is about
+        ``eps`` times the sum of the magnitudes of its terms, whatever ``|mu_j|`` is (the rigorous worst case
+        has a further factor up to ``N``). Degenerate fitted hyperparameters (a signal std and lengthscales
+        far above the data's scales) show up here first; compare it with the error bound of the subsystem.
+        """
+        eps = torch.finfo(self.alpha.dtype).eps
+        return eps * self.signal_variance * self.alpha.abs().sum(-1)
+
     # ------------------------------------------------------------------ evaluation
     def _flatten(self, x: Tensor) -> tuple[Tensor, torch.Size]:
         if x.shape[-1] != self.input_dim:
