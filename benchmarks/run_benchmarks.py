@@ -225,40 +225,11 @@ def build_case(name: str, device: torch.device) -> Case:
 
 
 # -------------------------------------------------------------------------------- (1) GP mean
-def _exact_posterior_mean(gp, nu: torch.Tensor) -> np.ndarray:
-    """The posterior mean (mean_i) of ``gp``'s data and hyperparameters at ``nu``, every step — kernel,
-    Cholesky, both triangular solves, the cross-covariance sum — in NumPy's extended precision (x87 80-bit on
-    x86: 64-bit mantissa, about 2,000 times float64's): the reference both float64 implementations are
-    measured against."""
-    ld = np.longdouble
-    post = gp.posterior
-    X, q = gp.train_x.cpu().numpy().astype(ld), nu.cpu().numpy().astype(ld)
-    Y = gp.train_y.cpu().numpy().astype(ld)
-    num, out = X.shape[0], []
-    for j in range(post.num_outputs):
-        ell = post.lengthscales[j].cpu().numpy().astype(ld)
-        sv, nv = ld(float(post.signal_variance[j])), ld(float(post.noise_variance[j] + post.jitter[j]))
-        d = (X[:, None, :] - X[None]) / ell
-        a = sv * np.exp(-0.5 * (d * d).sum(-1)) + nv * np.eye(num, dtype=ld)
-        L = np.zeros_like(a)
-        for c in range(num):
-            L[c, c] = np.sqrt(a[c, c] - L[c, :c] @ L[c, :c])
-            L[c + 1 :, c] = (a[c + 1 :, c] - L[c + 1 :, :c] @ L[c, :c]) / L[c, c]
-        z = np.zeros(num, dtype=ld)
-        for i in range(num):
-            z[i] = (Y[i, j] - L[i, :i] @ z[:i]) / L[i, i]
-        alpha = np.zeros(num, dtype=ld)
-        for i in reversed(range(num)):
-            alpha[i] = (z[i] - L[i + 1 :, i] @ alpha[i + 1 :]) / L[i, i]
-        dq = (q[:, None, :] - X[None]) / ell
-        out.append((sv * np.exp(-0.5 * (dq * dq).sum(-1))) @ alpha)
-    return np.stack(out, -1)
-
-
 def bench_gp_mean(case: Case, B: int, device: torch.device, repeats: int, base_repeats: int) -> Row:
     import gpytorch
 
     from isps_torch.gp import DriftGP, exact_gpytorch_settings
+    from isps_torch.gp._reference import longdouble_posterior_mean
 
     x = case.states(B).to(device)
     t_ours = t_base = 0.0
@@ -288,7 +259,7 @@ def bench_gp_mean(case: Case, B: int, device: torch.device, repeats: int, base_r
         )
         # both against the extended-precision posterior mean, on 300 states
         sub = nu[:300]
-        exact = _exact_posterior_mean(gp, sub)
+        exact = longdouble_posterior_mean(post, gp.train_y, sub)
         scale = float(np.abs(exact).max())
         acc_ours = max(acc_ours, float(np.abs(post.mean(sub).cpu().numpy() - exact).max()) / scale)
         acc_base = max(

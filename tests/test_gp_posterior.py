@@ -262,24 +262,6 @@ def test_training_kernel_from_differences_matches_gemm_form_and_is_symmetric():
     assert torch.equal(se_kernel_train(x, ls, sv, max_elements=7), k)
 
 
-def _cholesky_solve_longdouble(a, y):
-    """Solve with a Cholesky in NumPy's extended precision (x87 80-bit on x86)."""
-    import numpy as np
-
-    num = a.shape[0]
-    L = np.zeros_like(a)
-    for j in range(num):
-        L[j, j] = np.sqrt(a[j, j] - L[j, :j] @ L[j, :j])
-        L[j + 1 :, j] = (a[j + 1 :, j] - L[j + 1 :, :j] @ L[j, :j]) / L[j, j]
-    z = np.zeros(num, dtype=a.dtype)
-    for i in range(num):
-        z[i] = (y[i] - L[i, :i] @ z[:i]) / L[i, i]
-    out = np.zeros(num, dtype=a.dtype)
-    for i in reversed(range(num)):
-        out[i] = (z[i] - L[i + 1 :, i] @ out[i + 1 :]) / L[i, i]
-    return out
-
-
 def test_refined_alpha_is_closer_to_extended_precision_on_an_ill_conditioned_kernel():
     """With the paper's manipulator kernel (lengthscales 190 and 356 on velocities in [-0.1, 0.1]:
     cond(K + rho_f^2 I) ~ 1e10) a plain float64 Cholesky solve is ~1e-7 off in the mean; the exported
@@ -291,6 +273,7 @@ def test_refined_alpha_is_closer_to_extended_precision_on_an_ill_conditioned_ker
         pytest.skip("numpy's longdouble is not extended precision on this platform")
     from isps_torch.gp import PAPER_HYPERPARAMETERS
     from isps_torch.gp._linalg import se_kernel
+    from isps_torch.gp._reference import longdouble_cholesky_solve, longdouble_kernel
 
     hp = PAPER_HYPERPARAMETERS["manipulator_f2"]
     g = torch.Generator().manual_seed(3)
@@ -304,16 +287,15 @@ def test_refined_alpha_is_closer_to_extended_precision_on_an_ill_conditioned_ker
     eye = torch.eye(300, dtype=DT)
     plain_k = se_kernel(x, x, ls, sv, x.mean(0)) + nv[:, None, None] * eye
     plain_alpha = torch.cholesky_solve(y.T.unsqueeze(-1), torch.linalg.cholesky(plain_k)).squeeze(-1)
-    ld = np.longdouble
-    X, Q = x.numpy().astype(ld), q.numpy().astype(ld)
+    X = x.numpy()
     for j in range(2):
-        ell = ls[j].numpy().astype(ld)
-        d = (X[:, None] - X[None]) / ell
-        a = ld(float(sv[j])) * np.exp(-0.5 * (d * d).sum(-1)) + ld(float(nv[j])) * np.eye(300, dtype=ld)
-        exact_alpha = _cholesky_solve_longdouble(a, y[:, j].numpy().astype(ld))
-        dq = (Q[:, None] - X[None]) / ell
-        kq = ld(float(sv[j])) * np.exp(-0.5 * (dq * dq).sum(-1))
-        exact = kq @ exact_alpha
+        ell = ls[j].numpy()
+        a = longdouble_kernel(X, X, ell, float(sv[j])) + np.longdouble(float(nv[j])) * np.eye(
+            300, dtype=np.longdouble
+        )
+        kq = longdouble_kernel(q.numpy(), X, ell, float(sv[j]))
+        exact = kq @ longdouble_cholesky_solve(a, y[:, j].numpy())
+        ld = np.longdouble
         scale = float(np.abs(exact).max())
         ours = float(np.abs(post.mean(q)[:, j].numpy() - exact).max()) / scale
         plain = float(np.abs(kq @ plain_alpha[j].numpy().astype(ld) - exact).max()) / scale

@@ -252,6 +252,7 @@ def _run(cfg, system, run, device, *, progress, log, config_path) -> RunResult:
         drift_models: list[Any] = []
         gps: dict[int, DriftGP] = {}
         fit_info: dict[str, Any] = {}
+        roundoff: dict[int, list[float]] = {}  # ExactPosterior.mean_roundoff per fitted subsystem
         with _timed(timings, "gp_fit"):
             for i in range(1, h + 1):
                 if not system.unknown[i - 1] or cfg.model == "exact":
@@ -286,9 +287,9 @@ def _run(cfg, system, run, device, *, progress, log, config_path) -> RunResult:
                 )
                 gp.save(run.path(f"model/gp_f{i}.pt"))
                 gps[i] = gp
-                roundoff = gp.posterior.mean_roundoff().tolist()
+                roundoff[i] = gp.posterior.mean_roundoff().tolist()
                 log(
-                    f"GP f_{i}: float64 round-off in mu_{i} about {max(roundoff):.1e} (eps sigma_k^2 ||alpha||_1)"
+                    f"GP f_{i}: float64 round-off in mu_{i} about {max(roundoff[i]):.1e} (eps sigma_k^2 ||alpha||_1)"
                 )
                 drift_models.append(gp.posterior)  # on the CPU for the bounds; moved with the controller
                 fr = gp.fit_result
@@ -391,8 +392,8 @@ def _run(cfg, system, run, device, *, progress, log, config_path) -> RunResult:
         # The Monte Carlo bound is on ||f_i - mu_i|| as computed, round-off included; but round-off above 1 %
         # of b_i also perturbs the controller's derivatives of mu_i: say so (degenerate hyperparameters).
         roundoff_notes = []
-        for i, gp in gps.items():
-            r, b = float(gp.posterior.mean_roundoff().max()), error_bounds[i - 1]
+        for i, r_i in roundoff.items():
+            r, b = max(r_i), error_bounds[i - 1]
             if b is not None and r > 0.01 * b:
                 roundoff_notes.append(
                     f"f_{i}: float64 round-off in mu_{i} ({r:.1e}) is {r / b:.0%} of its error bound {b:.3g}; "
@@ -663,7 +664,7 @@ def _run(cfg, system, run, device, *, progress, log, config_path) -> RunResult:
             "lipschitz": _lipschitz_dict(lipschitz),
             "rho_bar": [None if r is None else r["norm"] for r in rho_bar],
             "rho_bar_detail": rho_bar,
-            "gp_mean_roundoff": {str(i): gp.posterior.mean_roundoff().tolist() for i, gp in gps.items()},
+            "gp_mean_roundoff": {str(i): r for i, r in roundoff.items()},
             "gp_roundoff_warnings": roundoff_notes,
             "negative_variances_clamped": {
                 str(i): int(gp.posterior.negative_variance_count) for i, gp in gps.items()
