@@ -184,10 +184,14 @@ class Case:
         return x
 
 
-def build_case(name: str, device: torch.device) -> Case:
+def build_case(name: str, device: torch.device, gp_kind: str = "independent") -> Case:
     """The case study with GP means on its own data (uniform, rho_f = 0.01), the paper's kernels (maglev
     ``f_2``, for which the paper gives none, fitted), gains and step of the paper configs (maglev: the
-    automatic gains of SPEC §10, since the paper's drive xi_3 below 0 at once)."""
+    automatic gains of SPEC §10, since the paper's drive xi_3 below 0 at once).
+
+    ``gp_kind="multitask"`` (item 4's ``--gp-kind``): every GP with ``n > 1`` outputs is the ICM model with
+    the paper's signal stds, the geometric mean of its lengthscale rows and prior correlation 0.5 (the
+    structure, not the values, sets the cost); ``n = 1`` GPs are the same model either way."""
     from isps_torch import BacksteppingController, maglev_system, manipulator_system
     from isps_torch.data import collect_data
     from isps_torch.gp import PAPER_HYPERPARAMETERS, DriftGP, fit_gp
@@ -214,6 +218,15 @@ def build_case(name: str, device: torch.device) -> Case:
         sub = data[i]
         if i in hps:
             gp = DriftGP(sub.inputs, sub.targets, hps[i])
+            if gp_kind == "multitask" and gp.num_outputs > 1:
+                from isps_torch.gp import MultitaskDriftGP, MultitaskHyperparameters
+
+                hp, n = hps[i], gp.num_outputs
+                ls = torch.tensor(hp.lengthscales, dtype=DT).log().mean(0).exp()
+                s = torch.tensor(hp.signal_std, dtype=DT)
+                corr = torch.full((n, n), 0.5, dtype=DT).fill_diagonal_(1.0)
+                mt = MultitaskHyperparameters(s[:, None] * corr * s[None, :], ls, hp.noise_std)
+                gp = MultitaskDriftGP(sub.inputs, sub.targets, mt)
         else:
             gp = fit_gp(
                 sub.inputs, sub.targets, noise_std=0.01, restarts=1, max_iter=100, seed=i, progress=False
@@ -592,7 +605,8 @@ def bench_limit(case: Case, B: int, device: torch.device, repeats: int) -> Row:
     sizes = ", ".join(f"f_{i}: {gp.num_outputs}x{B:,}x{gp.num_train}" for i, gp in case.gps.items())
     return Row(
         "4 distance to the limit",
-        f"{case.name}, one closed-loop RHS, B = {B:,}",
+        f"{case.name}, one closed-loop RHS, B = {B:,}"
+        + ("".join(sorted({f", {gp.kind} GP" for gp in case.gps.values() if hasattr(gp, "kind")}))),
         _ms(t_rhs),
         f"bare exp + GEMM {_ms(t_bare)} ({sizes})",
         ratio,
@@ -716,6 +730,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--threads", type=int, default=1, help="torch intra-op threads (default 1)")
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "bench.json"))
     ap.add_argument("--only", default="12345", help="which items to run, e.g. 124")
+    ap.add_argument(
+        "--gp-kind",
+        default="independent",
+        choices=("independent", "multitask"),
+        help="item 4 only: the GP kind of the closed loop (multitask: the ICM model, isps_torch.gp.multitask)",
+    )
     args = ap.parse_args(argv)
     device = torch.device(args.device)
     if device.type == "cuda" and not torch.cuda.is_available():
@@ -753,9 +773,12 @@ def main(argv: list[str] | None = None) -> int:
         for row in bench_researcher(cases["manipulator"], 1000, 2 if q else 3, 2.0 if q else 20.0, device):
             log(row)
     if "4" in args.only:
+        cases4 = cases
+        if args.gp_kind != "independent":
+            cases4 = {name: build_case(name, device, gp_kind=args.gp_kind) for name in cases}
         for name in ("manipulator", "maglev"):
             for B in (2000, 20000):
-                log(bench_limit(cases[name], B, device, repeats + 2))
+                log(bench_limit(cases4[name], B, device, repeats + 2))
     scale_infos: list[dict] = []
     if "5" in args.only:
         scale_rows, scale_infos = bench_scale(q, args.threads, args.device)

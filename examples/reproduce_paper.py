@@ -5,7 +5,7 @@
 
 import argparse
 
-from isps_torch.experiment.report import reproduce
+from isps_torch.experiment.reproduce import reproduce
 
 if __name__ == "__main__":
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])

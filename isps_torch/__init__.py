@@ -27,6 +27,15 @@ from .experiment.config import ConfigError, ExperimentConfig, load_config
 from .experiment.run_folder import RunFolder, inspect_run
 from .experiment.runner import RunResult, run_experiment
 from .gp import DriftGP, ExactPosterior, GPHyperparameters, ModelFittingError, fit_gp
+from .gp.multitask import (
+    MultitaskDriftGP,
+    MultitaskHyperparameters,
+    MultitaskPosterior,
+    fit_drift_gp,
+    fit_multitask_gp,
+    load_drift_gp,
+)
+from .region import CertifiedRegion, RegionError, certified_region, phi_inverse
 from .sim import RK4, RK4Solution, TimeGridError, odeint_rk4, sample_pairs, simulate_pairs
 from .sim.status import TrajectoryStatus
 from .systems import StrictFeedbackSystem, build_from_factory, maglev_system, manipulator_system
@@ -48,6 +57,12 @@ __all__ = [
     "ExactPosterior",
     "GPHyperparameters",
     "ModelFittingError",
+    "fit_multitask_gp",
+    "fit_drift_gp",
+    "load_drift_gp",
+    "MultitaskDriftGP",
+    "MultitaskHyperparameters",
+    "MultitaskPosterior",
     # bounds
     "max_posterior_std",
     "clopper_pearson",
@@ -63,6 +78,11 @@ __all__ = [
     "auto_gains",
     "Certificate",
     "compute_certificate",
+    # certified invariant region (SPEC §13)
+    "CertifiedRegion",
+    "RegionError",
+    "certified_region",
+    "phi_inverse",
     # simulation
     "RK4",
     "RK4Solution",

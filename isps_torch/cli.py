@@ -31,6 +31,9 @@ def _build_parser() -> argparse.ArgumentParser:
     rep = sub.add_parser("reproduce", help="run the case studies and write the reproduction report")
     rep.add_argument("--out", default="runs/reproduction.md")
     rep.add_argument("--quick", action="store_true", help="small settings (minutes, not the paper's sizes)")
+    from .experiment.sweep import add_sweep_parser
+
+    add_sweep_parser(sub)
     return p
 
 
@@ -77,8 +80,12 @@ def main(argv: list[str] | None = None) -> int:
             return 2
         print(info.describe())
         return 0 if info.complete else 1
+    if args.command == "sweep":
+        from .experiment.sweep import cli_sweep
+
+        return cli_sweep(args)
     if args.command == "reproduce":
-        from .experiment.report import reproduce
+        from .experiment.reproduce import reproduce
 
         path = reproduce(out=args.out, quick=args.quick)
         print(path)

@@ -11,11 +11,30 @@ Sources:
   (the difference quotient is ``f + (tau/2) df/dt + O(tau^2)``), which the GP sees as part of the noise;
 * ``file`` — user measurements in ``.npz`` (arrays ``states`` (N,d), ``derivatives`` (N,d), optional ``inputs``
   (N,n)) or ``.csv`` (columns: d states, d derivatives, then optionally n inputs; one optional header row).
+
+Designed sources (SPEC §14, :mod:`isps_torch.design`), same measurement model as ``uniform``
+(``y_i = f_i(nu_i) + w``, the known terms subtracted from the true vector field at ``u = 0``):
+
+* ``sobol`` — states from one scrambled, seeded Sobol set of ``X`` (shared by every subsystem, like ``uniform``;
+  its projection on ``nu_i`` is a Sobol set of ``N_i``);
+* ``grid`` — for each unknown subsystem, the largest tensor grid of ``N_i`` with at most ``samples`` points,
+  faces included (:func:`~isps_torch.design.grid_design`; the actual ``N`` per subsystem is in
+  ``meta["design"]``);
+* ``greedy_variance`` — for each unknown subsystem, the greedy maximum-variance inputs of ``N_i``
+  (:func:`~isps_torch.design.greedy_variance_design`): directly with fixed hyperparameters; otherwise from a
+  pilot Sobol set that is measured and fitted (:func:`~isps_torch.gp.fit_gp`), then in batches with a refit
+  between batches.
+
+The designed sources choose ``nu_i`` per subsystem; the rest of each measured state (``xi_{i+1..h}``, which does
+not enter ``y_i``) is the centre of ``X``. ``DriftDataset.states`` then holds the states of the last unknown
+subsystem.
 """
 
 from __future__ import annotations
 
 import hashlib
+import time
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -23,6 +42,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from .design import DesignError, DesignSettings, greedy_variance_design, grid_design, sobol_design
+from .gp.model import GPHyperparameters
 from .sim.rk4 import rk4_step
 from .systems.base import StrictFeedbackSystem
 
@@ -62,7 +83,7 @@ class DriftDataset:
 
     Attributes:
         subsystems: ``{i: SubsystemData}`` for each unknown ``i``.
-        source: ``"uniform" | "trajectory" | "file"``.
+        source: ``"uniform" | "trajectory" | "file" | "sobol" | "grid" | "greedy_variance"``.
         noise_std: the measurement noise ``rho_f`` that was added (0 for file data: already in the data).
         states: ``(N, d)`` the measured states (for reference and storage).
     """
@@ -292,6 +313,221 @@ def file_dataset(
     return ds
 
 
+# ---------------------------------------------------------------------------------------------- designed data
+def _seed_from(generator: torch.Generator | None) -> int:
+    """A Sobol scrambling seed drawn from ``generator`` (0 without one)."""
+    if generator is None:
+        return 0
+    return int(torch.randint(0, 2**31 - 1, (1,), generator=generator))
+
+
+def _unknown(system: StrictFeedbackSystem) -> list[int]:
+    return [i for i in range(1, system.h + 1) if system.unknown[i - 1]]
+
+
+def measure_subsystem(
+    system: StrictFeedbackSystem,
+    i: int,
+    nu: Tensor,
+    *,
+    noise_std: float,
+    generator: torch.Generator | None = None,
+) -> tuple[Tensor, Tensor]:
+    """Measure ``y_i = f_i(nu_i) + w`` at designed inputs ``nu`` ``(N, i*n)`` (Assumption 3.3).
+
+    The measured state is ``nu`` completed by the centre of ``X`` (``xi_{i+1..h}`` do not enter ``y_i``). With
+    ``u = 0`` the measured ``dxi_i/dt`` minus the known ``b_i xi_{i+1}`` is exactly ``f_i(nu_i)``, which is what
+    is evaluated (the input term ``G u = 0`` is not formed: ``G`` may be undefined on a face of ``X``, as the
+    maglev's ``2 sqrt(xi_3)`` at ``xi_3 = 0``); the noise ``N(0, noise_std^2)`` is drawn from ``generator``:
+    the model of the ``uniform`` source. Returns ``(states (N, d), targets (N, n))``.
+    """
+    nu = torch.as_tensor(nu, dtype=system.dtype)
+    if nu.dim() != 2 or nu.shape[1] != i * system.n:
+        raise DataError(f"inputs nu_{i} must have shape (N, {i * system.n}), got {tuple(nu.shape)}")
+    x = system.center().to(system.dtype).expand(nu.shape[0], -1).clone()
+    x[:, : i * system.n] = nu
+    with torch.no_grad():
+        y = system.drift(i, x)
+    if not torch.isfinite(y).all():
+        raise DataError(f"the true f_{i} of {system.name!r} is not finite at some designed inputs")
+    if noise_std > 0:
+        y = y + noise_std * torch.randn(y.shape, generator=generator, dtype=y.dtype)
+    return x, y
+
+
+def sobol_dataset(
+    system: StrictFeedbackSystem, samples: int, *, noise_std: float, generator: torch.Generator | None = None
+) -> DriftDataset:
+    """Designed source ``sobol``: ``samples`` states from one scrambled Sobol set of ``X`` (seed drawn from
+    ``generator``), derivatives from the true vector field with ``u = 0``."""
+    if samples < 1:
+        raise DataError(f"data.samples must be >= 1, got {samples}")
+    seed = _seed_from(generator)
+    lo, hi = system.box()
+    design = sobol_design(lo, hi, samples, seed=seed, dtype=system.dtype)
+    x = design.points
+    u = torch.zeros(samples, system.n, dtype=system.dtype)
+    with torch.no_grad():
+        dx = system.vector_field(x, u)
+    if not torch.isfinite(dx).all():
+        raise DataError(f"the true vector field of {system.name!r} is not finite at some Sobol states")
+    ds = build_dataset(system, x, dx, u, noise_std=noise_std, generator=generator, source="sobol")
+    ds.meta["design"] = {str(i): {**design.summary(), "seed": seed} for i in ds.subsystems}
+    return ds
+
+
+def _per_subsystem_dataset(
+    system: StrictFeedbackSystem, parts: dict[int, tuple[Tensor, Tensor, dict]], source: str, noise_std: float
+) -> DriftDataset:
+    subsystems = {i: SubsystemData(i, system.nu(x, i).clone(), y.clone()) for i, (x, y, _) in parts.items()}
+    last = max(parts)
+    ds = DriftDataset(subsystems=subsystems, source=source, noise_std=float(noise_std), states=parts[last][0])
+    ds.meta["design"] = {str(i): info for i, (_, _, info) in parts.items()}
+    return ds
+
+
+def grid_dataset(
+    system: StrictFeedbackSystem,
+    samples: int,
+    *,
+    noise_std: float,
+    generator: torch.Generator | None = None,
+    hyperparameters: Mapping[int, GPHyperparameters] | None = None,
+) -> DriftDataset:
+    """Designed source ``grid``: for each unknown ``i``, the largest tensor grid of ``N_i`` with at most
+    ``samples`` points, faces included; the per-dimension counts differ by at most one, the extra points
+    going to the dimensions of largest side over lengthscale when ``hyperparameters[i]`` is known (else to
+    the first dimensions). The actual ``N`` is in ``meta["design"][str(i)]["count"]``.
+
+    Raises:
+        DataError: ``samples < 2^(i n)`` (names ``data.samples``).
+    """
+    parts = {}
+    for i in _unknown(system):
+        lo, hi = system.subsystem_box(i)
+        weights = None
+        hp = (hyperparameters or {}).get(i)
+        if hp is not None:
+            shortest = hp.lengthscale_tensor(dtype=system.dtype).min(0).values
+            weights = ((hi - lo) / shortest).tolist()
+        try:
+            design = grid_design(
+                lo, hi, int(samples), weights=weights, key="data.samples", dtype=system.dtype
+            )
+        except DesignError as exc:
+            raise DataError(
+                f"data.source 'grid', subsystem {i} (N_{i} has {lo.numel()} dimensions): {exc}"
+            ) from None
+        x, y = measure_subsystem(system, i, design.points, noise_std=noise_std, generator=generator)
+        parts[i] = (x, y, design.summary())
+    return _per_subsystem_dataset(system, parts, "grid", noise_std)
+
+
+def greedy_variance_dataset(
+    system: StrictFeedbackSystem,
+    samples: int,
+    *,
+    noise_std: float,
+    generator: torch.Generator | None = None,
+    hyperparameters: Mapping[int, GPHyperparameters] | None = None,
+    design: DesignSettings | None = None,
+    seed: int = 0,
+    progress: bool = False,
+) -> DriftDataset:
+    """Designed source ``greedy_variance`` (SPEC §14), per unknown subsystem ``i``:
+
+    * with ``hyperparameters[i]`` (fixed, e.g. the paper's): :func:`~isps_torch.design.greedy_variance_design`
+      of ``samples`` inputs directly (the variance needs no targets), then one measurement at each;
+    * otherwise: a pilot Sobol set of ``design.pilot`` inputs (default ``samples // 4``, at least 2) is measured
+      and fitted by :func:`~isps_torch.gp.fit_gp` (``design.restarts``, ``design.max_iter``,
+      ``design.learn_noise``; noise std ``noise_std``); the other inputs are designed in ``design.batches``
+      batches, each conditioned on everything measured so far, measured, and followed by a refit.
+
+    ``meta["design"][str(i)]`` records the design (counts, timings, the refits' hyperparameters).
+    """
+    from .gp import fit_gp  # the GP package imports nothing from here; kept local for a light import
+
+    design = design if design is not None else DesignSettings()
+    if samples < 1:
+        raise DataError(f"data.samples must be >= 1, got {samples}")
+    parts = {}
+    for i in _unknown(system):
+        lo, hi = system.subsystem_box(i)
+        hp = (hyperparameters or {}).get(i)
+        t0 = time.perf_counter()
+        cand_seed = _seed_from(generator)
+        if hp is not None:
+            des = greedy_variance_design(
+                hp,
+                lo,
+                hi,
+                int(samples),
+                seed=cand_seed,
+                progress=progress,
+                dtype=system.dtype,
+                **design.greedy_kwargs(),
+            )
+            x, y = measure_subsystem(system, i, des.points, noise_std=noise_std, generator=generator)
+            info = {**des.summary(), "hyperparameters": "fixed"}
+            parts[i] = (x, y, info)
+            continue
+        pilot = design.pilot if design.pilot is not None else max(2, samples // 4)
+        if pilot > samples:
+            raise DataError(f"data.design.pilot = {pilot} exceeds data.samples = {samples}")
+        pilot_design = sobol_design(lo, hi, pilot, seed=cand_seed, dtype=system.dtype)
+        x, y = measure_subsystem(system, i, pilot_design.points, noise_std=noise_std, generator=generator)
+        remaining = samples - pilot
+        batches = min(design.batches, remaining) if remaining > 0 else 0
+        sizes = [remaining // batches + (1 if b < remaining % batches else 0) for b in range(batches)]
+        refits = []
+        design_s = fit_s = 0.0
+        for b, size in enumerate(sizes):
+            tf = time.perf_counter()
+            gp = fit_gp(
+                system.nu(x, i),
+                y,
+                noise_std=max(noise_std, 1e-6),
+                learn_noise=design.learn_noise,
+                restarts=design.restarts,
+                max_iter=design.max_iter,
+                seed=seed + 97 * i + b,
+                progress=progress,
+            )
+            fit_s += time.perf_counter() - tf
+            hp_b = gp.posterior.hyperparameters()
+            refits.append(hp_b.to_dict())
+            des = greedy_variance_design(
+                gp.posterior,
+                lo,
+                hi,
+                size,
+                seed=cand_seed + 1 + b,
+                progress=progress,
+                dtype=system.dtype,
+                **design.greedy_kwargs(),
+            )
+            design_s += des.duration_s
+            xb, yb = measure_subsystem(system, i, des.points, noise_std=noise_std, generator=generator)
+            x, y = torch.cat([x, xb]), torch.cat([y, yb])
+        info = {
+            "method": "greedy_variance",
+            "count": int(x.shape[0]),
+            "hyperparameters": "fitted",
+            "pilot": int(pilot),
+            "batches": sizes,
+            "refits": refits,
+            "design_s": design_s,
+            "fit_s": fit_s,
+            "duration_s": time.perf_counter() - t0,
+        }
+        parts[i] = (x, y, info)
+    return _per_subsystem_dataset(system, parts, "greedy_variance", noise_std)
+
+
+#: The values of ``data.source``.
+SOURCES = ("uniform", "trajectory", "file", "sobol", "grid", "greedy_variance")
+
+
 def collect_data(
     system: StrictFeedbackSystem,
     *,
@@ -301,11 +537,18 @@ def collect_data(
     path: str | Path | None = None,
     tau: float = 1e-3,
     generator: torch.Generator | None = None,
+    hyperparameters: Mapping[int, GPHyperparameters] | None = None,
+    design: DesignSettings | Mapping | None = None,
+    seed: int = 0,
+    progress: bool = False,
 ) -> DriftDataset:
-    """Dispatch to one of the three sources (SPEC §4).
+    """Dispatch to one of the sources (SPEC §4, §14).
 
     ``samples`` defaults to 200 for the simulated sources and to every row for a file (a smaller ``samples``
-    keeps the file's first rows).
+    keeps the file's first rows). ``hyperparameters`` (``{i: GPHyperparameters}``, fixed ones) and ``design``
+    (:class:`~isps_torch.design.DesignSettings` or a mapping of its fields) are used by the designed sources
+    ``grid`` (lengthscales only orient the grid) and ``greedy_variance``; ``seed`` seeds the refits of the
+    latter and ``progress`` shows its bars. ``uniform``, ``trajectory`` and ``file`` ignore them.
     """
     if source != "file" and samples is None:
         samples = 200
@@ -317,4 +560,23 @@ def collect_data(
         if path is None:
             raise DataError("data.source 'file' needs data.path")
         return file_dataset(system, path, samples=samples)
-    raise DataError(f"unknown data source {source!r} (use 'uniform', 'trajectory' or 'file')")
+    if source == "sobol":
+        return sobol_dataset(system, samples, noise_std=noise_std, generator=generator)
+    if source == "grid":
+        return grid_dataset(
+            system, samples, noise_std=noise_std, generator=generator, hyperparameters=hyperparameters
+        )
+    if source == "greedy_variance":
+        if isinstance(design, Mapping):
+            design = DesignSettings(**design)
+        return greedy_variance_dataset(
+            system,
+            samples,
+            noise_std=noise_std,
+            generator=generator,
+            hyperparameters=hyperparameters,
+            design=design,
+            seed=seed,
+            progress=progress,
+        )
+    raise DataError(f"unknown data source {source!r} (use one of {', '.join(repr(s) for s in SOURCES)})")

@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 from test_experiment_e2e import SMALL
 
-from isps_torch.experiment import report
+from isps_torch.experiment import reproduce
 
 # the end-to-end tests' small settings, with fewer pairs and a shorter horizon (later --set values win)
 TINY = [*SMALL, "sim.pairs=8", "sim.t_final=0.4", "sim.save_every=10", "bounds.grid=false"]
@@ -13,8 +13,8 @@ TINY = [*SMALL, "sim.pairs=8", "sim.t_final=0.4", "sim.save_every=10", "bounds.g
 
 @pytest.mark.slow
 def test_reproduce_writes_a_table_beside_the_paper(tmp_path, monkeypatch):
-    monkeypatch.setattr(report, "QUICK", TINY)
-    out = report.reproduce(
+    monkeypatch.setattr(reproduce, "QUICK", TINY)
+    out = reproduce.reproduce(
         out=tmp_path / "reproduction.md", quick=True, output_dir=str(tmp_path / "runs"), progress=False
     )
     text = out.read_text()

@@ -82,17 +82,41 @@ class SystemConfig(_Strict):
         return self
 
 
+class DesignConfig(_Strict):
+    """``data.design``: options of the designed sources (SPEC §14; :class:`isps_torch.design.DesignSettings`).
+
+    ``pilot`` and ``batches`` apply to ``greedy_variance`` with fitted hyperparameters (the refits use the
+    ``gp`` section's ``restarts``, ``max_iter`` and ``learn_noise``); the rest tune the greedy maximization.
+    """
+
+    pilot: Int | None = Field(None, ge=2)  # default: a quarter of data.samples (at least 2)
+    batches: Int = Field(4, ge=1)
+    candidates: Int | None = Field(None, ge=1)  # default: max(4096, 8 N)
+    face_points: Int = Field(256, ge=0)
+    edge_points: Int = Field(8, ge=0)
+    ascent_steps: Int = Field(10, ge=0)
+    top_k: Int = Field(2, ge=1)
+    lr: float = Field(0.05, gt=0)
+
+
 class DataConfig(_Strict):
-    source: Literal["uniform", "trajectory", "file"] = "uniform"
+    source: Literal["uniform", "trajectory", "file", "sobol", "grid", "greedy_variance"] = "uniform"
     samples: Int | None = Field(None, ge=1)  # default 200; for a file: every row
     noise_std: float = Field(0.01, ge=0)
     path: str | None = None
     tau: float = Field(1e-3, gt=0)
+    design: DesignConfig = Field(default_factory=DesignConfig)
 
     @model_validator(mode="after")
     def _path(self):
         if self.source == "file" and not self.path:
             raise ValueError("data.source 'file' needs data.path")
+        samples = 200 if self.samples is None else self.samples
+        if self.source == "greedy_variance" and self.design.pilot is not None and self.design.pilot > samples:
+            raise ValueError(
+                f"data.design.pilot = {self.design.pilot} exceeds data.samples = {samples} (the pilot set is "
+                "part of the data)"
+            )
         return self
 
 
@@ -107,6 +131,17 @@ class GPConfig(_Strict):
     restarts: Int = Field(3, ge=1)
     max_iter: Int = Field(200, ge=1)
     learn_noise: bool = False
+    #: ``independent``: n independent GPs (batch_shape=[n]); ``multitask``: correlated outputs, the ICM GP
+    #: ``B ⊗ k`` with one shared kernel (isps_torch.gp.multitask; for n = 1 the same model, with a note)
+    kind: Literal["independent", "multitask"] = "independent"
+    #: rank of the task-correlation factor of ``kind: multitask`` (default: full, n); between 1 and n
+    task_rank: Int | None = Field(None, ge=1)
+
+    @model_validator(mode="after")
+    def _task_rank_needs_multitask(self):
+        if self.task_rank is not None and self.kind != "multitask":
+            raise ValueError("gp.task_rank applies to gp.kind 'multitask' only")
+        return self
 
 
 class LipschitzConfig(_Strict):
@@ -181,7 +216,7 @@ class SimConfig(_Strict):
     v_hat: list[float] | VHatConfig
     initial_states: list[list[list[float]]] = Field(default_factory=list)
     pairs: Int = Field(100, ge=1)
-    families: list[Literal["uniform", "near", "input"]] = Field(
+    families: list[Literal["uniform", "near", "input", "region", "region_near", "region_input"]] = Field(
         default_factory=lambda: ["uniform", "near", "input"]
     )
     near_scale: list[float] = Field(default_factory=lambda: [1e-6, 1e-1])
@@ -198,6 +233,26 @@ class SimConfig(_Strict):
         if not self.families:
             raise ValueError("sim.families must name at least one family")
         return self
+
+
+class RegionConfig(_Strict):
+    """``region``: the certified invariant region (SPEC §13; :func:`isps_torch.certified_region`).
+
+    ``input_deviation`` is the ``Delta`` the region must allow beside a time variation of ``sim.v_hat``
+    (default: 0.1 when ``sim.families`` has ``region_input``, whose ``||Delta||`` it caps, else 0).
+    """
+
+    enabled: bool = True
+    input_deviation: float | None = Field(None, ge=0)
+    radius_fraction: float = Field(0.95, gt=0, lt=1)
+    face_points: Int = Field(1024, ge=1)
+    descent_steps: Int = Field(30, ge=0)
+    grid_evaluations: Int = Field(2**18, ge=1)
+    grid_tolerance: float = Field(0.02, gt=0, lt=1)
+    lipschitz_samples: Int = Field(4096, ge=1)
+    lipschitz_margin: float = Field(0.05, ge=0)
+    volume_samples: Int = Field(20_000, ge=1)
+    volume_confidence: float = Field(0.999, gt=0, lt=1)
 
 
 class OutputConfig(_Strict):
@@ -218,7 +273,15 @@ class ExperimentConfig(_Strict):
     controller: ControllerConfig = Field(default_factory=ControllerConfig)
     bounds: BoundsConfig = Field(default_factory=BoundsConfig)
     sim: SimConfig
+    region: RegionConfig = Field(default_factory=RegionConfig)
     output: OutputConfig = Field(default_factory=OutputConfig)
+
+    @model_validator(mode="after")
+    def _region_needed(self):
+        wanted = [f for f in self.sim.families if f.startswith("region")]
+        if wanted and not self.region.enabled:
+            raise ValueError(f"sim.families {wanted} sample the certified region: set region.enabled: true")
+        return self
 
     @model_validator(mode="after")
     def _bounds_needed(self):

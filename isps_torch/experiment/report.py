@@ -1,195 +1,222 @@
-"""Reproduction report: run the case studies and set the paper's figures (SPEC §10) beside ours (issue 5.6)."""
+"""The report of a run (issue 14): ``metrics.json`` (SPEC §11), the figures, and the TensorBoard summaries,
+from the stages' results. The reproduction report of the case studies is :mod:`.reproduce`.
+
+To add a metric, put it in :func:`assemble_metrics` (from a stage result: give the stage's result dataclass
+the field it needs); a figure, in :func:`write_figures`; a TensorBoard scalar or summary, in
+:func:`log_tensorboard` (the certificate's hparams in :func:`log_certificate`).
+"""
 
 from __future__ import annotations
 
-import math
+import time
 from pathlib import Path
+from typing import Any
 
-from .config import load_config
-from .runner import run_experiment
+import torch
 
-CONFIG_DIR = Path(__file__).resolve().parents[2] / "configs"
-
-#: The figures the paper reports (SPEC §10).
-PAPER = {
-    "maglev": {
-        "rho_bar": 3.46e-4,
-        "mc": (0.984, 0.986),
-        "error_bound": 0.00188,
-        "eta_tilde_rho_bar": 0.0049,
-        "c": 7.985e-6,
-        "final_closeness": 2.217e-8,
-    },
-    "manipulator": {
-        "rho_bar": 0.366,
-        "mc": (0.9803, 0.9822),
-        "error_bound": 0.19,
-        "c": 0.0767,
-        "final_closeness": 2.44e-8,
-    },
-}
-
-#: Smaller settings for ``--quick`` (minutes on a laptop, not the paper's sizes).
-QUICK = [
-    "bounds.samples=20000",
-    "sim.pairs=100",
-    "gp.restarts=1",
-    "bounds.rho_bar.starts=512",
-    "controller.lipschitz.samples=512",
-]
+from ..sim import TrajectoryStatus
+from .stages.common import StageContext, json_float
+from .stages.results import StageResults
+from .stages.simulate import status_labels
 
 
-def _fmt(x, digits: int = 4) -> str:
-    if x is None:
-        return "—"
-    if isinstance(x, bool):
-        return "yes" if x else "no"
-    if isinstance(x, (tuple, list)):
-        return "[" + ", ".join(_fmt(v, digits) for v in x) + "]"
-    if isinstance(x, float):
-        if not math.isfinite(x):
-            return "∞"
-        return f"{x:.{digits}g}"
-    return str(x)
+def report(ctx: StageContext, stages: StageResults, *, config_path: str | None = None) -> dict:
+    """Figures and TensorBoard summaries of the run; returns the metrics (``run.finalize`` writes them)."""
+    with ctx.timed("report"):
+        pairs = config_pair_details(ctx, stages)
+        figures = write_figures(ctx, stages, pairs) if ctx.cfg.output.figures and ctx.run is not None else []
+        if ctx.tb is not None:
+            log_tensorboard(ctx, stages, figures)
+    metrics = assemble_metrics(ctx, stages, pairs, config_path=config_path)
+    if ctx.tb is not None:
+        log_certificate(ctx, stages, metrics)
+    return metrics
 
 
-def _first(values):
-    vals = [v for v in values if v is not None]
-    return vals[-1] if vals else None
+def config_pair_details(ctx: StageContext, stages: StageResults) -> list[dict]:
+    """``metrics.json["config_pairs"]``: statuses, exit and non-finite steps, closeness of each config pair."""
+    sim = stages.simulation
+    out, f, dt = sim.outcomes, sim.falsification, ctx.cfg.sim.dt
+    labels = status_labels(f.status)
+    details = []
+    for p in range(sim.drawn.n_config):
+        details.append(
+            {
+                "x": ctx.cfg.sim.initial_states[p][0],
+                "x_prime": ctx.cfg.sim.initial_states[p][1],
+                "status": labels[p],
+                "status_x": TrajectoryStatus(int(out.status_a[p])).label,
+                "status_x_prime": TrajectoryStatus(int(out.status_b[p])).label,
+                "exit_step": _step(out.exit_step[p]),
+                "exit_time": _time(out.exit_step[p], dt),
+                "nonfinite_step": _step(out.nonfinite_step[p]),
+                "nonfinite_time": _time(out.nonfinite_step[p], dt),
+                "d0": float(out.d0[p]),
+                "final_closeness": json_float(f.final[p]),
+                "exceeds_paper_bound": bool(f.exceeds_paper[p]),
+                "exceeds_corrected_bound": bool(f.exceeds_corrected[p]),
+            }
+        )
+    return details
 
 
-def _row_values(m: dict) -> dict:
-    pair = (m.get("config_pairs") or [{}])[0]
-    det = m.get("deterministic_bound") or {}
-    det_bounds = [v.get("bound") for v in det.values() if isinstance(v, dict)]
+def _step(v) -> int | None:
+    v = int(v)
+    return v if v >= 0 else None
+
+
+def _time(v, dt: float) -> float | None:
+    v = int(v)
+    return v * dt if v >= 0 else None
+
+
+def state_names(system) -> list[str]:
+    return [
+        f"xi_{i}" + (f"[{j + 1}]" if system.n > 1 else "")
+        for i in range(1, system.h + 1)
+        for j in range(system.n)
+    ]
+
+
+def write_figures(ctx: StageContext, stages: StageResults, pairs: list[dict]) -> list[Path]:
+    """``figures/*.png``: states and closeness of each config pair, the envelope, the violations."""
+    from ..viz import plot_closeness, plot_envelope, plot_states, plot_violations
+
+    system, run, cert = ctx.system, ctx.run, stages.certify.certificate
+    out, f = stages.simulation.outcomes, stages.simulation.falsification
+    t, clos, keep = out.t, out.closeness, f.keep
+    figures = []
+    for p in range(stages.simulation.drawn.n_config):
+        suffix = f" ({pairs[p]['status']})" if not bool(f.ok[p]) else ""
+        figures.append(
+            plot_states(
+                out.state_t, out.states[:, p], run.path(f"figures/states_pair{p}.png"),
+                state_names=state_names(system), title=f"{system.name}: states from the config's pair {p}{suffix}",
+            )
+        )  # fmt: skip
+        figures.append(
+            plot_closeness(
+                t, clos[:, p], run.path(f"figures/closeness_pair{p}.png"),
+                bound_paper=f.bound_paper[:, p], bound_corrected=f.bound_corrected[:, p],
+                c_paper=json_float(cert.c_paper), c_corrected=json_float(cert.c_corrected),
+                title=f"{system.name}: closeness, pair {p}",
+            )
+        )  # fmt: skip
+    mask, what = envelope_mask(stages)
+    figures.append(
+        plot_envelope(  # the saved grid: quantiles over (T, P) at full resolution cost GiBs at 10k pairs
+            t[keep], clos[keep], run.path("figures/closeness_envelope.png"),
+            bound_paper=f.bound_paper[keep], bound_corrected=f.bound_corrected[keep], mask=mask,
+            title=f"{system.name}: {int(mask.sum())} sampled pairs ({what})",
+        )
+    )  # fmt: skip
+    figures.append(
+        plot_violations(
+            t,
+            clos,
+            f.bound_paper,
+            f.bound_corrected,
+            run.path("figures/violations.png"),
+            d0=out.d0,
+            mask=f.ok,
+        )
+    )
+    return figures
+
+
+def envelope_mask(stages: StageResults) -> tuple[torch.Tensor, str]:
+    """The sampled pairs the envelope shows: those that stayed in ``X``, else (none did) the finite ones."""
+    f, n_cfg = stages.simulation.falsification, stages.simulation.drawn.n_config
+    sampled = torch.zeros_like(f.ok)
+    sampled[n_cfg:] = True
+    mask = f.ok & sampled
+    if bool(mask.any()):
+        return mask, "status ok: stayed in X"
+    # e.g. the manipulator, whose velocity box is left at once: show the finite pairs, and say so
+    return f.finite & sampled, "none stayed in X: all finite pairs shown, the certificate does not apply"
+
+
+def log_tensorboard(ctx: StageContext, stages: StageResults, figures: list[Path]) -> None:
+    """Closeness summaries on the saved grid (violations were counted on every step), pairs, figures."""
+    tb, out, f = ctx.tb, stages.simulation.outcomes, stages.simulation.falsification
+    k = f.keep
+    tk, ck, bpk, bck = out.t[k], out.closeness[k], f.bound_paper[k], f.bound_corrected[k]
+    tb.log_closeness(tk, ck, bpk, bck, mask=f.ok)  # where the certificate applies
+    tb.log_closeness(tk, ck, bpk, bck, mask=f.finite, prefix="all_finite/")
+    for p in range(stages.simulation.drawn.n_config):
+        tb.log_pair(p, tk, ck[:, p], bpk[:, p], bck[:, p])
+    fin = f.final[f.ok & torch.isfinite(f.final) & (f.final > 0)]
+    if fin.numel():
+        tb.log_histogram("final_closeness/log10", torch.log10(fin))
+    for fig in figures:
+        tb.log_figure(f"figures/{Path(fig).stem}", fig)
+
+
+def assemble_metrics(
+    ctx: StageContext, stages: StageResults, pairs: list[dict], *, config_path: str | None = None
+) -> dict[str, Any]:
+    """``metrics.json`` (SPEC §11 keys and more) from the stages' results; ``timings_s`` last."""
+    cfg, system = ctx.cfg, ctx.system
+    b, c, cert = stages.bounds, stages.control, stages.certify.certificate
+    f = stages.simulation.falsification
+    fcm = stages.simulation.outcomes.closeness[-1][f.ok]
+    status_counts = {s.label: int((f.status == int(s)).sum()) for s in TrajectoryStatus}
     return {
-        "rho_bar": _first(m["rho_bar"]),
-        "error_bound": _first(m["error_bound"]),
-        "mc": (m["mc_probability"]["lower"], m["mc_probability"]["upper"]),
-        "eta_tilde_rho_bar": max(det_bounds)
-        if det_bounds and all(b is not None for b in det_bounds)
-        else None,
-        "gains": m["gains"],
-        "k": m["k"],
-        "certified": m["certified"],
-        # metrics.json writes an infinite value as null; without a certificate the c's are infinite
-        "c_paper": m["c_paper"] if m["certified"] else math.inf,
-        "c_corrected": m["c_corrected"] if m["certified"] else math.inf,
-        "final_closeness": pair.get("final_closeness"),
-        "pair_status": pair.get("status"),
-        "violations": (
-            m["violations"]["paper"],
-            m["violations"]["corrected"],
-            m["violations"]["pairs_counted"],
-        ),
+        "system": system.name,
+        "h": system.h,
+        "n": system.n,
+        "model": cfg.model,
+        "gains": list(c.gains),
+        "gain_conditions_ok": bool(c.check.ok),
+        "gain_conditions": c.check.to_dict()["conditions"],
+        "k": json_float(cert.k),
+        "k_i": [json_float(k) for k in cert.k_i],
+        "c_tilde": json_float(cert.c_tilde),
+        "c_paper": json_float(cert.c_paper),
+        "c_corrected": json_float(cert.c_corrected),
+        "certified": bool(cert.certified),
+        "probability_source": b.probability_source,
+        "lipschitz": c.lipschitz.to_dict(),
+        "rho_bar": [None if r is None else r["norm"] for r in b.rho_bar],
+        "rho_bar_detail": list(b.rho_bar),
+        "gp_mean_roundoff": {str(i): r for i, r in stages.models.roundoff.items()},
+        "gp_roundoff_warnings": list(b.roundoff_notes),
+        "negative_variances_clamped": dict(b.negative_variances_clamped),
+        "error_bound": [None if v is None else float(v) for v in b.error_bounds],
+        "mc_probability": b.mc,
+        **b.extra,
+        "pairs": len(stages.simulation.drawn.pairs),
+        "config_pairs": pairs,
+        "final_closeness_max": json_float(fcm.max()) if fcm.numel() else None,
+        "final_closeness_median": json_float(fcm.median()) if fcm.numel() else None,
+        "violations": f.violations,
+        "status_counts": status_counts,
+        "v_hat_time_varying": stages.simulation.drawn.v_hat_varying,
+        "gp_fit": stages.models.fit_info,
+        "seed": cfg.seed,
+        "device": str(ctx.device),
+        "config_path": config_path,
+        "timings_s": {**ctx.timings, "total": round(time.perf_counter() - ctx.started, 4)},
     }
 
 
-WHY = {
-    "rho_bar": "the paper's training inputs and (for maglev) the f_2 kernel are unknown; ours are seeded uniform samples",
-    "mc": "different training data and Monte Carlo samples; the paper's interval is one realization too",
-    "eta_tilde_rho_bar": "depends on the Hölder constant L of f, which the paper does not give (ours is estimated from samples)",
-    "c": "the paper's c = 3 c̃/(e k) rests on a wrong comparison step (SPEC §8); k also depends on our Lipschitz estimates",
-    "final_closeness": "time horizon and step differ; the paper's value is read at its own final time",
-}
-
-
-def reproduce(
-    *,
-    out: str | Path = "runs/reproduction.md",
-    quick: bool = False,
-    output_dir: str | None = None,
-    progress: bool = True,
-) -> Path:
-    """Run the four case-study configs and write a Markdown table comparing with the paper."""
-    results = {}
-    for name in ("maglev_paper", "maglev_auto", "manipulator_paper", "manipulator_auto"):
-        overrides = list(QUICK) if quick else []
-        if output_dir is not None:
-            overrides.append(f"output.dir={output_dir}")
-        cfg = load_config(CONFIG_DIR / f"{name}.yaml", overrides)
-        res = run_experiment(cfg, progress=progress)
-        results[name] = (res.run_dir, _row_values(res.metrics))
-    lines = ["# Reproduction of the paper's case studies", ""]
-    lines.append(
-        "Generated by `isps-torch reproduce" + (" --quick" if quick else "") + "`. "
-        "The paper leaves parameters unstated (SPEC §10), so agreement is in kind, not to the digit."
+def log_certificate(ctx: StageContext, stages: StageResults, metrics: dict) -> None:
+    """The certificate and the violation counts as TensorBoard hparams."""
+    v = metrics["violations"]
+    ctx.tb.log_certificate(
+        {
+            "system": metrics["system"],
+            "model": metrics["model"],
+            "pairs": metrics["pairs"],
+            **{f"lambda_{i + 1}": g for i, g in enumerate(metrics["gains"])},
+        },
+        {
+            "k": metrics["k"],
+            "c_tilde": metrics["c_tilde"],
+            "c_corrected": metrics["c_corrected"],
+            "c_paper": metrics["c_paper"],
+            "violations_paper": v["paper"],
+            "violations_corrected": v["corrected"],
+            "mc_lower": metrics["mc_probability"]["lower"],
+        },
     )
-    for system in ("maglev", "manipulator"):
-        p = PAPER[system]
-        _, rp = results[f"{system}_paper"]
-        _, ra = results[f"{system}_auto"]
-        lines += [
-            "",
-            f"## {system}",
-            "",
-            "| quantity | paper | ours, paper config | ours, auto config | why they differ |",
-            "|---|---|---|---|---|",
-        ]
-        rows = [
-            ("ρ̄ (max posterior std, norm)", p["rho_bar"], rp["rho_bar"], ra["rho_bar"], WHY["rho_bar"]),
-            (
-                "error bound ‖η‖‖ρ̄‖",
-                p["error_bound"],
-                rp["error_bound"],
-                ra["error_bound"],
-                "paper preset; auto: Monte Carlo inverse at the target probability",
-            ),
-            ("MC probability interval", p["mc"], rp["mc"], ra["mc"], WHY["mc"]),
-        ]
-        if "eta_tilde_rho_bar" in p:
-            rows.append(
-                (
-                    "deterministic bound ‖η̃‖‖ρ̄‖",
-                    p["eta_tilde_rho_bar"],
-                    rp["eta_tilde_rho_bar"],
-                    ra["eta_tilde_rho_bar"],
-                    WHY["eta_tilde_rho_bar"],
-                )
-            )
-        rows += [
-            (
-                "gains λ",
-                "—",
-                rp["gains"],
-                ra["gains"],
-                "paper config: the paper's gains (maglev λ3 from the condition)",
-            ),
-            (
-                "k (certificate exists if > 0)",
-                "—",
-                rp["k"],
-                ra["k"],
-                "k = 0 means the paper's gains sit on the theorem's boundary",
-            ),
-            ("c (paper's formula 3c̃/(ek))", p["c"], rp["c_paper"], ra["c_paper"], WHY["c"]),
-            ("c (corrected, √(c̃/k))", "—", rp["c_corrected"], ra["c_corrected"], "SPEC §8"),
-            (
-                "final closeness, the paper's pair",
-                p["final_closeness"],
-                rp["final_closeness"],
-                ra["final_closeness"],
-                WHY["final_closeness"],
-            ),
-            (
-                "status of the paper's pair",
-                "—",
-                rp["pair_status"],
-                ra["pair_status"],
-                "left_box/non_finite: see the run's metrics.json",
-            ),
-            (
-                "violations paper/corrected (over finite pairs)",
-                "—",
-                rp["violations"],
-                ra["violations"],
-                "the paper's printed bound is not a bound (SPEC §8)",
-            ),
-        ]
-        for q, a, b, c, why in rows:
-            lines.append(f"| {q} | {_fmt(a)} | {_fmt(b)} | {_fmt(c)} | {why} |")
-        lines += ["", f"Run folders: `{results[f'{system}_paper'][0]}`, `{results[f'{system}_auto'][0]}`."]
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text("\n".join(lines) + "\n")
-    return out

@@ -250,6 +250,7 @@ class RunFolder:
         self.requested_name = requested_name or self.name
         self._state = "running"
         self._started = _now()
+        self._annotations: dict[str, Any] = {}
 
     # -- creation -------------------------------------------------------------------------------------------
     @classmethod
@@ -394,12 +395,19 @@ class RunFolder:
             "name": self.name,
             "requested_name": self.requested_name,
         }
+        payload.update(self._annotations)
         payload.update(extra)
         return payload
 
     def _write_status(self, state: str, **extra: Any) -> None:
         self.write_json(STATUS_FILE, self._status_payload(state, **extra))
         self._state = state
+
+    def annotate(self, **entries: Any) -> None:
+        """Add ``entries`` (JSON values, e.g. ``parent=...``) to ``run_status.json``, now and in every later
+        status write."""
+        self._annotations.update(entries)
+        self._write_status(self._state)
 
     def finalize(self, metrics: Mapping[str, Any]) -> Path:
         """Write ``metrics.json`` (strict JSON, atomically, **last**), then mark the run complete.

@@ -4,6 +4,8 @@
 :class:`DriftGP`.
 * :class:`ExactPosterior` — ``mu_i`` and ``rho_i`` of eqs (mean_i), (variance_i) as differentiable torch ops.
 * :class:`GPHyperparameters` — ``sigma_k``, ``l``, ``rho_f`` per output; :data:`PAPER_HYPERPARAMETERS`.
+* :func:`fit_multitask_gp` — correlated outputs (ICM, ``B ⊗ k``) → :class:`MultitaskDriftGP` with a
+  :class:`MultitaskPosterior`; :func:`fit_drift_gp` picks the kind (``gp.kind``).
 """
 
 from ._checks import Float32InputWarning, prepare_training_data
@@ -20,7 +22,19 @@ from .model import (
     exact_gpytorch_settings,
     make_likelihood,
 )
-from .posterior import ExactPosterior
+from .multitask import (
+    GP_KINDS,
+    MultitaskDriftGP,
+    MultitaskExactGP,
+    MultitaskFitResult,
+    MultitaskHyperparameters,
+    MultitaskPosterior,
+    MultitaskWarning,
+    fit_drift_gp,
+    fit_multitask_gp,
+    load_drift_gp,
+)
+from .posterior import ExactPosterior, SEKernelMean
 from .results import FitResult, ModelFittingError, RestartRecord, RestartStatus
 
 __all__ = [
@@ -28,6 +42,17 @@ __all__ = [
     "log_marginal_likelihood",
     "DriftGP",
     "ExactPosterior",
+    "SEKernelMean",
+    "GP_KINDS",
+    "fit_multitask_gp",
+    "fit_drift_gp",
+    "load_drift_gp",
+    "MultitaskDriftGP",
+    "MultitaskExactGP",
+    "MultitaskFitResult",
+    "MultitaskHyperparameters",
+    "MultitaskPosterior",
+    "MultitaskWarning",
     "GPHyperparameters",
     "PAPER_HYPERPARAMETERS",
     "BatchedExactGP",

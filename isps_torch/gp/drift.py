@@ -176,7 +176,9 @@ class DriftGP:
     def load(cls, path: str | os.PathLike, *, map_location: torch.device | str = "cpu") -> DriftGP:
         """Read a file written by :meth:`save` (``torch.load(weights_only=True)``: no code runs on load).
 
-        The posterior buffers are restored as saved, so predictions are identical to the saved model's.
+        The posterior buffers are restored as saved, so predictions are identical to the saved model's. A file
+        written by :meth:`~isps_torch.gp.multitask.MultitaskDriftGP.save` is loaded as that model (same
+        interface), so that a run's ``model/gp_f<i>.pt`` loads whatever ``gp.kind`` made it.
 
         Raises:
             FileNotFoundError: no such file.
@@ -195,6 +197,10 @@ class DriftGP:
             ) from exc
         except Exception as exc:  # noqa: BLE001 - any other failure to parse: a corrupt or foreign file
             raise GPFileError(f"{str(path)!r} is not a readable DriftGP file: {exc}") from exc
+        if isinstance(payload, dict) and payload.get("format") == "isps_torch.MultitaskDriftGP":
+            from .multitask import MultitaskDriftGP  # a multitask (ICM) model: same interface
+
+            return MultitaskDriftGP._from_payload(path, payload, map_location)
         if not isinstance(payload, dict) or payload.get("format") != FILE_FORMAT:
             raise GPFileError(f"{str(path)!r} is not a DriftGP file (no format tag {FILE_FORMAT!r})")
         if payload.get("version") != FILE_VERSION:

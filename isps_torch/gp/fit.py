@@ -15,8 +15,9 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import torch
@@ -186,41 +187,51 @@ def _initial_point(r: int, box: _Box, rng: np.random.Generator) -> np.ndarray:
     return np.clip(theta, lo, hi)
 
 
-def _run_restart(
-    train_x: Tensor, y: Tensor, box: _Box, theta0: np.ndarray, noise_std: float | None, max_iter: int, jitter
+def _lbfgsb_with_continuation(
+    make_objective: Callable[[float | None], Any],
+    theta0: np.ndarray,
+    kernel_bounds: list[tuple[float, float]],
+    noise_bounds: list[tuple[float, float]],
+    noise_std: float | None,
+    max_iter: int,
 ) -> tuple[np.ndarray, float, RestartStatus, str, int, int, float]:
-    """One restart for one output. With fixed noise, first a continuation stage with the noise free but
-    bounded below by ``noise_std`` (from the large start ``0.3 std(y)``: it keeps L-BFGS-B out of the "white
-    noise" basin ``l -> 0`` that a tiny fixed noise makes attractive), then L-BFGS-B with the noise fixed at
-    ``noise_std``.
+    """One L-BFGS-B restart of a marginal likelihood whose parameter vector ends with ``k = len(noise_bounds)``
+    log noise stds (shared by the independent fit, one output at a time, and the multitask fit).
+
+    ``make_objective(noise_var)`` returns the objective (``theta -> (loss, gradient)`` with ``evaluations``,
+    ``max_jitter`` and ``log_marginal_likelihood(theta) -> (mll, jitter)``) with the noise learned
+    (``noise_var=None``: ``theta`` includes the noise) or fixed at ``noise_var`` (``theta`` excludes it).
+    With a fixed ``noise_std``, first a continuation stage with the noise free but bounded below by
+    ``noise_std`` (from the large start ``0.3 std(y)``: it keeps L-BFGS-B out of the "white noise" basin
+    ``l -> 0`` that a tiny fixed noise makes attractive), then L-BFGS-B with the noise fixed at ``noise_std``.
 
     Returns ``(theta, mll, status, message, iterations, evaluations, max_jitter)``; ``theta`` excludes the
     noise when it is fixed.
     """
-    kernel_bounds = [box.log_signal, *box.log_lengthscales]
+    k = len(noise_bounds)
     evaluations = iterations = 0
     max_jit = 0.0
     if noise_std is None:
-        objective = _Objective(train_x, y, None, jitter)
-        bounds = [*kernel_bounds, box.log_noise]
+        objective = make_objective(None)
+        bounds = [*kernel_bounds, *noise_bounds]
         start = theta0
     else:
         low = math.log(noise_std)
         theta0 = theta0.copy()
-        theta0[-1] = min(max(theta0[-1], low), box.log_noise[1])
-        stage1 = _Objective(train_x, y, None, jitter)
+        theta0[-k:] = [min(max(t, low), b[1]) for t, b in zip(theta0[-k:], noise_bounds, strict=True)]
+        stage1 = make_objective(None)
         res1 = minimize(
             stage1,
             theta0,
             jac=True,
             method="L-BFGS-B",
-            bounds=[*kernel_bounds, (low, max(low, box.log_noise[1]))],
+            bounds=[*kernel_bounds, *((low, max(low, b[1])) for b in noise_bounds)],
             options={"maxiter": int(max_iter)},
         )
         evaluations, iterations, max_jit = stage1.evaluations, int(getattr(res1, "nit", 0)), stage1.max_jitter
-        objective = _Objective(train_x, y, noise_std**2, jitter)
+        objective = make_objective(noise_std**2)
         bounds = kernel_bounds
-        start = np.asarray(res1.x, dtype=np.float64)[:-1]
+        start = np.asarray(res1.x, dtype=np.float64)[:-k]
         if not np.isfinite(start).all():
             raise FloatingPointError("the continuation stage returned non-finite hyperparameters")
     res = minimize(
@@ -230,8 +241,9 @@ def _run_restart(
     if not np.isfinite(theta).all():
         raise FloatingPointError("L-BFGS-B returned non-finite hyperparameters")
     with torch.no_grad():
+        ref = objective.x  # the training inputs: dtype and device of theta
         mll, jit = objective.log_marginal_likelihood(
-            torch.as_tensor(theta, dtype=train_x.dtype, device=train_x.device)
+            torch.as_tensor(theta, dtype=ref.dtype, device=ref.device)
         )
     mll_f = float(mll)
     if not math.isfinite(mll_f):
@@ -247,6 +259,24 @@ def _run_restart(
         iterations + int(getattr(res, "nit", 0)),
         evaluations + objective.evaluations,
         max(max_jit, objective.max_jitter, float(jit)),
+    )
+
+
+def _run_restart(
+    train_x: Tensor, y: Tensor, box: _Box, theta0: np.ndarray, noise_std: float | None, max_iter: int, jitter
+) -> tuple[np.ndarray, float, RestartStatus, str, int, int, float]:
+    """One restart for one output (:func:`_lbfgsb_with_continuation` with the objective of one output).
+
+    Returns ``(theta, mll, status, message, iterations, evaluations, max_jitter)``; ``theta`` excludes the
+    noise when it is fixed.
+    """
+    return _lbfgsb_with_continuation(
+        lambda noise_var: _Objective(train_x, y, noise_var, jitter),
+        theta0,
+        [box.log_signal, *box.log_lengthscales],
+        [box.log_noise],
+        noise_std,
+        max_iter,
     )
 
 

@@ -83,137 +83,46 @@ def _augment(z: Tensor, bias: Tensor, last: float) -> Tensor:
     return torch.cat([z, bias.unsqueeze(-1), torch.full_like(bias, last).unsqueeze(-1)], dim=-1)
 
 
-class ExactPosterior(torch.nn.Module):
-    """The exact GP posterior of one subsystem, ``n`` outputs, as a differentiable torch module.
+class SEKernelMean(torch.nn.Module):
+    """The SE-kernel GP mean ``mu_j(x) = sum_k sigma_{k,j}^2 alpha_{j,k} exp(-||(x - X_k)/l_j||^2 / 2)`` of ``n``
+    outputs as a differentiable torch module: the fast cached GEMM path, the differentiable path and the
+    closed-form jets (module docstring). The mean part of :class:`ExactPosterior`; on its own it serves any
+    posterior mean of that form, e.g. the multitask (ICM) mean ``mu_j = k(x, X) (B alpha)_j``
+    (:class:`~isps_torch.gp.multitask.MultitaskPosterior`).
 
-    Buffers: ``train_x`` ``(N, D)``; ``alpha`` ``(n, N)`` ``= (K + rho_f^2 I)^{-1} y``; ``cholesky``
-    ``(n, N, N)``, the lower Cholesky factor of ``K + (rho_f^2 + jitter) I``; ``lengthscales`` ``(n, D)``;
-    ``signal_variance`` ``(n,)`` (``sigma_k^2``); ``noise_variance`` ``(n,)`` (``rho_f^2``); ``jitter``
-    ``(n,)`` (0 unless the plain Cholesky failed; then ``alpha`` and the variance use
-    ``K + (rho_f^2 + jitter) I``).
-
-    Args:
-        train_x, alpha, cholesky, lengthscales, signal_variance, noise_variance, jitter: the buffers above.
-            Build one with :meth:`from_data` or :meth:`from_gpytorch` rather than by hand.
-
-    Attributes:
-        negative_variance_count: how many variance entries came out negative from round-off and were clamped
-            to 0 (not counted inside ``torch.func`` transforms, nor when ``count_negative`` is False).
-
-    Example:
-        >>> import torch
-        >>> from isps_torch.gp import ExactPosterior, GPHyperparameters
-        >>> x = torch.rand(20, 2, dtype=torch.float64); y = torch.sin(x).sum(-1, keepdim=True)
-        >>> hp = GPHyperparameters(signal_std=(1.0,), lengthscales=((0.5, 0.5),), noise_std=(0.01,))
-        >>> post = ExactPosterior.from_data(x, y, hp)
-        >>> post.mean(x[:3]).shape, post.variance(torch.rand(4, 5, 2, dtype=torch.float64)).shape
-        (torch.Size([3, 1]), torch.Size([4, 5, 1]))
+    Buffers: ``train_x`` ``(N, D)``; ``alpha`` ``(n, N)``; ``lengthscales`` ``(n, D)``; ``signal_variance``
+    ``(n,)``.
     """
 
     train_x: Tensor
     alpha: Tensor
-    cholesky: Tensor
     lengthscales: Tensor
     signal_variance: Tensor
-    noise_variance: Tensor
-    jitter: Tensor
 
-    def __init__(
-        self,
-        train_x: Tensor,
-        alpha: Tensor,
-        cholesky: Tensor,
-        lengthscales: Tensor,
-        signal_variance: Tensor,
-        noise_variance: Tensor,
-        jitter: Tensor | None = None,
-    ) -> None:
+    def __init__(self, train_x: Tensor, alpha: Tensor, lengthscales: Tensor, signal_variance: Tensor) -> None:
         super().__init__()
         num, dim = train_x.shape
         n = alpha.shape[0]
         expected = {
             "alpha": (alpha, (n, num)),
-            "cholesky": (cholesky, (n, num, num)),
             "lengthscales": (lengthscales, (n, dim)),
             "signal_variance": (signal_variance, (n,)),
-            "noise_variance": (noise_variance, (n,)),
         }
-        if jitter is None:
-            jitter = torch.zeros_like(signal_variance)
-        expected["jitter"] = (jitter, (n,))
         for name, (t, shape) in expected.items():
             if tuple(t.shape) != shape:
-                raise ValueError(f"ExactPosterior.{name} must have shape {shape}, got {tuple(t.shape)}")
+                raise ValueError(
+                    f"{type(self).__name__}.{name} must have shape {shape}, got {tuple(t.shape)}"
+                )
         dtype = train_x.dtype
         self.register_buffer("train_x", train_x.detach().clone())
         self.register_buffer("alpha", alpha.detach().to(dtype).clone())
-        self.register_buffer("cholesky", cholesky.detach().to(dtype).clone())
         self.register_buffer("lengthscales", lengthscales.detach().to(dtype).clone())
         self.register_buffer("signal_variance", signal_variance.detach().to(dtype).clone())
-        self.register_buffer("noise_variance", noise_variance.detach().to(dtype).clone())
-        self.register_buffer("jitter", jitter.detach().to(dtype).clone())
         # Derived, not saved: centring keeps the GEMM form of the squared distance precise.
         center = self.train_x.mean(0) if num > 0 else torch.zeros(dim, dtype=dtype)
         self.register_buffer("center", center, persistent=False)
-        self.negative_variance_count = 0
-        self.count_negative = True
         self._scaled_key: tuple | None = None
         self._scaled_value: _Scaled | None = None
-
-    # ------------------------------------------------------------------ constructors
-    @classmethod
-    def from_data(
-        cls,
-        train_x: Tensor,
-        train_y: Tensor,
-        hyperparameters: GPHyperparameters,
-        *,
-        relative_jitters: Sequence[float] = RELATIVE_JITTERS,
-    ) -> ExactPosterior:
-        """Posterior of the GP with ``hyperparameters`` given data ``train_x`` ``(N, D)``, ``train_y``
-        ``(N, n)``.
-
-        Cholesky of ``K + rho_f^2 I`` in the inputs' dtype (float64 by default), ``K`` from coordinate
-        differences (:func:`~isps_torch.gp._linalg.se_kernel_train`) and ``alpha`` refined iteratively
-        (:func:`~isps_torch.gp._linalg.refined_cholesky_solve`); a jitter is added only if that fails (``relative_jitters`` times the mean diagonal, tried in order; ``()`` forbids any) and is
-        recorded in :attr:`jitter`.
-
-        Raises:
-            CholeskyError: when no allowed jitter makes ``K + rho_f^2 I`` numerically positive definite.
-        """
-        if train_y.dim() == 1:
-            train_y = train_y.unsqueeze(-1)
-        kw = {"dtype": train_x.dtype, "device": train_x.device}
-        ls = hyperparameters.lengthscale_tensor(**kw)
-        sv = hyperparameters.signal_variance(**kw)
-        nv = hyperparameters.noise_variance(**kw)
-        if ls.shape != (train_y.shape[-1], train_x.shape[-1]):
-            raise ValueError(
-                f"hyperparameters are for n={hyperparameters.num_outputs}, D={hyperparameters.input_dim}; "
-                f"the data have n={train_y.shape[-1]}, D={train_x.shape[-1]}"
-            )
-        with torch.no_grad():
-            k = se_kernel_train(train_x, ls, sv)
-            eye = torch.eye(train_x.shape[0], **kw)
-            L, jitter = robust_cholesky(k + nv[:, None, None] * eye, relative_jitters=tuple(relative_jitters))
-            y = train_y.transpose(0, 1).unsqueeze(-1).to(train_x.dtype)  # (n, N, 1)
-            a = k + (nv + jitter)[:, None, None] * eye  # the matrix L factorizes
-            alpha = refined_cholesky_solve(a, L, y).squeeze(-1)
-        return cls(train_x, alpha, L, ls, sv, nv, jitter)
-
-    @classmethod
-    def from_gpytorch(cls, model: BatchedExactGP) -> ExactPosterior:
-        """Export the posterior of a trained :class:`~isps_torch.gp.model.BatchedExactGP` (its current
-        hyperparameters and training data; the likelihood's noise is taken as ``rho_f^2``)."""
-        train_x = model.train_inputs[0][0]
-        train_y = model.train_targets.transpose(0, 1)
-        with torch.no_grad():
-            hp = GPHyperparameters(
-                signal_std=model.covar_module.outputscale.sqrt().tolist(),
-                lengthscales=model.covar_module.base_kernel.lengthscale.squeeze(-2).tolist(),
-                noise_std=model.likelihood.noise.squeeze(-1).sqrt().tolist(),
-            )
-        return cls.from_data(train_x, train_y, hp)
 
     # ------------------------------------------------------------------ sizes
     @property
@@ -249,10 +158,6 @@ class ExactPosterior(torch.nn.Module):
             raise ValueError(f"expected inputs nu of shape (..., {self.input_dim}), got {tuple(x.shape)}")
         batch = x.shape[:-1]
         return x.to(self.train_x.dtype).reshape(-1, self.input_dim), batch
-
-    def cross_covariance(self, x: Tensor) -> Tensor:
-        """``k_bar`` for every output: ``k_j(x_m, X_k)``, ``(n, M, N)`` for ``x`` ``(M, D)``."""
-        return se_kernel(x, self.train_x, self.lengthscales, self.signal_variance, self.center)
 
     def mean(self, x: Tensor) -> Tensor:
         """``mu_i(x)`` (eq. (mean_i)) for ``x`` ``(..., D)``, returning ``(..., n)``; differentiable to any
@@ -450,6 +355,138 @@ class ExactPosterior(torch.nn.Module):
                 g[b][:, start:stop] = torch.bmm(eb, right)
         return g
 
+    def forward(self, x: Tensor) -> Tensor:
+        """Same as :meth:`mean`: the module is the drift model ``mu_i`` the controller uses."""
+        return self.mean(x)
+
+
+class ExactPosterior(SEKernelMean):
+    """The exact GP posterior of one subsystem, ``n`` outputs, as a differentiable torch module.
+
+    Buffers: ``train_x`` ``(N, D)``; ``alpha`` ``(n, N)`` ``= (K + rho_f^2 I)^{-1} y``; ``cholesky``
+    ``(n, N, N)``, the lower Cholesky factor of ``K + (rho_f^2 + jitter) I``; ``lengthscales`` ``(n, D)``;
+    ``signal_variance`` ``(n,)`` (``sigma_k^2``); ``noise_variance`` ``(n,)`` (``rho_f^2``); ``jitter``
+    ``(n,)`` (0 unless the plain Cholesky failed; then ``alpha`` and the variance use
+    ``K + (rho_f^2 + jitter) I``).
+
+    Args:
+        train_x, alpha, cholesky, lengthscales, signal_variance, noise_variance, jitter: the buffers above.
+            Build one with :meth:`from_data` or :meth:`from_gpytorch` rather than by hand.
+
+    Attributes:
+        negative_variance_count: how many variance entries came out negative from round-off and were clamped
+            to 0 (not counted inside ``torch.func`` transforms, nor when ``count_negative`` is False).
+
+    Example:
+        >>> import torch
+        >>> from isps_torch.gp import ExactPosterior, GPHyperparameters
+        >>> x = torch.rand(20, 2, dtype=torch.float64); y = torch.sin(x).sum(-1, keepdim=True)
+        >>> hp = GPHyperparameters(signal_std=(1.0,), lengthscales=((0.5, 0.5),), noise_std=(0.01,))
+        >>> post = ExactPosterior.from_data(x, y, hp)
+        >>> post.mean(x[:3]).shape, post.variance(torch.rand(4, 5, 2, dtype=torch.float64)).shape
+        (torch.Size([3, 1]), torch.Size([4, 5, 1]))
+    """
+
+    train_x: Tensor
+    alpha: Tensor
+    cholesky: Tensor
+    lengthscales: Tensor
+    signal_variance: Tensor
+    noise_variance: Tensor
+    jitter: Tensor
+
+    def __init__(
+        self,
+        train_x: Tensor,
+        alpha: Tensor,
+        cholesky: Tensor,
+        lengthscales: Tensor,
+        signal_variance: Tensor,
+        noise_variance: Tensor,
+        jitter: Tensor | None = None,
+    ) -> None:
+        num, dim = train_x.shape
+        n = alpha.shape[0]
+        expected = {
+            "alpha": (alpha, (n, num)),
+            "cholesky": (cholesky, (n, num, num)),
+            "lengthscales": (lengthscales, (n, dim)),
+            "signal_variance": (signal_variance, (n,)),
+            "noise_variance": (noise_variance, (n,)),
+        }
+        if jitter is None:
+            jitter = torch.zeros_like(signal_variance)
+        expected["jitter"] = (jitter, (n,))
+        for name, (t, shape) in expected.items():
+            if tuple(t.shape) != shape:
+                raise ValueError(f"ExactPosterior.{name} must have shape {shape}, got {tuple(t.shape)}")
+        super().__init__(train_x, alpha, lengthscales, signal_variance)
+        dtype = train_x.dtype
+        self.register_buffer("cholesky", cholesky.detach().to(dtype).clone())
+        self.register_buffer("noise_variance", noise_variance.detach().to(dtype).clone())
+        self.register_buffer("jitter", jitter.detach().to(dtype).clone())
+        self.negative_variance_count = 0
+        self.count_negative = True
+
+    # ------------------------------------------------------------------ constructors
+    @classmethod
+    def from_data(
+        cls,
+        train_x: Tensor,
+        train_y: Tensor,
+        hyperparameters: GPHyperparameters,
+        *,
+        relative_jitters: Sequence[float] = RELATIVE_JITTERS,
+    ) -> ExactPosterior:
+        """Posterior of the GP with ``hyperparameters`` given data ``train_x`` ``(N, D)``, ``train_y``
+        ``(N, n)``.
+
+        Cholesky of ``K + rho_f^2 I`` in the inputs' dtype (float64 by default), ``K`` from coordinate
+        differences (:func:`~isps_torch.gp._linalg.se_kernel_train`) and ``alpha`` refined iteratively
+        (:func:`~isps_torch.gp._linalg.refined_cholesky_solve`); a jitter is added only if that fails (``relative_jitters`` times the mean diagonal, tried in order; ``()`` forbids any) and is
+        recorded in :attr:`jitter`.
+
+        Raises:
+            CholeskyError: when no allowed jitter makes ``K + rho_f^2 I`` numerically positive definite.
+        """
+        if train_y.dim() == 1:
+            train_y = train_y.unsqueeze(-1)
+        kw = {"dtype": train_x.dtype, "device": train_x.device}
+        ls = hyperparameters.lengthscale_tensor(**kw)
+        sv = hyperparameters.signal_variance(**kw)
+        nv = hyperparameters.noise_variance(**kw)
+        if ls.shape != (train_y.shape[-1], train_x.shape[-1]):
+            raise ValueError(
+                f"hyperparameters are for n={hyperparameters.num_outputs}, D={hyperparameters.input_dim}; "
+                f"the data have n={train_y.shape[-1]}, D={train_x.shape[-1]}"
+            )
+        with torch.no_grad():
+            k = se_kernel_train(train_x, ls, sv)
+            eye = torch.eye(train_x.shape[0], **kw)
+            L, jitter = robust_cholesky(k + nv[:, None, None] * eye, relative_jitters=tuple(relative_jitters))
+            y = train_y.transpose(0, 1).unsqueeze(-1).to(train_x.dtype)  # (n, N, 1)
+            a = k + (nv + jitter)[:, None, None] * eye  # the matrix L factorizes
+            alpha = refined_cholesky_solve(a, L, y).squeeze(-1)
+        return cls(train_x, alpha, L, ls, sv, nv, jitter)
+
+    @classmethod
+    def from_gpytorch(cls, model: BatchedExactGP) -> ExactPosterior:
+        """Export the posterior of a trained :class:`~isps_torch.gp.model.BatchedExactGP` (its current
+        hyperparameters and training data; the likelihood's noise is taken as ``rho_f^2``)."""
+        train_x = model.train_inputs[0][0]
+        train_y = model.train_targets.transpose(0, 1)
+        with torch.no_grad():
+            hp = GPHyperparameters(
+                signal_std=model.covar_module.outputscale.sqrt().tolist(),
+                lengthscales=model.covar_module.base_kernel.lengthscale.squeeze(-2).tolist(),
+                noise_std=model.likelihood.noise.squeeze(-1).sqrt().tolist(),
+            )
+        return cls.from_data(train_x, train_y, hp)
+
+    def cross_covariance(self, x: Tensor) -> Tensor:
+        """``k_bar`` for every output: ``k_j(x_m, X_k)``, ``(n, M, N)`` for ``x`` ``(M, D)``."""
+        return se_kernel(x, self.train_x, self.lengthscales, self.signal_variance, self.center)
+
     def variance(self, x: Tensor) -> Tensor:
         """``rho_i^2(x)`` (eq. (variance_i)) for ``x`` ``(..., D)``, returning ``(..., n)``.
 
@@ -468,10 +505,6 @@ class ExactPosterior(torch.nn.Module):
     def std(self, x: Tensor) -> Tensor:
         """``rho_i(x)``, the posterior std ``(..., n)`` (the square root of :meth:`variance`)."""
         return self.variance(x).sqrt()
-
-    def forward(self, x: Tensor) -> Tensor:
-        """Same as :meth:`mean`: the module is the drift model ``mu_i`` the controller uses."""
-        return self.mean(x)
 
     def reset_negative_variance_count(self) -> None:
         self.negative_variance_count = 0

@@ -132,6 +132,13 @@ class PairSimulation:
     dt: float
     steps: int
     stop_on_exit: bool = False
+    #: With ``reference`` (SPEC §13): ``(T_s, P, 2)`` ``||phi(xi(t)) - zeta*||`` of both trajectories on the
+    #: recorded-state grid (NaN once frozen); ``None`` without a reference.
+    reference_distance: Tensor | None = None
+    #: ``(P, 2)`` int64: the first step at which ``||phi - zeta*||`` exceeded ``reference_bound`` (``-1``: never).
+    reference_exceed_step: Tensor | None = None
+    #: ``(P, 2)``: ``max_t ||phi - zeta*|| / reference_bound`` over the steps before each trajectory was frozen.
+    reference_max_ratio: Tensor | None = None
 
     @property
     def num_pairs(self) -> int:
@@ -268,16 +275,23 @@ class _ChunkResult:
     dv_inf: Tensor  # (m,)
     states: Tensor  # (T_s, k, 2, d)
     last_state: Tensor  # (2m, d)
+    ref_states: Tensor | None = None  # (T_s, 2m)
+    ref_exceed: Tensor | None = None  # (2m,)
+    ref_ratio: Tensor | None = None  # (2m,)
 
 
-def _phi_distance(controller, x: Tensor, m: int) -> Tensor:
-    """``||phi(x[p]) - phi(x[m + p])||`` for ``x`` ``(2m, d)`` (``a`` rows, then ``b`` rows)."""
+def _phi_distance(controller, x: Tensor, m: int, reference: Tensor | None = None):
+    """``||phi(x[p]) - phi(x[m + p])||`` for ``x`` ``(2m, d)`` (``a`` rows, then ``b`` rows); with a
+    ``reference`` ``zeta*`` also ``||phi(x) - zeta*||`` ``(2m,)`` (else ``None``)."""
     z = controller.transform(x)
     if z.dim() != 2 or z.shape[0] != 2 * m:
         raise ValueError(
             f"controller.transform must map (N, d) to (N, d'); got {tuple(z.shape)} for N = {2 * m}"
         )
-    return torch.linalg.vector_norm((z[:m] - z[m:]).detach(), dim=-1).to(torch.float64)
+    dist = torch.linalg.vector_norm((z[:m] - z[m:]).detach(), dim=-1).to(torch.float64)
+    if reference is None:
+        return dist, None
+    return dist, torch.linalg.vector_norm((z - reference).detach(), dim=-1).to(torch.float64)
 
 
 def _simulate_chunk(
@@ -295,6 +309,9 @@ def _simulate_chunk(
     stop_on_exit: bool,
     pbar,
     closeness: Tensor,
+    reference: Tensor | None = None,
+    reference_bound=None,
+    reference_rtol: float = 1e-9,
 ) -> _ChunkResult:
     """``closeness``: the ``(steps + 1, m)`` view of the result it fills in place (NaN where never written);
     written directly so that ``P`` pairs never hold two ``(T, P)`` closeness arrays at once."""
@@ -327,12 +344,47 @@ def _simulate_chunk(
         exit_step[rows] = torch.where(exit_step[rows] < 0, step, exit_step[rows])
         frozen[rows] = True
 
+    if reference is not None:
+        ref_states = torch.full((len(keep), 2 * m), math.nan, dtype=torch.float64, device=device)
+        ref_exceed = torch.full((2 * m,), -1, dtype=torch.int64, device=device)
+        ref_ratio = torch.zeros(2 * m, dtype=torch.float64, device=device)
+        ref_eps0 = torch.full((2 * m,), math.nan, dtype=torch.float64, device=device)
+
+    def track(k: int, rows: Tensor | None, dist: Tensor) -> None:
+        """The reference distance of ``rows`` (``None``: all) at step ``k`` against ``reference_bound``."""
+        if k == 0:
+            if rows is None:
+                ref_eps0.copy_(dist)
+            else:
+                ref_eps0[rows] = dist
+        e0 = ref_eps0 if rows is None else ref_eps0[rows]
+        bound = torch.as_tensor(reference_bound(k * dt, e0), dtype=torch.float64, device=device)
+        over = dist > bound * (1 + reference_rtol) + 1e-12
+        ratio = torch.where(bound > 0, dist / bound, torch.where(dist > 0, math.inf, 0.0))
+        ratio = torch.nan_to_num(ratio, nan=math.inf)
+        if rows is None:
+            ref_exceed.copy_(torch.where((ref_exceed < 0) & over, k, ref_exceed))
+            torch.maximum(ref_ratio, ratio, out=ref_ratio)
+        else:
+            ref_exceed[rows] = torch.where((ref_exceed[rows] < 0) & over, k, ref_exceed[rows])
+            ref_ratio[rows] = torch.maximum(ref_ratio[rows], ratio)
+        j = keep.get(k)
+        if j is not None:
+            if rows is None:
+                ref_states[j] = dist
+            else:
+                ref_states[j, rows] = dist
+
     def observe(k: int) -> None:
         if full:
-            closeness[k] = _phi_distance(controller, x, m)
+            closeness[k], ref = _phi_distance(controller, x, m, reference)
+            if ref is not None:
+                track(k, None, ref)
         elif pair_alive.numel():
             both = torch.cat([pair_alive, m + pair_alive])
-            closeness[k, pair_alive] = _phi_distance(controller, x[both], pair_alive.shape[0])
+            closeness[k, pair_alive], ref = _phi_distance(controller, x[both], pair_alive.shape[0], reference)
+            if ref is not None:
+                track(k, both, ref)
         j = keep.get(k)
         if j is not None and rec_rows.numel():
             rec = x[rec_rows]
@@ -407,6 +459,9 @@ def _simulate_chunk(
         dv_inf=inputs.dv_inf,
         states=states,
         last_state=x,
+        ref_states=ref_states if reference is not None else None,
+        ref_exceed=ref_exceed if reference is not None else None,
+        ref_ratio=ref_ratio if reference is not None else None,
     )
 
 
@@ -434,6 +489,8 @@ def simulate_pairs(
     chunk_size: int | None = None,
     stop_on_exit: bool = False,
     progress: bool = True,
+    reference: Tensor | None = None,
+    reference_bound: Callable[[float, Tensor], Tensor] | None = None,
 ) -> PairSimulation:
     """Simulate ``P`` trajectory pairs of the closed loop and their closeness (SPEC §9, the check of Thm 4.1).
 
@@ -470,6 +527,12 @@ def simulate_pairs(
         chunk_size: integrate at most this many pairs (``2 * chunk_size`` trajectories) at a time, each chunk
             over the whole horizon, to bound memory; the results do not depend on it. ``None``: one chunk.
         progress: show a tqdm progress bar over the steps.
+        reference: optional ``zeta*`` ``(d,)`` (SPEC §13): also track ``||phi(xi(t)) - zeta*||`` of every
+            trajectory at every step (:attr:`PairSimulation.reference_distance` on the recorded-state grid).
+        reference_bound: with ``reference``: ``bound(t, eps0) -> (N,)``, the bound on ``||phi - zeta*||`` at
+            time ``t`` for trajectories whose initial ``||phi - zeta*||`` is ``eps0`` ``(N,)`` (e.g.
+            :meth:`isps_torch.region.CertifiedRegion.bound`); its first exceedance (beyond a relative
+            round-off of ``1e-9``) is :attr:`PairSimulation.reference_exceed_step`.
 
     Returns:
         A :class:`PairSimulation`.
@@ -525,6 +588,16 @@ def simulate_pairs(
     states = torch.full((len(save), K, 2, d), math.nan, dtype=x.dtype, device=device)
     last_state = torch.empty(P, 2, d, dtype=x.dtype, device=device)
 
+    ref_vec = ref_dist = ref_exceed = ref_ratio = None
+    if reference is not None:
+        if reference_bound is None or not callable(reference_bound):
+            raise ValueError("reference needs reference_bound(t, eps0), the bound on ||phi - zeta*||")
+        ref_vec = torch.as_tensor(reference, dtype=x.dtype, device=device).reshape(-1)
+        if ref_vec.numel() != d:
+            raise ValueError(f"reference (zeta*) must have d = {d} entries, got {ref_vec.numel()}")
+        ref_dist = torch.full((len(save), P, 2), math.nan, dtype=torch.float64, device=device)
+        ref_exceed = torch.full((P, 2), -1, dtype=torch.int64, device=device)
+        ref_ratio = torch.zeros(P, 2, dtype=torch.float64, device=device)
     starts = list(range(0, P, chunk_size))
     with tqdm(total=steps * len(starts), disable=not progress, desc="simulate pairs", leave=False) as pbar:
         for s in starts:
@@ -545,12 +618,18 @@ def simulate_pairs(
                 stop_on_exit=stop_on_exit,
                 pbar=pbar,
                 closeness=closeness[:, s:e],
+                reference=ref_vec,
+                reference_bound=reference_bound,
             )
             m = e - s
             exit_step[:, s:e] = res.exit_step.reshape(2, m)
             nonfinite_step[:, s:e] = res.nonfinite_step.reshape(2, m)
             dv_inf[s:e] = res.dv_inf
             last_state[s:e] = res.last_state.reshape(2, m, d).transpose(0, 1)
+            if ref_vec is not None:
+                ref_dist[:, s:e] = res.ref_states.reshape(len(save), 2, m).transpose(1, 2)
+                ref_exceed[s:e] = res.ref_exceed.reshape(2, m).T
+                ref_ratio[s:e] = res.ref_ratio.reshape(2, m).T
             if local.numel():
                 states[:, torch.nonzero(in_chunk).flatten().to(device)] = res.states
 
@@ -595,6 +674,9 @@ def simulate_pairs(
         dt=float(dt),
         steps=steps,
         stop_on_exit=stop_on_exit,
+        reference_distance=ref_dist,
+        reference_exceed_step=ref_exceed,
+        reference_max_ratio=ref_ratio,
     )
 
 

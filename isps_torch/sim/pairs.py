@@ -12,6 +12,22 @@ Three sampled families, and the config's explicit pairs:
   ``v_hat' = v_hat + Delta`` with ``||Delta||_2`` log-uniform over ``input_scale`` (absolute units) in a
   random direction.
 * ``"config"``: the config's list of ``[x, x']`` (:func:`config_pairs`).
+
+Three more families sample the certified invariant region ``R = {x : ||phi(x) - zeta*|| <= r}`` of SPEC §13
+(:class:`~isps_torch.region.CertifiedRegion`, given as ``region=``): ``epsilon`` uniform in the ball of radius
+``r`` (direction uniform, norm ``r U^{1/d}``), ``x = phi^{-1}(zeta* + epsilon)``:
+
+* ``"region"``: ``x`` and ``x'`` independent in ``R``; ``v_hat' = v_hat``.
+* ``"region_near"``: ``epsilon' = epsilon + delta`` with ``||delta||`` log-uniform over ``near_scale`` (fractions
+  of the ball's diameter ``2r``), reflected (``epsilon - delta``) or shrunk toward ``epsilon`` to stay in the
+  ball; ``v_hat' = v_hat``.
+* ``"region_input"``: ``x' = x`` (or a region-near pair, ``input_state="near"``), ``v_hat' = v_hat + Delta``
+  with ``||Delta||`` log-uniform over ``input_scale`` capped at the region's ``input_deviation`` (the region
+  must have been computed for it).
+
+They are drawn after the families listed before them, from the same generator: adding a region family after
+the others never changes the others' draws. Asking for them without a certified region raises
+:class:`~isps_torch.region.RegionError` with the reason.
 """
 
 from __future__ import annotations
@@ -28,8 +44,19 @@ from .._types import DEFAULT_DTYPE
 from ..systems.base import StrictFeedbackSystem
 
 #: The family names, in code order: ``PairSet.family`` holds indices into this tuple.
-PAIR_FAMILIES: tuple[str, ...] = ("config", "uniform", "near", "input")
+PAIR_FAMILIES: tuple[str, ...] = (
+    "config",
+    "uniform",
+    "near",
+    "input",
+    "region",
+    "region_near",
+    "region_input",
+)
+#: The default sampled families (all of ``X``).
 SAMPLED_FAMILIES: tuple[str, ...] = ("uniform", "near", "input")
+#: The families sampled in the certified invariant region (SPEC §13); they need ``region=``.
+REGION_FAMILIES: tuple[str, ...] = ("region", "region_near", "region_input")
 
 
 @dataclass(frozen=True, eq=False)
@@ -234,6 +261,8 @@ def sample_pairs(
     input_scale: tuple[float, float] = (1e-3, 1e1),
     input_state: Literal["same", "near"] = "same",
     device: torch.device | str | None = None,
+    region=None,
+    region_input_deviation: float | None = None,
 ) -> PairSet:
     """Sample ``count`` pairs in ``X``, split as evenly as possible across ``families`` (SPEC §9).
 
@@ -244,13 +273,17 @@ def sample_pairs(
         system: gives the box ``X`` and the dimensions ``d``, ``n``.
         count: the number of pairs ``P``.
         v_hat: ``(n,)`` the nominal input ``v_hat`` (both trajectories, except ``v_hat'`` of input pairs).
-        families: a subset of ``("uniform", "near", "input")``.
+        families: a subset of ``("uniform", "near", "input", "region", "region_near", "region_input")``.
         generator: a ``torch.Generator`` (or an int seed) for reproducible draws; ``None``: the global RNG.
         near_scale: ``(low, high)`` range of ``||delta||`` for near pairs, as fractions of the box diagonal
             ``||upper - lower||``; the norm is log-uniform over it.
         input_scale: ``(low, high)`` range of ``||Delta||`` for input pairs (absolute), log-uniform.
         input_state: ``"same"`` (``x' = x``) or ``"near"`` (``x'`` as a near pair) for input pairs.
         device: where the returned tensors live (sampling is done on the CPU, so draws do not depend on it).
+        region: a certified :class:`~isps_torch.region.CertifiedRegion` with its controller attached (needed by
+            the region families, which map points of the ``zeta``-ball by ``phi^{-1}``).
+        region_input_deviation: the largest ``||Delta||`` of ``"region_input"`` pairs (default and cap: the
+            region's ``input_deviation``).
 
     Returns:
         A :class:`PairSet` in float64 (the system's dtype).
@@ -259,9 +292,11 @@ def sample_pairs(
     families = tuple(families)
     if not families:
         raise ValueError(f"families must name at least one of {SAMPLED_FAMILIES}")
-    bad = [f for f in families if f not in SAMPLED_FAMILIES]
+    bad = [f for f in families if f not in SAMPLED_FAMILIES + REGION_FAMILIES]
     if bad:
-        raise ValueError(f"unknown pair families {bad}; expected a subset of {SAMPLED_FAMILIES}")
+        raise ValueError(
+            f"unknown pair families {bad}; expected a subset of {SAMPLED_FAMILIES + REGION_FAMILIES}"
+        )
     if len(set(families)) != len(families):
         raise ValueError(f"families must not repeat a name, got {families}")
     near_scale = _check_scale(near_scale, "near_scale")
@@ -276,10 +311,23 @@ def sample_pairs(
         )
     dtype = system.dtype
     v = _as_vector(v_hat, system.n, "v_hat", dtype)
+    wanted = [f for f in families if f in REGION_FAMILIES]
+    if wanted:
+        _check_region(region, wanted, system, region_input_deviation)
 
     xs, xps, vs, vps, codes = [], [], [], [], []
     for name, m in zip(families, split_evenly(count, len(families)), strict=True):
         if m == 0:
+            continue
+        if name in REGION_FAMILIES:
+            x, xp, vm, vpm = _region_block(
+                region, name, m, v, generator, near_scale, input_scale, input_state, region_input_deviation
+            )
+            xs.append(x)
+            xps.append(xp)
+            vs.append(vm)
+            vps.append(vpm)
+            codes.append(torch.full((m,), PAIR_FAMILIES.index(name), dtype=torch.int64))
             continue
         x = system.sample_uniform(m, generator=generator)
         vm = v.expand(m, -1).clone()
@@ -304,6 +352,85 @@ def sample_pairs(
         v_hat_prime=torch.cat(vps),
         family=torch.cat(codes),
     ).to(device)
+
+
+def _check_region(region, wanted, system: StrictFeedbackSystem, deviation: float | None) -> None:
+    from ..region import CertifiedRegion, RegionError
+
+    if region is None:
+        raise RegionError(
+            f"pair families {wanted} sample the certified invariant region (SPEC §13): pass region= "
+            "(isps_torch.certified_region)"
+        )
+    if not isinstance(region, CertifiedRegion):
+        raise TypeError(f"region must be a CertifiedRegion, got {type(region).__name__}")
+    if not region.certified:
+        raise RegionError(
+            f"pair families {wanted} need a certified region, and there is none: {region.why_none}"
+        )
+    if region.d != system.d:
+        raise ValueError(f"the region has d = {region.d}, the system d = {system.d}")
+    if region.controller is None:
+        raise RegionError(
+            "the region has no controller attached (phi^-1 is needed): region.with_controller(...)"
+        )
+    if "region_input" in wanted:
+        dev = region.input_deviation if deviation is None else float(deviation)
+        if not (math.isfinite(dev) and 0 < dev <= region.input_deviation * (1 + 1e-12)):
+            raise RegionError(
+                f"region_input pairs need 0 < ||Delta|| <= the region's input deviation "
+                f"{region.input_deviation:.4g} (compute the region with input_deviation > 0, "
+                f"config region.input_deviation); asked for {dev:.4g}"
+            )
+
+
+def _in_ball(eps: Tensor, delta: Tensor, radius: float) -> Tensor:
+    """``eps + delta`` kept in the ball of ``radius``: ``eps - delta`` if that is inside, else ``eps + s delta``
+    with the largest ``s in [0, 1]`` that stays inside (``eps`` must lie in the ball)."""
+    r2 = radius * radius
+    plus = eps + delta
+    minus = eps - delta
+    inside_p = (plus * plus).sum(-1) <= r2
+    inside_m = (minus * minus).sum(-1) <= r2
+    # ||eps + s delta||^2 = r^2: s = (-b + sqrt(b^2 - a c)) / a with a = |delta|^2, b = eps.delta, c = |eps|^2 - r^2
+    a = (delta * delta).sum(-1).clamp_min(torch.finfo(eps.dtype).tiny)
+    b = (eps * delta).sum(-1)
+    c = ((eps * eps).sum(-1) - r2).clamp(max=0.0)
+    s = ((-b + torch.sqrt((b * b - a * c).clamp_min(0.0))) / a).clamp(0.0, 1.0) * (1 - 1e-12)
+    shrunk = eps + s.unsqueeze(-1) * delta
+    return torch.where(inside_p.unsqueeze(-1), plus, torch.where(inside_m.unsqueeze(-1), minus, shrunk))
+
+
+def _region_block(region, name, m, v, generator, near_scale, input_scale, input_state, deviation):
+    """One block of ``m`` region pairs (SPEC §13): ``x = phi^{-1}(zeta* + epsilon)``, ``epsilon`` in the ball."""
+    from ..region import ball_points, phi_inverse
+
+    d, r = region.d, float(region.radius)
+    dtype = v.dtype
+    eps = ball_points(m, d, r, generator)
+    vm = v.expand(m, -1).clone()
+    vpm = vm.clone()
+    if name == "region":
+        eps_p = ball_points(m, d, r, generator)
+    elif name == "region_near" or (name == "region_input" and input_state == "near"):
+        size = _log_uniform(m, near_scale, generator, dtype) * (2 * r)
+        eps_p = _in_ball(eps, size.unsqueeze(-1) * _directions(m, d, generator, dtype), r)
+    else:
+        eps_p = eps.clone()
+    if name == "region_input":
+        dev = region.input_deviation if deviation is None else float(deviation)
+        lo, hi = min(input_scale[0], dev), min(input_scale[1], dev)
+        size = _log_uniform(m, (lo, hi), generator, dtype)
+        vpm = vm + size.unsqueeze(-1) * _directions(m, v.shape[0], generator, dtype)
+    ctrl = region.controller
+    zs = torch.tensor(region.zeta_star, dtype=dtype)
+    both = torch.cat([eps, eps_p]) + zs
+    with torch.no_grad():
+        xx = phi_inverse(ctrl, both.to(ctrl.gains.device)).cpu().to(dtype)
+    x, xp = xx[:m], xx[m:]
+    if name == "region_input" and input_state != "near":
+        xp = x.clone()
+    return x, xp, vm, vpm
 
 
 def config_pairs(
@@ -406,6 +533,7 @@ def concat_pairs(pair_sets: Sequence[PairSet]) -> PairSet:
 
 __all__ = [
     "PAIR_FAMILIES",
+    "REGION_FAMILIES",
     "SAMPLED_FAMILIES",
     "PairSet",
     "concat_pairs",

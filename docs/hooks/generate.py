@@ -1,0 +1,373 @@
+"""MkDocs hook: everything on the site that is derived from the code is generated here, at build time.
+
+* ``<!-- generated:config-reference -->`` → a table per config section, walked from the pydantic models of
+  ``isps_torch/experiment/config.py`` (every key, its type, default and constraints; the descriptions are the
+  models' docstrings and the ``#:`` / trailing comments on the fields). Keys that other modules add appear
+  without touching the docs.
+* ``<!-- generated:api-reference -->`` → one ``::: isps_torch.NAME`` block per name of ``isps_torch.__all__``
+  (grouped by the comments in that list), plus the pipeline-stage modules when they exist.
+* ``<!-- generated:readme-section TITLE -->`` → the README's ``## TITLE`` section, verbatim (headings shifted
+  one level down), so the tables on the site are the README's, never a hand copy.
+* Figures: every ``docs/scripts/fig_*.py`` defines ``make(out_dir) -> list[Path]``; the hook runs each into a
+  temporary folder and serves the files as ``figures/<name>``. No figure lies in the repository.
+
+The same functions are used by ``tests/test_docs.py`` (import this file by path).
+"""
+
+from __future__ import annotations
+
+import ast
+import importlib.util
+import io
+import re
+import sys
+import tempfile
+import time
+import tokenize
+import types
+import typing
+from pathlib import Path
+from typing import Any
+
+ROOT = Path(__file__).resolve().parents[2]
+SCRIPTS = ROOT / "docs" / "scripts"
+
+_tmp_figures: tempfile.TemporaryDirectory | None = None
+_figure_log: list[str] = []
+
+
+# ---------------------------------------------------------------------------------------------- helpers
+def _load_by_path(name: str, path: Path) -> types.ModuleType:
+    spec = importlib.util.spec_from_file_location(name, path)
+    assert spec is not None and spec.loader is not None
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[name] = mod
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def _config_module() -> types.ModuleType:
+    """``isps_torch.experiment.config`` (imports only pydantic and yaml)."""
+    import isps_torch.experiment.config as cfg  # noqa: PLC0415
+
+    return cfg
+
+
+# ---------------------------------------------------------------------------------------------- config reference
+def _type_name(tp: Any) -> str:
+    origin = typing.get_origin(tp)
+    args = typing.get_args(tp)
+    if tp is type(None):
+        return "null"
+    if origin is typing.Annotated:
+        return _type_name(args[0])
+    if origin is typing.Literal:
+        return " \\| ".join(f"`{a!r}`".replace("'", '"') for a in args)
+    if origin in (typing.Union, types.UnionType):
+        return " \\| ".join(_type_name(a) for a in args)
+    if origin is list:
+        return f"list[{_type_name(args[0])}]" if args else "list"
+    if origin is dict:
+        return f"dict[{_type_name(args[0])}, {_type_name(args[1])}]" if args else "dict"
+    if isinstance(tp, type):
+        if _is_section(tp):
+            return f"section `{tp.__name__}`"
+        return {"str": "string", "bool": "bool", "int": "int", "float": "float"}.get(tp.__name__, tp.__name__)
+    return str(tp).replace("typing.", "")
+
+
+def _is_section(tp: Any) -> bool:
+    try:
+        from pydantic import BaseModel  # noqa: PLC0415
+    except ImportError:  # pragma: no cover
+        return False
+    return isinstance(tp, type) and issubclass(tp, BaseModel)
+
+
+def _sections_in(tp: Any) -> list[tuple[str, type]]:
+    """Nested models reachable from an annotation: ``("", M)`` for ``M | None``, ``("<key>", M)`` for dicts."""
+    origin = typing.get_origin(tp)
+    args = typing.get_args(tp)
+    if _is_section(tp):
+        return [("", tp)]
+    if origin is typing.Annotated:
+        return _sections_in(args[0])
+    if origin in (typing.Union, types.UnionType):
+        return [s for a in args for s in _sections_in(a)]
+    if origin is dict and args:
+        return [(f".<{_type_name(args[0])}>" + p, m) for p, m in _sections_in(args[1])]
+    if origin is list and args:
+        return [("[<i>]" + p, m) for p, m in _sections_in(args[0])]
+    return []
+
+
+def _constraints(field: Any) -> str:
+    out = []
+    names = {"ge": "≥", "gt": ">", "le": "≤", "lt": "<", "min_length": "min length", "max_length": "max length"}
+    for meta in field.metadata:
+        for attr, sym in names.items():
+            v = getattr(meta, attr, None)
+            if v is not None:
+                out.append(f"{sym} {v:g}" if isinstance(v, float) else f"{sym} {v}")
+    return ", ".join(out)
+
+
+def _field_comments(model: type) -> dict[str, str]:
+    """``#: text`` above a field or ``# text`` after it, from the model's source."""
+    import inspect  # noqa: PLC0415
+
+    try:
+        src = inspect.getsource(model)
+    except (OSError, TypeError):
+        return {}
+    out: dict[str, str] = {}
+    pending: list[str] = []
+    for line in src.splitlines():
+        s = line.strip()
+        if s.startswith("#:"):
+            pending.append(s[2:].strip())
+            continue
+        m = re.match(r"^([A-Za-z_][A-Za-z0-9_]*)\s*:", s)
+        if m and not s.startswith(("def ", "class ", "@")):
+            text = list(pending)
+            trailing = _trailing_comment(line)
+            if trailing:
+                text.append(trailing)
+            if text:
+                out[m.group(1)] = " ".join(text)
+        if not s.startswith("#"):
+            pending = []
+    return out
+
+
+def _trailing_comment(line: str) -> str | None:
+    try:
+        toks = list(tokenize.generate_tokens(io.StringIO(line.strip() + "\n").readline))
+    except (tokenize.TokenError, IndentationError, SyntaxError):
+        return None
+    for tok in toks:
+        if tok.type == tokenize.COMMENT:
+            text = tok.string.lstrip("#").strip()
+            return re.sub(r"^noqa\S*\s*-?\s*", "", text) or None
+    return None
+
+
+def _default(field: Any) -> str:
+    from pydantic_core import PydanticUndefined  # noqa: PLC0415
+
+    if field.is_required():
+        return "**required**"
+    if field.default_factory is not None:
+        value = field.default_factory()
+    elif field.default is PydanticUndefined:
+        return "**required**"
+    else:
+        value = field.default
+    if _is_section(type(value)):
+        return "(section defaults)"
+    if value is None:
+        return "`null`"
+    if isinstance(value, bool):
+        return f"`{str(value).lower()}`"
+    if isinstance(value, float):
+        return f"`{value:.12g}`"
+    if isinstance(value, (dict, list)) and not value:
+        return f"`{value!r}`"
+    return f"`{value!r}`".replace("'", '"')
+
+
+def _doc(model: type) -> str:
+    doc = (model.__doc__ or "").strip()
+    if not doc or doc.startswith(("Usage docs:", "!!! abstract")):
+        return ""
+    return " ".join(doc.split())
+
+
+def config_reference() -> str:
+    """Markdown tables of every key of :class:`ExperimentConfig`, section by section."""
+    cfg = _config_module()
+    root = cfg.ExperimentConfig
+    sections: list[tuple[str, type, str]] = [("", root, "")]
+    blocks: list[str] = []
+    seen: set[tuple[str, type]] = set()
+    while sections:
+        prefix, model, note = sections.pop(0)
+        if (prefix, model) in seen:
+            continue
+        seen.add((prefix, model))
+        title = f"`{prefix}`" if prefix else "Top level"
+        lines = [f"### {title}", ""]
+        if _doc(model):
+            lines += [_doc(model).replace("``", "`"), ""]
+        if note:
+            lines += [note, ""]
+        lines += ["| key | type | default | constraints | notes |", "|---|---|---|---|---|"]
+        comments = _field_comments(model)
+        nested: list[tuple[str, type, str]] = []
+        for name, field in model.model_fields.items():
+            key = f"{prefix}.{name}" if prefix else name
+            tp = field.annotation
+            subs = _sections_in(tp)
+            notes = comments.get(name, field.description or "").replace("``", "`").replace("|", "\\|")
+            if subs:
+                for suffix, sub in subs:
+                    sub_key = key + suffix
+                    optional = "None" in str(tp) or "Optional" in str(tp)
+                    how = (
+                        f"Nested under `{key}`; the section is absent (off) unless the config gives it."
+                        if optional and not suffix
+                        else f"One entry per `{suffix.strip('.<>[]')}` key under `{key}`." if suffix else ""
+                    )
+                    nested.append((sub_key, sub, how))
+                    if notes:
+                        notes += " "
+                notes += "see " + ", ".join(f"[`{key + s}`](#{_anchor(key + s)})" for s, _ in subs)
+            lines.append(
+                f"| `{key}` | {_type_name(tp)} | {_default(field)} | {_constraints(field)} | {notes} |"
+            )
+        blocks.append("\n".join(lines))
+        sections = nested + sections
+    return "\n\n".join(blocks) + "\n"
+
+
+def _anchor(key: str) -> str:
+    # the toc extension's slug of a heading "`key`"
+    return re.sub(r"[^a-z0-9_\-]+", "", key.lower().replace(" ", "-"))
+
+
+# ---------------------------------------------------------------------------------------------- API reference
+def public_names() -> list[tuple[str, list[str]]]:
+    """``isps_torch.__all__`` as ``[(group comment, [names])]``, read from the source (no import)."""
+    path = ROOT / "isps_torch" / "__init__.py"
+    src = path.read_text()
+    tree = ast.parse(src)
+    node = next(
+        n
+        for n in tree.body
+        if isinstance(n, ast.Assign) and any(getattr(t, "id", None) == "__all__" for t in n.targets)
+    )
+    assert isinstance(node.value, (ast.List, ast.Tuple))
+    lines = src.splitlines()[node.lineno - 1 : node.end_lineno]
+    groups: list[tuple[str, list[str]]] = []
+    current = "Public API"
+    for line in lines:
+        s = line.strip()
+        if s.startswith("#"):
+            current = s.lstrip("#").strip()
+            continue
+        for name in re.findall(r"[\"']([A-Za-z_][A-Za-z0-9_]*)[\"']", s):
+            if not groups or groups[-1][0] != current:
+                groups.append((current, []))
+            groups[-1][1].append(name)
+    listed = [n for _, names in groups for n in names]
+    declared = [elt.value for elt in node.value.elts if isinstance(elt, ast.Constant)]
+    assert listed == declared, "could not read the comment groups of isps_torch.__all__"
+    return groups
+
+
+def stage_modules() -> list[str]:
+    """Modules of the pipeline stages (``isps_torch/experiment/stages/``), when that package exists."""
+    pkg = ROOT / "isps_torch" / "experiment" / "stages"
+    if not pkg.is_dir():
+        return []
+    mods = ["isps_torch.experiment.stages"] if (pkg / "__init__.py").is_file() else []
+    return mods + [
+        f"isps_torch.experiment.stages.{p.stem}"
+        for p in sorted(pkg.glob("*.py"))
+        if not p.stem.startswith("_")
+    ]
+
+
+def api_reference() -> str:
+    out = []
+    for group, names in public_names():
+        out.append(f"## {group[:1].upper() + group[1:]}\n")
+        for name in names:
+            out.append(f"::: isps_torch.{name}\n    options:\n      heading_level: 3\n")
+    mods = stage_modules()
+    if mods:
+        out.append("## Pipeline stages\n")
+        out.append(
+            "The stages that `run_experiment` calls in order (see [Concepts](../concepts.md)); each takes "
+            "its config section and the previous stages' results and returns a frozen dataclass.\n"
+        )
+        for mod in mods:
+            out.append(f"::: {mod}\n    options:\n      heading_level: 3\n      show_root_full_path: true\n")
+    return "\n".join(out)
+
+
+# ---------------------------------------------------------------------------------------------- README sections
+def readme_section(title: str) -> str:
+    """The body of the README's ``## title`` section, headings shifted one level down."""
+    text = (ROOT / "README.md").read_text()
+    m = re.search(rf"^## {re.escape(title)}\s*$(.*?)(?=^## |\Z)", text, re.M | re.S)
+    if m is None:
+        raise ValueError(f"README.md has no '## {title}' section (docs/ include it)")
+    body = m.group(1).strip("\n")
+    return re.sub(r"^(#{3,5}) ", lambda g: "#" + g.group(1) + " ", body, flags=re.M) + "\n"
+
+
+# ---------------------------------------------------------------------------------------------- figures
+def figure_scripts() -> list[Path]:
+    return sorted(SCRIPTS.glob("fig_*.py"))
+
+
+def make_figures(out_dir: Path) -> list[Path]:
+    """Run every figure script into ``out_dir``; returns the files written."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    written: list[Path] = []
+    for script in figure_scripts():
+        t0 = time.perf_counter()
+        mod = _load_by_path(f"_docs_fig_{script.stem}", script)
+        files = [Path(p) for p in mod.make(out_dir)]
+        _figure_log.append(f"{script.name}: {len(files)} file(s) in {time.perf_counter() - t0:.1f} s")
+        written += files
+    return written
+
+
+# ---------------------------------------------------------------------------------------------- mkdocs events
+_MARKERS = {
+    "config-reference": lambda arg: config_reference(),
+    "api-reference": lambda arg: api_reference(),
+    "readme-section": readme_section,
+}
+
+
+def expand_markers(markdown: str) -> str:
+    def repl(m: re.Match) -> str:
+        kind, arg = m.group(1), (m.group(2) or "").strip()
+        return _MARKERS[kind](arg)
+
+    return re.sub(
+        r"<!--\s*generated:(" + "|".join(_MARKERS) + r")(?:\s+(.*?))?\s*-->", repl, markdown
+    )
+
+
+def on_files(files, config, **kwargs):
+    global _tmp_figures
+    from mkdocs.structure.files import File  # noqa: PLC0415
+
+    if ROOT.as_posix() not in sys.path:
+        sys.path.insert(0, ROOT.as_posix())
+    _tmp_figures = tempfile.TemporaryDirectory(prefix="isps_docs_figures_")
+    out = Path(_tmp_figures.name)
+    for path in make_figures(out):
+        files.append(File.generated(config, f"figures/{path.name}", abs_src_path=str(path)))
+    return files
+
+
+def on_page_markdown(markdown, page, config, files, **kwargs):
+    return expand_markers(markdown)
+
+
+def on_post_build(config, **kwargs):
+    global _tmp_figures
+    import logging  # noqa: PLC0415
+
+    log = logging.getLogger("mkdocs.hooks.generate")
+    for line in _figure_log:
+        log.info("figures: %s", line)
+    _figure_log.clear()
+    if _tmp_figures is not None:
+        _tmp_figures.cleanup()
+        _tmp_figures = None

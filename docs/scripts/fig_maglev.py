@@ -1,0 +1,106 @@
+"""Figure: why the paper's maglev gains drive ``xi3 < 0`` (SPEC §10), with the exact-model controller.
+
+With the exact model (``f_1 = 0``, ``f_2 = -Mg``, ``b_1 = 1/M``, ``b_2 = 1/(2 alpha)``), the virtual control
+that ``xi3`` is driven to is, in closed form (``M = 1``, ``alpha = 0.5``, so ``b_1 = b_2 = 1``),
+
+    psi_2(xi1, xi2) = M g - (1 + lambda1 lambda2) xi1 - (lambda1 + lambda2) xi2,
+
+so ``psi_2 > 0`` (a magnet can only pull: ``xi3 >= 0``) needs ``Mg > (1 + lambda1 lambda2) xi1`` near
+``xi2 = 0``. Left and middle: the sign of ``psi_2`` computed by the package's controller
+(``BacksteppingController.virtual_controls``) over the ``(xi1, xi2)`` box, with that line drawn from the
+closed form, for the paper's gains and for automatic gains. Right: ``xi3(t)`` from the paper's initial states,
+simulated by the package (RK4), until the paper's gains make it non-finite (``sqrt(xi3)`` at ``xi3 < 0``).
+
+Run alone: ``python docs/scripts/fig_maglev.py --out DIR``.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import numpy as np
+
+PAPER = (6.5, 9.71)
+AUTO = (1.5, 3.075, 12.696875)  # maglev_auto's gains (README reproduction table, `isps-torch reproduce`)
+X0 = ([1.5, 0.5, 7.0], [2.5, -0.5, 2.0])  # the paper's initial states
+
+
+def compute() -> dict:
+    import torch
+
+    import isps_torch as ip
+
+    plant = ip.maglev_system()
+    # lambda_3 for the paper's gains: from the theorem's condition (the exact model's Lipschitz estimate)
+    paper = ip.auto_gains(plant, list(plant.drifts), fixed=[*PAPER, None], samples=256, ascent_steps=5)
+    gains = {"paper": paper.gains, "auto": AUTO}
+    g1, g2 = np.linspace(0.0, 4.0, 161), np.linspace(-6.0, 6.0, 161)
+    grid = torch.tensor(np.stack(np.meshgrid(g1, g2), -1).reshape(-1, 2), dtype=torch.float64)
+    x = torch.cat([grid, torch.full((grid.shape[0], 1), 9.81, dtype=torch.float64)], 1)
+    out = {"xi1": g1, "xi2": g2, "gains": gains}
+    for key, lam in gains.items():
+        ctrl = ip.BacksteppingController.exact(plant, lam)
+        psi2 = ctrl.virtual_controls(x)[1].detach().reshape(len(g2), len(g1)).numpy()
+        closed = 9.81 - (1 + lam[0] * lam[1]) * x[:, 0] - (lam[0] + lam[1]) * x[:, 1]
+        out[f"psi2_{key}"] = psi2
+        out[f"psi2_err_{key}"] = float(np.abs(psi2.ravel() - closed.numpy()).max())
+        out[f"frac_{key}"] = float((psi2 > 0).mean())
+    x0 = torch.tensor(X0, dtype=torch.float64)
+    v = torch.tensor([200.0], dtype=torch.float64)
+    for key, t_final, dt in (("paper", 2e-3, 1e-5), ("auto", 3.0, 1e-2)):
+        ctrl = ip.BacksteppingController.exact(plant, gains[key])
+        sim = ip.simulate_pairs(
+            plant, ctrl, x0[:1], x0[1:], v, t_final=t_final, dt=dt, record_states=[0], progress=False
+        )
+        out[f"t_{key}"] = sim.state_t.numpy()
+        out[f"xi3_{key}"] = sim.states[:, 0, :, 2].numpy()  # (T, 2): x and x'
+        out[f"status_{key}"] = [ip.TrajectoryStatus(int(s)).name for s in sim.status]
+        out[f"nonfinite_step_{key}"] = [int(s) for s in sim.nonfinite_step]
+    return out
+
+
+def make(out_dir: Path) -> list[Path]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    c = compute()
+    fig, axes = plt.subplots(1, 4, figsize=(17, 3.8), constrained_layout=True)
+    for ax, key in zip(axes[:2], ("paper", "auto"), strict=True):
+        lam = c["gains"][key]
+        ax.contourf(c["xi1"], c["xi2"], c[f"psi2_{key}"] > 0, levels=[-0.5, 0.5, 1.5],
+                    colors=["#f4c7c3", "#c6e2c6"])
+        xs = np.linspace(0, 4, 50)
+        ax.plot(xs, (9.81 - (1 + lam[0] * lam[1]) * xs) / (lam[0] + lam[1]), "k--", lw=1,
+                label=r"$\psi_2 = 0$ (closed form)")
+        for x0, m in zip(X0, ("o", "s"), strict=True):
+            ax.plot(x0[0], x0[1], m, color="C0", ms=7)
+        ax.set(xlim=(0, 4), ylim=(-6, 6), xlabel=r"$\xi_1$", ylabel=r"$\xi_2$",
+               title=rf"$\lambda = ({', '.join(f'{g:.3g}' for g in lam)})$: "
+                     rf"$\psi_2 > 0$ on {100 * c[f'frac_{key}']:.0f} % (green)")
+        ax.legend(fontsize=8, loc="upper right")
+    for ax, key, unit in ((axes[2], "paper", 1e3), (axes[3], "auto", 1.0)):
+        t, xi3 = c[f"t_{key}"] * unit, c[f"xi3_{key}"]
+        for j, lab in enumerate(("x", "x'")):
+            ok = np.isfinite(xi3[:, j])
+            ax.plot(t[ok], xi3[ok, j], label=f"from {lab} = {X0[j]}")
+        ax.axhline(0, color="k", lw=0.8)
+        step = c[f"nonfinite_step_{key}"][0]
+        status = c[f"status_{key}"][0].lower() + (f" at step {step}" if step >= 0 else "")
+        ax.set(xlabel="t (ms)" if unit > 1 else "t (s)", ylabel=r"$\xi_3$",
+               title=f"{key} gains: pair status {status}")
+        ax.legend(fontsize=8)
+    Path(out_dir).mkdir(parents=True, exist_ok=True)
+    path = Path(out_dir) / "maglev_psi2.png"
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return [path]
+
+
+if __name__ == "__main__":
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--out", default=".")
+    for p in make(Path(ap.parse_args().out)):
+        print(p)

@@ -1,0 +1,72 @@
+"""The run as a pipeline of stages that follow the data path (issue 14; SPEC §4–§9).
+
+Each stage is ``stage(ctx, *previous results) -> frozen result`` and writes its own files into the run folder
+(``ctx.run``; nothing when it is ``None``):
+
+==========================  =================================  ====================  ==========================
+stage                       function                           result                files
+==========================  =================================  ====================  ==========================
+collect data (§4)           :func:`collect`                    :class:`DataResult`     ``dataset.npz``
+fit models (§5)             :func:`fit_models`                 :class:`ModelsResult`   ``model/gp_f<i>.pt``,
+                                                                                     ``stages/models.json``
+bound errors (§6)           :func:`bound_errors`               :class:`BoundsResult`   ``stages/bounds.json``
+synthesize controller (§7)  :func:`synthesize_controller`      :class:`ControlResult`  ``stages/control.json``
+certify (§8, §13)           :func:`certify`                    :class:`CertifyResult`  ``stages/certify.json``
+simulate pairs (§9)         :func:`simulate` = (a)             :class:`SimulationResult` ``closeness.npz``
+                            :func:`draw_pairs`, (b)
+                            :func:`integrate_pairs`, (c)
+                            :func:`falsify`
+==========================  =================================  ====================  ==========================
+
+The report (metrics, figures, TensorBoard) is :mod:`isps_torch.experiment.report`; reusing a finished run's
+stages without refitting is :mod:`isps_torch.experiment.reuse`.
+"""
+
+from .bounds import bound_errors
+from .certify import certify
+from .common import STREAMS, StageContext, stream_generator
+from .control import synthesize_controller
+from .data import collect
+from .models import fit_models
+from .results import (
+    BoundsResult,
+    CertifyResult,
+    ControlResult,
+    DataResult,
+    DrawnPairs,
+    Falsification,
+    ModelsResult,
+    PairOutcomes,
+    SimulationResult,
+    StageResults,
+)
+from .simulate import draw_pairs, falsify, gather_outcomes, integrate_pairs, simulate
+from .system import build_system, check_against_system
+
+__all__ = [
+    "STREAMS",
+    "StageContext",
+    "stream_generator",
+    "build_system",
+    "check_against_system",
+    "collect",
+    "fit_models",
+    "bound_errors",
+    "synthesize_controller",
+    "certify",
+    "simulate",
+    "draw_pairs",
+    "integrate_pairs",
+    "gather_outcomes",
+    "falsify",
+    "DataResult",
+    "ModelsResult",
+    "BoundsResult",
+    "ControlResult",
+    "CertifyResult",
+    "DrawnPairs",
+    "PairOutcomes",
+    "Falsification",
+    "SimulationResult",
+    "StageResults",
+]

@@ -1,0 +1,94 @@
+"""What every stage shares: the run's context, its named random streams, timing and JSON helpers.
+
+A stage is a function ``stage(ctx, *previous_results) -> FrozenResult`` (see ``stages/__init__.py``); ``ctx``
+is the :class:`StageContext` of the run: its config, the plant, the device, the run folder it writes into
+(``None`` from Python when nothing is to be written), a logger, and the mutable ``timings`` dict that
+``metrics.json["timings_s"]`` reports (the only wall-clock part of a run).
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+import time
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from typing import Any
+
+import torch
+
+from ...systems import StrictFeedbackSystem
+from ..config import ExperimentConfig
+from ..run_folder import RunFolder
+
+F64 = torch.float64
+
+#: Independent random streams, so that (e.g.) more fitting restarts never move the sampled pairs.
+STREAMS = {"data": 1, "gp": 2, "bounds": 3, "lipschitz": 4, "pairs": 5, "gains": 6}
+
+#: Folder of the run folder where the stages persist what later stages (and ``load_run``) need.
+STAGES_DIR = "stages"
+
+
+def stream_generator(seed: int, stream: str) -> torch.Generator:
+    """A ``torch.Generator`` for one named stream of the run's seed."""
+    return torch.Generator().manual_seed((int(seed) * 1_000_003 + STREAMS[stream] * 7919) % (2**63 - 1))
+
+
+def stderr_log(msg: str) -> None:
+    print(msg, file=sys.stderr, flush=True)
+
+
+@dataclass(frozen=True)
+class StageContext:
+    """The run every stage works in.
+
+    Attributes:
+        cfg: the validated config (a stage reads its own section, e.g. ``ctx.cfg.bounds``).
+        system: the plant.
+        device: where the closed loop runs (fitting, bounds and gains run on the CPU).
+        run: the run folder the stages write into, or ``None`` (nothing written).
+        log: one-line progress messages (stderr by default).
+        progress: show progress bars.
+        timings: ``{phase: seconds}``, filled by :meth:`timed` (mutable on purpose: it is the run's clock).
+        tb: the TensorBoard logger, or ``None`` (``output.tensorboard: false``).
+        started: ``time.perf_counter()`` at the start of the run (for ``timings_s.total``).
+    """
+
+    cfg: ExperimentConfig
+    system: StrictFeedbackSystem
+    device: torch.device = torch.device("cpu")
+    run: RunFolder | None = None
+    log: Callable[[str], None] = stderr_log
+    progress: bool = True
+    timings: dict[str, float] = field(default_factory=dict)
+    tb: Any = None
+    started: float = field(default_factory=time.perf_counter)
+
+    @contextmanager
+    def timed(self, key: str) -> Iterator[None]:
+        """Time the block into ``timings[key]`` (seconds, 4 decimals)."""
+        t0 = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.timings[key] = round(time.perf_counter() - t0, 4)
+
+    def write_record(self, stage: str, record: dict) -> None:
+        """Persist a stage's record as ``stages/<stage>.json`` (strict JSON), when there is a run folder."""
+        if self.run is not None:
+            self.run.write_json(f"{STAGES_DIR}/{stage}.json", record)
+
+
+def json_float(x) -> float | None:
+    """``float(x)``, or ``None`` for ``None``/NaN/inf (strict JSON, SPEC §11)."""
+    if x is None:
+        return None
+    x = float(x)
+    return x if math.isfinite(x) else None
+
+
+def inf_if_none(x) -> float:
+    """The inverse of :func:`json_float` for values that were infinite: ``None`` -> ``inf``."""
+    return math.inf if x is None else float(x)

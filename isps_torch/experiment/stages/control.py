@@ -1,0 +1,95 @@
+"""Stage 4, synthesize the controller (SPEC §7, §8): gains (automatic where asked), the Lipschitz table
+``L_{psi_j xi_k}``, the theorem's gain conditions -> ``stages/control.json``."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from typing import Any
+
+from ...control import BacksteppingController, auto_gains, check_gain_conditions, estimate_psi_lipschitz
+from ...control.lipschitz import PsiLipschitz
+from .common import StageContext
+from .results import ControlResult, ModelsResult
+
+
+def synthesize_controller(ctx: StageContext, models: ModelsResult) -> ControlResult:
+    """The backstepping controller of Theorem 4.1 for ``models.drift_models``, with its gains checked."""
+    cc = ctx.cfg.controller
+    lip_kw = {
+        "samples": cc.lipschitz.samples,
+        "ascent_steps": cc.lipschitz.ascent_steps,
+        "margin": cc.lipschitz.margin,
+    }
+    with ctx.timed("controller"):
+        if cc.gains == "auto" or any(g is None for g in cc.gains):
+            auto = auto_gains(
+                ctx.system,
+                list(models.drift_models),
+                margin=cc.margin,
+                fixed=None if cc.gains == "auto" else list(cc.gains),
+                seed=ctx.cfg.seed,
+                samples=lip_kw["samples"],
+                ascent_steps=lip_kw["ascent_steps"],
+                lipschitz_margin=lip_kw["margin"],
+                derivatives=cc.derivatives,
+            )
+            gains, lipschitz = [float(g) for g in auto.gains], auto.lipschitz
+        else:
+            gains, lipschitz = [float(g) for g in cc.gains], None
+        controller = make_controller(ctx, models, gains)
+        if lipschitz is None:
+            lipschitz = estimate_psi_lipschitz(controller, seed=ctx.cfg.seed, **lip_kw)
+        result = ControlResult(
+            gains=tuple(gains),
+            lipschitz=lipschitz,
+            check=check_gain_conditions(gains, lipschitz),
+            controller=controller,
+        )
+    ctx.write_record("control", control_record(result))
+    return result
+
+
+def make_controller(
+    ctx: StageContext, models: ModelsResult, gains: Sequence[float]
+) -> BacksteppingController:
+    """``BacksteppingController(system, mu, gains)`` with the config's derivative mode (on the CPU)."""
+    return BacksteppingController(
+        ctx.system, list(models.drift_models), list(gains), derivatives=ctx.cfg.controller.derivatives
+    )
+
+
+# ------------------------------------------------------------------------------------------ persistence
+def control_record(c: ControlResult) -> dict:
+    """``stages/control.json``: the gains and the Lipschitz table (``null`` for an infinite entry)."""
+    return {
+        "gains": list(c.gains),
+        "lipschitz": c.lipschitz.to_dict(),
+        "gain_conditions_ok": bool(c.check.ok),
+    }
+
+
+def _inf_for_none(t: Any) -> Any:
+    if isinstance(t, list):
+        return tuple(_inf_for_none(v) for v in t)
+    return math.inf if t is None else float(t)
+
+
+def lipschitz_from_dict(d: dict) -> PsiLipschitz:
+    """The inverse of :meth:`PsiLipschitz.to_dict` (``null`` entries were non-finite: read as ``inf``)."""
+    tables = {k: _inf_for_none(d[k]) for k in ("L", "raw", "sampled")}
+    argmax = tuple(tuple(tuple(float(v) for v in x) for x in row) for row in d["argmax"])
+    ints = {k: int(d[k]) for k in ("h", "n", "samples", "ascent_steps", "ascent_starts", "seed", "nonfinite")}
+    return PsiLipschitz(**tables, argmax=argmax, margin=float(d["margin"]), **ints)
+
+
+def control_from_record(ctx: StageContext, models: ModelsResult, rec: dict) -> ControlResult:
+    """Rebuild the stage's result without estimating anything (``load_run``)."""
+    gains = [float(g) for g in rec["gains"]]
+    lipschitz = lipschitz_from_dict(rec["lipschitz"])
+    return ControlResult(
+        gains=tuple(gains),
+        lipschitz=lipschitz,
+        check=check_gain_conditions(gains, lipschitz),
+        controller=make_controller(ctx, models, gains),
+    )

@@ -1,0 +1,118 @@
+"""Stage 2, fit models (SPEC §5): ``mu_i`` for each subsystem -> ``model/gp_f<i>.pt``, ``stages/models.json``.
+
+``model: gp`` fits one :class:`~isps_torch.gp.DriftGP` per unknown ``f_i`` (:func:`fit_subsystem`); a new model
+kind (``gp.kind``) is dispatched in :func:`fit_subsystem` and must give a ``mu_i`` the controller can
+differentiate, and, for the bounds stage, a posterior with ``std`` (``rho``) or none (then ``rho_bar`` and the
+RKHS/deterministic bounds are skipped for it: see ``stages/bounds.py``).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from ...gp import DriftGP, GPHyperparameters, fit_gp
+from .common import StageContext, stream_generator
+from .results import DataResult, ModelsResult
+
+
+def fixed_hyperparameters(cfg, i: int) -> GPHyperparameters | None:
+    """The hyperparameters ``gp.hyperparameters.<i>`` fixes for ``f_i``, or ``None`` (fit them)."""
+    hp_cfg = cfg.gp.hyperparameters.get(i)
+    if hp_cfg is None:
+        return None
+    noise = hp_cfg.noise_std if hp_cfg.noise_std is not None else cfg.data.noise_std
+    return GPHyperparameters.from_dict(
+        {"signal_std": hp_cfg.signal_std, "lengthscales": hp_cfg.lengthscales}, noise_std=noise
+    )
+
+
+def fit_subsystem(ctx: StageContext, i: int, data: DataResult) -> DriftGP:
+    """Fit (or fix) the GP of ``f_i`` on its data (L-BFGS-B with restarts, SPEC §5)."""
+    cfg = ctx.cfg
+    sub = data.dataset[i]
+    hp = fixed_hyperparameters(cfg, i)
+    ctx.log(
+        f"GP f_{i}: {'fixed hyperparameters' if hp else f'fitting ({cfg.gp.restarts} restarts)'}, "
+        f"N = {sub.size}"
+    )
+    return fit_gp(
+        sub.inputs,
+        sub.targets,
+        hyperparameters=hp,
+        noise_std=max(cfg.data.noise_std, 1e-6),
+        learn_noise=cfg.gp.learn_noise,
+        restarts=cfg.gp.restarts,
+        max_iter=cfg.gp.max_iter,
+        seed=int(stream_generator(cfg.seed, "gp").initial_seed() % (2**31)) + i,
+        progress=ctx.progress,
+    )
+
+
+def fit_models(ctx: StageContext, data: DataResult) -> ModelsResult:
+    """``mu_i`` per subsystem: the true ``f_i`` (known, or ``model: exact``), zero, or a fitted GP."""
+    cfg, system = ctx.cfg, ctx.system
+    drift_models: list[Any] = []
+    kinds: list[str] = []
+    gps: dict[int, DriftGP] = {}
+    fit_info: dict[str, Any] = {}
+    roundoff: dict[int, list[float]] = {}  # ExactPosterior.mean_roundoff per fitted subsystem
+    with ctx.timed("gp_fit"):
+        for i in range(1, system.h + 1):
+            if not system.unknown[i - 1] or cfg.model == "exact":
+                drift_models.append(system.drifts[i - 1])
+                kinds.append("true")
+                continue
+            if cfg.model == "zero":
+                drift_models.append(None)
+                kinds.append("zero")
+                continue
+            gp = fit_subsystem(ctx, i, data)
+            if ctx.run is not None:
+                gp.save(ctx.run.path(f"model/gp_f{i}.pt"))
+            gps[i] = gp
+            roundoff[i] = gp.posterior.mean_roundoff().tolist()
+            ctx.log(
+                f"GP f_{i}: float64 round-off in mu_{i} about {max(roundoff[i]):.1e} (eps sigma_k^2 ||alpha||_1)"
+            )
+            drift_models.append(gp.posterior)  # on the CPU for the bounds; moved with the controller
+            kinds.append("gp")
+            fit_info[str(i)] = _fit_record(ctx, i, gp)
+    result = ModelsResult(
+        drift_models=tuple(drift_models), gps=gps, kinds=tuple(kinds), fit_info=fit_info, roundoff=roundoff
+    )
+    ctx.write_record("models", models_record(result))
+    return result
+
+
+def _fit_record(ctx: StageContext, i: int, gp: DriftGP) -> dict | None:
+    """The fit result for ``metrics.json`` (durations go to ``timings_s``); fit losses to TensorBoard."""
+    fr = gp.fit_result
+    if fr is None:
+        return None
+    if ctx.tb is not None:
+        losses = [-r.mll for r in fr.restarts if r.mll is not None]
+        if losses:
+            ctx.tb.log_fit_losses(i, losses)
+    # Wall-clock durations go to timings_s only, so that metrics.json is reproducible otherwise.
+    return split_durations(fr.to_dict(), ctx.timings, f"gp_fit_f{i}")
+
+
+def split_durations(d: Any, timings: dict, key: str) -> Any:
+    """``d`` without its ``duration_s`` entries (at any depth); the top-level one goes to ``timings[key]``."""
+    if isinstance(d, dict):
+        if key and isinstance(d.get("duration_s"), (int, float)):
+            timings[key] = round(float(d["duration_s"]), 4)
+        return {k: split_durations(v, timings, "") for k, v in d.items() if k != "duration_s"}
+    if isinstance(d, list):
+        return [split_durations(v, timings, "") for v in d]
+    return d
+
+
+def models_record(models: ModelsResult) -> dict:
+    """``stages/models.json``: what each ``mu_i`` is, where its file is, and the fit's report."""
+    return {
+        "kinds": list(models.kinds),
+        "files": {str(i): f"model/gp_f{i}.pt" for i in models.gps},
+        "fit_info": models.fit_info,
+        "roundoff": {str(i): r for i, r in models.roundoff.items()},
+    }

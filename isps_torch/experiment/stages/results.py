@@ -1,0 +1,217 @@
+"""The frozen results of the stages, in the order of the data path (SPEC §3–§9).
+
+Each stage returns one of these; later stages and the report read them, never the stage's locals. Results
+that ``load_run`` rebuilds from a finished run folder are marked so; everything in them comes back equal
+(floats through JSON ``repr`` are exact), so a reused run reports the metrics of the full one.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from typing import Any
+
+from torch import Tensor
+
+from ...certificate import Certificate
+from ...control import BacksteppingController
+from ...control.gains import GainCheck
+from ...control.lipschitz import PsiLipschitz
+from ...data import DriftDataset
+from ...gp import DriftGP
+from ...sim import PairSimulation
+from ...sim.pairs import PairSet
+
+
+@dataclass(frozen=True)
+class DataResult:
+    """Collect data (SPEC §4). ``dataset`` is ``None`` when no model is learned (nothing unknown).
+
+    Files: ``dataset.npz``. Rebuilt by ``load_run`` from ``dataset.npz`` as arrays only (``dataset`` is
+    ``None`` there: a reused run fits nothing).
+    """
+
+    dataset: DriftDataset | None
+    arrays: Mapping[str, Any]
+
+
+@dataclass(frozen=True)
+class ModelsResult:
+    """Fit models (SPEC §5).
+
+    Attributes:
+        drift_models: ``mu_i`` per subsystem (``h`` entries): a GP posterior, the true ``f_i`` (known
+            drifts or ``model: exact``), or ``None`` (``model: zero``).
+        gps: ``{i: DriftGP}`` of the fitted subsystems (saved as ``model/gp_f<i>.pt``).
+        kinds: per subsystem what ``drift_models[i-1]`` is: ``"gp"``, ``"true"`` or ``"zero"``.
+        fit_info: ``metrics.json["gp_fit"]``: per fitted subsystem the fit result without durations.
+        roundoff: ``{i: mean_roundoff per output}`` (``metrics.json["gp_mean_roundoff"]``).
+
+    Files: ``model/gp_f<i>.pt``, ``stages/models.json``. Rebuilt by ``load_run`` (``DriftGP.load``).
+    """
+
+    drift_models: tuple[Any, ...]
+    gps: Mapping[int, DriftGP]
+    kinds: tuple[str, ...]
+    fit_info: Mapping[str, Any]
+    roundoff: Mapping[int, list[float]]
+
+
+@dataclass(frozen=True)
+class BoundsResult:
+    """Bound errors (SPEC §6).
+
+    Attributes:
+        rho_bar: per subsystem ``{"norm", "values", "argmax"}`` of ``max rho`` over ``N_i``, ``None`` where
+            known or not a GP.
+        rho_norm: ``{i: ||rho_bar_i||}``.
+        error_bounds: per subsystem the ``b_i = ||eta_i|| ||rho_bar_i||`` used (``None`` where known).
+        mc: ``metrics.json["mc_probability"]``.
+        probability_lower: the lower confidence limit the certificate inherits (Remark 4.3).
+        probability_source: which bound that probability belongs to.
+        extra: optional bounds for ``metrics.json`` (``deterministic_bound``, ``rkhs_bound``).
+        roundoff_notes: warnings where a mean's round-off is >= 1 % of its error bound.
+        negative_variances_clamped: ``{str(i): count}`` of clamped posterior variances.
+
+    Files: ``stages/bounds.json``. Rebuilt by ``load_run``.
+    """
+
+    rho_bar: tuple[dict | None, ...]
+    rho_norm: Mapping[int, float]
+    error_bounds: tuple[float | None, ...]
+    mc: Mapping[str, Any]
+    probability_lower: float
+    probability_source: str
+    extra: Mapping[str, Any]
+    roundoff_notes: tuple[str, ...]
+    negative_variances_clamped: Mapping[str, int]
+
+
+@dataclass(frozen=True)
+class ControlResult:
+    """Synthesize the controller (SPEC §7, §8 first two items).
+
+    Attributes:
+        gains: ``(lambda_1, ..., lambda_h)`` (automatic where the config says ``auto``/``null``).
+        lipschitz: the ``L_{psi_j xi_k}`` table.
+        check: the theorem's gain conditions.
+        controller: the backstepping controller (on the CPU; the simulate stage moves it).
+
+    Files: ``stages/control.json``. Rebuilt by ``load_run`` (no Lipschitz estimate, no gain search).
+    """
+
+    gains: tuple[float, ...]
+    lipschitz: PsiLipschitz
+    check: GainCheck
+    controller: BacksteppingController
+
+
+@dataclass(frozen=True)
+class CertifyResult:
+    """Certify (SPEC §8; §13 for the region).
+
+    Attributes:
+        certificate: ``k``, ``c~``, both bounds (paper, corrected).
+        region: the certified invariant region (SPEC §13), ``None`` until it is computed (slot filled in
+            :func:`~isps_torch.experiment.stages.certify.certify` by ``compute_region``).
+
+    Files: ``stages/certify.json`` (with a ``region`` entry). Rebuilt by ``load_run``.
+    """
+
+    certificate: Certificate
+    region: object | None = None
+
+
+@dataclass(frozen=True)
+class DrawnPairs:
+    """Simulate, step (a): every pair of the run, drawn before any sharding (SPEC §9).
+
+    Attributes:
+        pairs: the config's pairs first, then the sampled ones; ``v_hat``/``v_hat_prime`` hold the per-pair
+            offsets added to the common input ``v_hat(t)``.
+        n_config: how many leading pairs come from ``sim.initial_states`` (their states are recorded).
+        v_hat: ``v_hat(t) -> (n,)`` the common input; ``v_hat_varying`` whether it depends on ``t``.
+    """
+
+    pairs: PairSet
+    n_config: int
+    v_hat: Callable[[Any], Tensor]
+    v_hat_varying: bool
+
+
+@dataclass(frozen=True)
+class PairOutcomes:
+    """Simulate, step (b): the raw per-pair results of integrating a :class:`DrawnPairs` (or a shard).
+
+    Attributes (``T`` grid times, ``P`` pairs, on the CPU):
+        t: ``(T,)``; closeness: ``(T, P)`` (NaN once a trajectory is frozen); d0, dv_inf: ``(P,)``.
+        status, status_a, status_b: ``(P,)`` int64 :class:`~isps_torch.sim.TrajectoryStatus` codes.
+        exit_step, nonfinite_step: ``(P,)`` int64, ``-1`` for never.
+        steps: integration steps.
+        state_t: ``(T_s,)``; states: ``(T_s, K, 2, d)`` recorded states of the first ``K`` (config) pairs.
+        simulation: the :class:`~isps_torch.sim.PairSimulation` when made in one piece (``None`` when
+            gathered from shards).
+    """
+
+    t: Tensor
+    closeness: Tensor
+    d0: Tensor
+    dv_inf: Tensor
+    status: Tensor
+    status_a: Tensor
+    status_b: Tensor
+    exit_step: Tensor
+    nonfinite_step: Tensor
+    steps: int
+    state_t: Tensor
+    states: Tensor
+    simulation: PairSimulation | None = None
+
+
+@dataclass(frozen=True)
+class Falsification:
+    """Simulate, step (c): the certificate's bounds against the simulated closeness (SPEC §8, §9).
+
+    Attributes:
+        status: ``(P,)`` statuses, with pairs whose ``phi`` failed counted non-finite.
+        ok, finite: ``(P,)`` masks (stayed in ``X``; stayed finite).
+        bound_paper, bound_corrected: ``(T, P)`` the two bounds along each pair.
+        exceeds_paper, exceeds_corrected: ``(P,)`` whether the closeness exceeded the bound at some time.
+        final: ``(P,)`` closeness at ``t_final``.
+        keep: indices of the saved grid (``sim.save_every``).
+        violations: ``metrics.json["violations"]`` (with ``by_family``).
+        families: the family label of each pair.
+    """
+
+    status: Tensor
+    ok: Tensor
+    finite: Tensor
+    bound_paper: Tensor
+    bound_corrected: Tensor
+    exceeds_paper: Tensor
+    exceeds_corrected: Tensor
+    final: Tensor
+    keep: Any
+    violations: Mapping[str, Any]
+    families: tuple[str, ...]
+
+
+@dataclass(frozen=True)
+class SimulationResult:
+    """Simulate pairs: steps (a), (b), (c). Files: ``closeness.npz``."""
+
+    drawn: DrawnPairs
+    outcomes: PairOutcomes
+    falsification: Falsification
+
+
+@dataclass(frozen=True)
+class StageResults:
+    """Every stage's result of one run, in path order (what the report and ``load_run`` hand out)."""
+
+    data: DataResult
+    models: ModelsResult
+    bounds: BoundsResult
+    control: ControlResult
+    certify: CertifyResult
+    simulation: SimulationResult | None = None

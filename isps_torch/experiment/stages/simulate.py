@@ -1,0 +1,246 @@
+"""Stage 6, simulate pairs (SPEC §9) in three steps with clear boundaries -> ``closeness.npz``:
+
+(a) :func:`draw_pairs` draws *every* pair of the run (the config's pairs, then the sampled families) from the
+    ``pairs`` stream, before anything is split; a new family (e.g. ``region``) is drawn here;
+(b) :func:`integrate_pairs` integrates a :class:`~isps_torch.sim.pairs.PairSet` (all pairs, or a shard: it
+    needs no run folder, only the system, the controller and ``cfg.sim``) into :class:`PairOutcomes`;
+    :func:`gather_outcomes` concatenates the outcomes of consecutive shards, in pair order;
+(c) :func:`falsify` sets the certificate's bounds against the closeness and counts violations, and
+    :func:`write_closeness` writes ``closeness.npz``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from ...certificate import Certificate
+from ...sim import TrajectoryStatus, simulate_pairs
+from ...sim.pairs import PairSet, concat_pairs, config_pairs, sample_pairs
+from ...sim.rk4 import save_indices
+from ..config import SimConfig
+from .common import F64, StageContext, stream_generator
+from .results import CertifyResult, ControlResult, DrawnPairs, Falsification, PairOutcomes, SimulationResult
+
+
+def simulate(ctx: StageContext, control: ControlResult, certified: CertifyResult) -> SimulationResult:
+    """Steps (a), (b), (c) on the run's device; writes ``closeness.npz``."""
+    with ctx.timed("pairs"):
+        drawn = draw_pairs(ctx, certified)
+    # Fitting, bounds and gains ran on the CPU; the hot loop runs on the configured device.
+    controller = control.controller.to(ctx.device)
+    sc = ctx.cfg.sim
+    ctx.log(
+        f"simulating {len(drawn.pairs)} pairs ({drawn.n_config} from the config), t_final = {sc.t_final}, "
+        f"dt = {sc.dt}"
+    )
+    with ctx.timed("simulation"):
+        outcomes = integrate_pairs(
+            sc, ctx.system, controller, drawn.pairs, drawn.v_hat,
+            record=drawn.n_config, device=ctx.device, progress=ctx.progress,
+        )  # fmt: skip
+    with ctx.timed("falsify"):
+        fals = falsify(ctx.cfg.sim, certified.certificate, drawn, outcomes)
+        write_closeness(ctx, drawn, outcomes, fals)
+    return SimulationResult(drawn=drawn, outcomes=outcomes, falsification=fals)
+
+
+# ------------------------------------------------------------------------------------------ (a) draw
+def v_hat_function(sc: SimConfig, device) -> tuple[Callable[[Tensor], Tensor], bool]:
+    """``v_hat(t)`` (n,) from ``sim.v_hat``, and whether it varies in time."""
+    vc = sc.v_hat
+    if isinstance(vc, list):
+        const = torch.tensor(vc, dtype=F64, device=device)
+        return (lambda t: const), False
+    const = torch.tensor(vc.constant, dtype=F64, device=device)
+    if vc.amplitude is None or vc.frequency == 0:
+        return (lambda t: const), False
+    amp = torch.tensor(vc.amplitude, dtype=F64, device=device)
+    w, ph = 2 * math.pi * vc.frequency, vc.phase
+
+    def v(t):
+        return const + amp * torch.sin(w * torch.as_tensor(t, dtype=F64, device=device) + ph)
+
+    return v, True
+
+
+def draw_pairs(ctx: StageContext, certified: CertifyResult | None = None) -> DrawnPairs:
+    """Every pair of the run: ``sim.initial_states`` first, then ``sim.pairs`` sampled in ``sim.families``.
+
+    ``certified`` carries what a family may need from the certify stage (``certified.region`` for the
+    ``region`` family, SPEC §13); the existing families draw from the ``pairs`` stream exactly as before.
+    """
+    sc, system = ctx.cfg.sim, ctx.system
+    zero = torch.zeros(system.n, dtype=F64)
+    explicit = config_pairs(sc.initial_states, zero) if sc.initial_states else None
+    sampled = sample_pairs(
+        system,
+        count=sc.pairs,
+        v_hat=zero,
+        families=tuple(sc.families),
+        generator=stream_generator(ctx.cfg.seed, "pairs"),
+        near_scale=tuple(sc.near_scale),
+        input_scale=tuple(sc.input_scale),
+    )
+    pairs: PairSet = concat_pairs([explicit, sampled]) if explicit is not None else sampled
+    v_fn, varying = v_hat_function(sc, ctx.device)
+    return DrawnPairs(pairs=pairs, n_config=len(sc.initial_states), v_hat=v_fn, v_hat_varying=varying)
+
+
+# ------------------------------------------------------------------------------------------ (b) integrate
+def integrate_pairs(
+    sc: SimConfig,
+    system,
+    controller,
+    pairs: PairSet,
+    v_hat: Callable[[Tensor], Tensor],
+    *,
+    record: int | Sequence[int] = 0,
+    device: torch.device | str = "cpu",
+    progress: bool = False,
+) -> PairOutcomes:
+    """Integrate ``pairs`` in closed loop (RK4 on ``sim.dt``, ``sim.t_final``) into per-pair raw results.
+
+    Args:
+        sc: the ``sim`` section (``dt``, ``t_final``, ``save_every`` for the recorded states, ``chunk_size``).
+        system, controller: the plant and the controller (already on ``device``).
+        pairs: the pairs (all of them, or one shard); trajectory ``a`` gets ``v_hat(t) + pairs.v_hat``,
+            ``b`` gets ``v_hat(t) + pairs.v_hat_prime``.
+        v_hat: the common input ``v_hat(t) -> (n,)``.
+        record: the pairs (indices into ``pairs``, or a count of leading pairs) whose states are recorded.
+        device: where to integrate. progress: a progress bar over the steps.
+    """
+    off_a, off_b = pairs.v_hat.to(device), pairs.v_hat_prime.to(device)
+    rec = tuple(range(record)) if isinstance(record, int) else tuple(record)
+    sim = simulate_pairs(
+        system,
+        controller,
+        pairs.x.to(device),
+        pairs.x_prime.to(device),
+        lambda t: v_hat(t) + off_a,
+        lambda t: v_hat(t) + off_b,
+        t_final=sc.t_final,
+        dt=sc.dt,
+        record_states=rec,
+        state_every=sc.save_every,
+        chunk_size=sc.chunk_size,
+        progress=progress,
+    )
+    cpu = {k: getattr(sim, k).detach().cpu() for k in _OUTCOME_TENSORS}
+    return PairOutcomes(**cpu, steps=int(sim.steps), simulation=sim)
+
+
+_OUTCOME_TENSORS = (
+    "t", "closeness", "d0", "dv_inf", "status", "status_a", "status_b", "exit_step", "nonfinite_step",
+    "state_t", "states",
+)  # fmt: skip
+
+
+def gather_outcomes(parts: Sequence[PairOutcomes]) -> PairOutcomes:
+    """The outcomes of consecutive shards, concatenated in pair order (recorded states in shard order)."""
+    if not parts:
+        raise ValueError("gather_outcomes needs at least one shard")
+    if len(parts) == 1:
+        return parts[0]
+    first = parts[0]
+    if any(p.steps != first.steps or not torch.equal(p.t, first.t) for p in parts):
+        raise ValueError("shards must share the time grid (same sim.dt and sim.t_final)")
+    cat = {k: torch.cat([getattr(p, k) for p in parts], dim=-1) for k in ("closeness", *_PER_PAIR)}
+    states = torch.cat([p.states for p in parts], dim=1)
+    return PairOutcomes(t=first.t, state_t=first.state_t, states=states, steps=first.steps, **cat)
+
+
+_PER_PAIR = ("d0", "dv_inf", "status", "status_a", "status_b", "exit_step", "nonfinite_step")
+
+
+# ------------------------------------------------------------------------------------------ (c) falsify
+def exceeds(closeness: Tensor, bound: Tensor, *, rtol: float = 1e-9, atol: float = 1e-12) -> Tensor:
+    """Per pair: whether closeness exceeded the bound at some time (beyond round-off). NaN never counts."""
+    over = closeness > bound * (1 + rtol) + atol
+    return over.any(dim=0)
+
+
+def falsify(sc: SimConfig, cert: Certificate, drawn: DrawnPairs, out: PairOutcomes) -> Falsification:
+    """Both bounds of the certificate along each pair, and the pairs whose closeness exceeds them."""
+    t, clos, d0, dv = out.t, out.closeness, out.d0, out.dv_inf
+    status = out.status.clone()
+    # A pair whose closeness is NaN while both states stayed finite (phi itself failed, e.g. a user model
+    # that blows up in X) is counted as non-finite, never passed off as ok nor fed to the bounds.
+    phi_failed = (torch.isnan(clos).any(0) | ~torch.isfinite(d0)) & (
+        status != int(TrajectoryStatus.NON_FINITE)
+    )
+    status[phi_failed] = int(TrajectoryStatus.NON_FINITE)
+    d0_safe = torch.where(torch.isfinite(d0), d0, torch.zeros_like(d0))
+    b_paper, b_corr = cert.bound_paper(d0_safe, t, dv), cert.bound_corrected(d0_safe, t, dv)
+    ok = status == int(TrajectoryStatus.OK)
+    finite = status != int(TrajectoryStatus.NON_FINITE)
+    viol_paper, viol_corr = exceeds(clos, b_paper), exceeds(clos, b_corr)
+    violations = {
+        # SPEC §8/§11: over all pairs (and all times) whose closeness is defined, i.e. every finite pair
+        "paper": int((viol_paper & finite).sum()),
+        "corrected": int((viol_corr & finite).sum()),
+        "pairs_counted": int(finite.sum()),
+        "counted_over": "every pair whose two trajectories stayed finite (statuses ok and left_box)",
+        # where the certificate applies: both trajectories stayed in X
+        "paper_in_box": int((viol_paper & ok).sum()),
+        "corrected_in_box": int((viol_corr & ok).sum()),
+        "pairs_in_box": int(ok.sum()),
+        "pairs_excluded": int((~finite).sum()),
+        "excluded_because": "non_finite: a trajectory (or phi) became NaN/inf, closeness undefined after",
+        "phi_nonfinite_pairs": int(phi_failed.sum()),
+    }
+    families = tuple(drawn.pairs.family_labels)
+    violations["by_family"] = by_family(families, ok, finite, viol_paper, viol_corr)
+    return Falsification(
+        status=status, ok=ok, finite=finite, bound_paper=b_paper, bound_corrected=b_corr,
+        exceeds_paper=viol_paper, exceeds_corrected=viol_corr, final=clos[-1],
+        keep=save_indices(out.steps, sc.save_every), violations=violations, families=families,
+    )  # fmt: skip
+
+
+def by_family(families, ok: Tensor, finite: Tensor, viol_paper: Tensor, viol_corr: Tensor) -> dict:
+    """``violations.by_family``: the counts of :func:`falsify` per pair family."""
+    fam_arr = np.array(families)
+    out = {}
+    for fam in sorted(set(families)):
+        m = torch.from_numpy(fam_arr == fam)
+        out[fam] = {
+            "pairs": int(m.sum()),
+            "ok": int((m & ok).sum()),
+            "finite": int((m & finite).sum()),
+            "paper": int((viol_paper & finite & m).sum()),
+            "corrected": int((viol_corr & finite & m).sum()),
+            "paper_in_box": int((viol_paper & ok & m).sum()),
+            "corrected_in_box": int((viol_corr & ok & m).sum()),
+        }
+    return out
+
+
+def status_labels(status: Tensor) -> np.ndarray:
+    return np.array([TrajectoryStatus(int(s)).label for s in status])
+
+
+def write_closeness(ctx: StageContext, drawn: DrawnPairs, out: PairOutcomes, f: Falsification) -> None:
+    """``closeness.npz`` (SPEC §11) on the saved grid (``sim.save_every``), with the per-pair results."""
+    if ctx.run is None:
+        return
+    keep = f.keep
+    ctx.run.write_npz(
+        "closeness.npz",
+        t=out.t[keep].numpy(),
+        closeness=out.closeness[keep].numpy(),
+        bound_paper=f.bound_paper[keep].numpy(),
+        bound_corrected=f.bound_corrected[keep].numpy(),
+        family=np.array(f.families),
+        status=status_labels(f.status),
+        d0=out.d0.numpy(),
+        dv_inf=out.dv_inf.numpy(),
+        exit_step=out.exit_step.numpy(),
+        nonfinite_step=out.nonfinite_step.numpy(),
+        exceeds_paper=f.exceeds_paper.numpy(),
+        exceeds_corrected=f.exceeds_corrected.numpy(),
+    )

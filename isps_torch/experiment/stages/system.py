@@ -1,0 +1,90 @@
+"""The plant of a config, and the config checks that need its dimensions (before any work is done)."""
+
+from __future__ import annotations
+
+import torch
+
+from ...sim.rk4 import num_steps
+from ...systems import StrictFeedbackSystem, build_from_factory, maglev_system, manipulator_system
+from ..config import ConfigError, ExperimentConfig
+from .common import F64
+
+
+def build_system(cfg: ExperimentConfig) -> StrictFeedbackSystem:
+    """The plant of ``cfg.system`` (a case study with its parameters, or a user factory)."""
+    sc = cfg.system
+    box = {k: v for k, v in (("lower", sc.lower), ("upper", sc.upper)) if v is not None}
+    try:
+        if sc.factory is not None:
+            system = build_from_factory(sc.factory, sc.kwargs)
+            if box:
+                raise ConfigError("system.lower/upper apply to system.kind only; a factory sets its own box")
+            return system
+        make = {"maglev": maglev_system, "manipulator": manipulator_system}[sc.kind]
+        return make(**sc.params, **box)
+    except ConfigError:
+        raise
+    except TypeError as exc:
+        raise ConfigError(f"system.params: {exc}") from None
+    except ValueError as exc:
+        raise ConfigError(f"system: {exc}") from None
+
+
+def check_against_system(cfg: ExperimentConfig, system: StrictFeedbackSystem) -> None:
+    """Checks that need the system's dimensions (before any work is done)."""
+    h, n, d = system.h, system.n, system.d
+    errors = []
+    base = cfg.sim.v_hat.constant if not isinstance(cfg.sim.v_hat, list) else cfg.sim.v_hat
+    if len(base) != n:
+        errors.append(f"sim.v_hat: expected {n} values (n = {n}), got {len(base)}")
+    if (
+        not isinstance(cfg.sim.v_hat, list)
+        and cfg.sim.v_hat.amplitude is not None
+        and len(cfg.sim.v_hat.amplitude) != n
+    ):
+        errors.append(f"sim.v_hat.amplitude: expected {n} values, got {len(cfg.sim.v_hat.amplitude)}")
+    for p, pair in enumerate(cfg.sim.initial_states):
+        if len(pair) != 2:
+            errors.append(f"sim.initial_states[{p}]: a pair [x, x'] needs 2 states, got {len(pair)}")
+            continue
+        for q, state in enumerate(pair):
+            if len(state) != d:
+                errors.append(
+                    f"sim.initial_states[{p}][{q}]: expected {d} values (d = h*n = {d}), got {len(state)}"
+                )
+            elif not bool(system.contains(torch.tensor(state, dtype=F64))):
+                errors.append(f"sim.initial_states[{p}][{q}]: {state} is outside the box X")
+    if cfg.controller.gains != "auto" and len(cfg.controller.gains) != h:
+        errors.append(f"controller.gains: expected h = {h} values, got {len(cfg.controller.gains)}")
+    eb = cfg.bounds.error_bound
+    if isinstance(eb, list) and len(eb) != h:
+        errors.append(f"bounds.error_bound: expected h = {h} values (null where f_i is known), got {len(eb)}")
+    if isinstance(eb, dict):
+        for i in eb:
+            if not 1 <= i <= h or not system.unknown[i - 1]:
+                errors.append(f"bounds.error_bound.{i}: subsystem {i} is not an unknown subsystem")
+    for i, hp in cfg.gp.hyperparameters.items():
+        if not 1 <= i <= h or not system.unknown[i - 1]:
+            errors.append(
+                f"gp.hyperparameters.{i}: subsystem {i} is not an unknown subsystem of {system.name!r}"
+            )
+            continue
+        if len(hp.signal_std) != n:
+            errors.append(
+                f"gp.hyperparameters.{i}.signal_std: expected n = {n} values, got {len(hp.signal_std)}"
+            )
+        if len(hp.lengthscales) != n or any(len(row) != i * n for row in hp.lengthscales):
+            errors.append(f"gp.hyperparameters.{i}.lengthscales: expected {n} rows of i*n = {i * n} values")
+    if cfg.model == "gp" and not any(system.unknown):
+        errors.append("model: 'gp' but the system has no unknown drift (use model: exact)")
+    try:
+        steps = num_steps(cfg.sim.t_final, cfg.sim.dt)
+    except ValueError as exc:
+        errors.append(f"sim.dt / sim.t_final: {exc}")
+        steps = None
+    if steps is not None and cfg.sim.save_every > steps:
+        errors.append(f"sim.save_every: {cfg.sim.save_every} exceeds the {steps} steps of the horizon")
+    if cfg.device.startswith("cuda") and not torch.cuda.is_available():
+        errors.append(f"device: {cfg.device!r} requested but CUDA is not available")
+    if errors:
+        raise ConfigError("invalid config for system " + repr(system.name) + ":\n  " + "\n  ".join(errors))

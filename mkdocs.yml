@@ -1,0 +1,81 @@
+site_name: isps_torch
+site_description: >-
+  Learning-based incremental stabilization (delta-ISpS) of strict-feedback systems with exact Gaussian
+  processes and backstepping, in PyTorch + GPyTorch.
+repo_name: isps_torch
+docs_dir: docs
+site_dir: site
+strict: true
+
+nav:
+  - Home: index.md
+  - Getting started: getting-started.md
+  - Concepts: concepts.md
+  - Theory: theory.md
+  - Case studies: case-studies.md
+  - How-to guides: how-to.md
+  - Reference:
+      - Configuration: reference/config.md
+      - Run folder and metrics.json: reference/run-folder.md
+      - Python API: reference/api.md
+  - Benchmarks: benchmarks.md
+
+theme:
+  name: material
+  features:
+    - navigation.sections
+    - navigation.top
+    - content.code.copy
+    - toc.follow
+  palette:
+    - scheme: default
+      primary: indigo
+
+# Build-time generation (docs/hooks/): the configuration reference from the pydantic models, the API
+# reference from isps_torch.__all__, and every figure from docs/scripts/ (never pasted by hand).
+hooks:
+  - docs/hooks/generate.py
+
+markdown_extensions:
+  - admonition
+  - attr_list
+  - md_in_html
+  - tables
+  - toc:
+      permalink: true
+  - pymdownx.details
+  - pymdownx.superfences
+  - pymdownx.arithmatex:
+      generic: true
+
+extra_javascript:
+  - javascripts/mathjax.js
+  - https://cdn.jsdelivr.net/npm/mathjax@3/es5/tex-mml-chtml.js
+
+plugins:
+  - search
+  - autorefs
+  - mkdocstrings:
+      default_handler: python
+      handlers:
+        python:
+          paths: [.]
+          options:
+            docstring_style: google
+            # The codebase documents related arguments together ("x, x_prime: ...") and leaves some untyped
+            # (duck-typed controllers, models); griffe would warn on both. Everything else still warns.
+            docstring_options:
+              warn_unknown_params: false
+              warn_missing_types: false
+            docstring_section_style: list
+            show_source: false
+            show_root_heading: true
+            show_root_full_path: false
+            show_symbol_type_heading: true
+            show_signature_annotations: true
+            separate_signature: true
+            signature_crossrefs: true
+            members_order: source
+            filters: ["!^_"]
+            merge_init_into_class: true
+            heading_level: 2

@@ -1,0 +1,309 @@
+"""The documentation cannot drift from the code: its code blocks run, and the site builds strictly (issue 15).
+
+How the blocks of ``docs/**/*.md`` are run (one test per page; a page's blocks run in order and share state):
+
+* ``python`` blocks are executed in one namespace per page;
+* ``bash`` blocks are read line by line (``\\`` continuations joined, ``#`` comments dropped, ``&&`` chains
+  split): ``isps-torch ...`` is run in-process through :func:`isps_torch.cli.main` (the console script's entry
+  point; this saves the 8 s import of a new interpreter per command) and must exit 0; ``pip install ...`` is
+  *checked* (every extra it names exists in ``pyproject.toml``) but not run — the environment under test is
+  already installed; ``python ...`` and other commands run in a subprocess.
+* **Small settings**: every ``isps-torch run``/``sweep`` command gets :data:`SMALL` plus the per-config
+  :data:`HORIZON` appended as ``--set`` overrides (later overrides win), ``isps-torch simulate`` gets
+  :data:`SMALL_SIM`; :func:`isps_torch.load_config` called from a ``python`` block gets the same overrides.
+* Everything runs in a temporary folder holding links to ``configs/``, ``examples/`` and ``docs/`` of the
+  repository, so relative paths in the docs (``configs/maglev_auto.yaml``, ``runs/...``) work and nothing is
+  written into the repository.
+* A block that cannot run here is marked, visibly in the page's source, by the line
+  ``<!-- docs-test: skip (REASON) -->`` right above it; the reason is required and shown in the test report.
+  ``text``/``yaml``/``console`` blocks are never run.
+
+Plus: the generated configuration reference lists every key of :class:`ExperimentConfig`; the API reference
+lists every name of ``isps_torch.__all__``; ``mkdocs build --strict`` passes (``slow``).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import os
+import re
+import shlex
+import subprocess
+import sys
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+DOCS = ROOT / "docs"
+PAGES = sorted(p for p in DOCS.rglob("*.md"))
+
+#: Appended to every ``isps-torch run``/``sweep`` command and to ``load_config`` (a few seconds per run).
+SMALL = [
+    "data.samples=40",
+    "gp.restarts=1",
+    "gp.max_iter=50",
+    "bounds.samples=2000",
+    "bounds.rho_bar.starts=64",
+    "bounds.rho_bar.ascent_steps=3",
+    "controller.lipschitz.samples=64",
+    "controller.lipschitz.ascent_steps=2",
+    "sim.pairs=6",
+    "sim.save_every=5",
+]
+#: Per config: a short horizon the config's ``dt`` divides, and what else must shrink.
+HORIZON = {
+    "maglev_paper": ["sim.t_final=0.2", "bounds.deterministic.samples=300"],
+    "maglev_auto": ["sim.t_final=0.5"],
+    "manipulator_paper": ["sim.t_final=0.5", "bounds.samples=1296"],  # a grid: 6^4 points
+    "manipulator_auto": ["sim.t_final=0.5"],
+    "user_system_example": ["sim.t_final=0.5"],
+}
+DEFAULT_HORIZON = ["sim.t_final=0.5"]
+#: Appended to ``isps-torch simulate`` (only ``sim.*``/``output.*`` keys may change there).
+SMALL_SIM = ["sim.pairs=6", "sim.t_final=0.5"]
+
+RUNNABLE = {"python", "py", "bash", "sh", "shell"}
+SKIP_RE = re.compile(r"<!--\s*docs-test:\s*skip\s*\((.+?)\)\s*-->", re.S)
+
+
+# ---------------------------------------------------------------------------------------------- parsing
+@dataclass(frozen=True)
+class Block:
+    page: str
+    line: int
+    lang: str
+    code: str
+    skip: str | None  # the reason, when marked not runnable
+
+
+def extract_blocks(path: Path) -> list[Block]:
+    """The fenced code blocks of a page (indented ones inside admonitions included), in order."""
+    lines = path.read_text().splitlines()
+    out: list[Block] = []
+    i = 0
+    while i < len(lines):
+        m = re.match(r"^(\s*)(`{3,}|~{3,})\s*([A-Za-z0-9_+-]*)", lines[i])
+        if not m:
+            i += 1
+            continue
+        indent, fence, lang = m.group(1), m.group(2), m.group(3).lower()
+        start = i
+        body = []
+        i += 1
+        while i < len(lines) and not lines[i].strip().startswith(fence):
+            body.append(lines[i][len(indent):] if lines[i].startswith(indent) else lines[i].lstrip())
+            i += 1
+        i += 1
+        prev = start - 1
+        while prev >= 0 and not lines[prev].strip():
+            prev -= 1
+        skip = None
+        if prev >= 0:
+            sm = SKIP_RE.search(lines[prev])
+            if sm:
+                skip = sm.group(1).strip()
+        out.append(Block(path.relative_to(ROOT).as_posix(), start + 1, lang, "\n".join(body) + "\n", skip))
+    return out
+
+
+def shell_commands(code: str) -> list[str]:
+    """Logical commands of a shell block: continuations joined, comments dropped, ``&&`` chains split."""
+    joined = re.sub(r"\\\n", " ", code)
+    cmds = []
+    for line in joined.splitlines():
+        try:
+            tokens = shlex.split(line, comments=True)
+        except ValueError as exc:  # pragma: no cover - a malformed docs line
+            raise AssertionError(f"cannot parse shell line {line!r}: {exc}") from None
+        if not tokens:
+            continue
+        parts, cur = [], []
+        for tok in tokens:
+            if tok == "&&":
+                parts.append(cur)
+                cur = []
+            else:
+                cur.append(tok)
+        parts.append(cur)
+        cmds += [shlex.join(p) for p in parts if p]
+    return cmds
+
+
+# ---------------------------------------------------------------------------------------------- running
+def small_overrides(command: str, argv: list[str]) -> list[str]:
+    """The ``--set`` overrides the docs tests append to one ``isps-torch`` command."""
+    if command == "simulate":
+        return SMALL_SIM
+    config = next((a for a in argv if a.endswith((".yaml", ".yml"))), "")
+    return SMALL + HORIZON.get(Path(config).stem, DEFAULT_HORIZON)
+
+
+def _with_sets(overrides: list[str]) -> list[str]:
+    return [x for o in overrides for x in ("--set", o)]
+
+
+def run_isps_torch(argv: list[str], log: list[str]) -> None:
+    from isps_torch import cli
+
+    command = argv[0] if argv else ""
+    if command in ("run", "sweep", "simulate"):
+        argv = argv + _with_sets(small_overrides(command, argv))
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        try:
+            rc = cli.main(argv)
+        except SystemExit as exc:  # argparse errors
+            rc = exc.code
+    log.append(f"$ isps-torch {shlex.join(argv)}\n{out.getvalue()}")
+    assert rc == 0, f"isps-torch {shlex.join(argv)} exited {rc}:\n{out.getvalue()}\n{err.getvalue()[-3000:]}"
+
+
+def check_pip_install(argv: list[str]) -> None:
+    extras = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["optional-dependencies"]
+    for arg in argv:
+        m = re.fullmatch(r"\.?\[([A-Za-z0-9_,\- ]+)\]", arg.strip("'\""))
+        if m:
+            for extra in m.group(1).split(","):
+                assert extra.strip() in extras, f"the docs install the extra {extra!r}, not in pyproject.toml"
+
+
+def run_shell(code: str, env: dict, log: list[str]) -> None:
+    for cmd in shell_commands(code):
+        argv = shlex.split(cmd)
+        if argv[0] == "isps-torch":
+            run_isps_torch(argv[1:], log)
+        elif argv[:2] == ["pip", "install"] or argv[:4] == ["python", "-m", "pip", "install"]:
+            check_pip_install(argv)
+        else:
+            if argv[0] == "python":
+                argv[0] = sys.executable
+            proc = subprocess.run(argv, env=env, capture_output=True, text=True, timeout=300)
+            log.append(f"$ {cmd}\n{proc.stdout}")
+            assert proc.returncode == 0, f"{cmd!r} exited {proc.returncode}:\n{proc.stdout}\n{proc.stderr[-3000:]}"
+
+
+@pytest.fixture
+def docs_workdir(tmp_path, monkeypatch):
+    """A temporary working folder with the repository's configs/, examples/ and docs/ linked in."""
+    for name in ("configs", "examples", "docs"):
+        (tmp_path / name).symlink_to(ROOT / name, target_is_directory=True)
+    monkeypatch.chdir(tmp_path)
+    import isps_torch
+    import isps_torch.experiment.config as config_mod
+
+    original = config_mod.load_config
+
+    def small_load_config(path, overrides=None):
+        return original(path, list(overrides or []) + small_overrides("run", [str(path)]))
+
+    monkeypatch.setattr(isps_torch, "load_config", small_load_config)
+    monkeypatch.setattr(config_mod, "load_config", small_load_config)
+    return tmp_path
+
+
+def _page_id(p: Path) -> str:
+    return p.relative_to(DOCS).as_posix()
+
+
+@pytest.mark.parametrize("page", [p for p in PAGES if extract_blocks(p)], ids=_page_id)
+def test_page_code_blocks_run(page: Path, docs_workdir: Path):
+    blocks = [b for b in extract_blocks(page) if b.lang in RUNNABLE]
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")]))
+    env["PATH"] = os.pathsep.join([str(Path(sys.executable).parent), env.get("PATH", "")])
+    scope: dict = {"__name__": "__docs__"}
+    log: list[str] = []
+    skipped = []
+    for b in blocks:
+        if b.skip is not None:
+            skipped.append(f"{b.page}:{b.line}: {b.skip}")
+            continue
+        where = f"{b.page}:{b.line}"
+        try:
+            if b.lang in ("python", "py"):
+                exec(compile(b.code, where, "exec"), scope)  # noqa: S102 - our own documentation
+            else:
+                run_shell(b.code, env, log)
+        except Exception as exc:
+            raise AssertionError(f"code block at {where} failed: {type(exc).__name__}: {exc}") from exc
+    if skipped:
+        print("not run (marked in the page):\n  " + "\n  ".join(skipped))
+
+
+def test_skip_markers_give_a_reason_and_mark_a_runnable_block():
+    for page in PAGES:
+        text = page.read_text()
+        for m in re.finditer(r"<!--\s*docs-test:(.*?)-->", text, re.S):
+            assert SKIP_RE.fullmatch(m.group(0)), f"{page}: malformed marker {m.group(0)!r} (skip (REASON))"
+        marked = [b for b in extract_blocks(page) if b.skip is not None]
+        assert len(marked) == len(SKIP_RE.findall(text)), f"{page}: a skip marker is not right above a block"
+        for b in marked:
+            assert b.lang in RUNNABLE, f"{b.page}:{b.line}: a skip marker on a {b.lang!r} block (never run)"
+
+
+def test_shell_parsing():
+    cmds = shell_commands('pip install -e ".[docs]" && mkdocs serve   # read it\nisps-torch run a.yaml \\\n  --set x=1\n')
+    assert cmds == ["pip install -e '.[docs]'", "mkdocs serve", "isps-torch run a.yaml --set x=1"]
+
+
+# ---------------------------------------------------------------------------------------------- generated pages
+def _hook():
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("docs_generate_hook", DOCS / "hooks" / "generate.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def _key_paths(model, prefix=""):
+    from pydantic import BaseModel
+
+    hook = _hook()
+    for name, field in model.model_fields.items():
+        key = f"{prefix}.{name}" if prefix else name
+        yield key
+        for suffix, sub in hook._sections_in(field.annotation):
+            assert issubclass(sub, BaseModel)
+            yield from _key_paths(sub, key + suffix)
+
+
+def test_config_reference_lists_every_key():
+    from isps_torch.experiment.config import ExperimentConfig
+
+    text = _hook().config_reference()
+    keys = list(_key_paths(ExperimentConfig))
+    assert len(keys) > 40
+    missing = [k for k in keys if f"| `{k}` |" not in text]
+    assert not missing, f"keys missing from the generated configuration reference: {missing}"
+    assert "| `sim.dt` | float | `0.001` | > 0 |" in text
+
+
+def test_api_reference_lists_every_public_name():
+    import isps_torch
+
+    hook = _hook()
+    names = [n for _, group in hook.public_names() for n in group]
+    assert names == list(isps_torch.__all__)
+    text = hook.api_reference()
+    for n in isps_torch.__all__:
+        assert f"::: isps_torch.{n}\n" in text
+
+
+@pytest.mark.slow
+def test_mkdocs_build_strict(tmp_path):
+    proc = subprocess.run(
+        [sys.executable, "-m", "mkdocs", "build", "--strict", "--site-dir", str(tmp_path / "site")],
+        cwd=ROOT, capture_output=True, text=True, timeout=600,
+    )
+    assert proc.returncode == 0, proc.stdout + proc.stderr[-6000:]
+    site = tmp_path / "site"
+    for page in ("index.html", "theory/index.html", "reference/config/index.html", "reference/api/index.html"):
+        assert (site / page).is_file(), page
+    for fig in ("counterexample.png", "maglev_psi2.png"):
+        assert (site / "figures" / fig).stat().st_size > 10_000, fig
+    config_html = (site / "reference" / "config" / "index.html").read_text()
+    assert "sim.t_final" in config_html and "bounds.target_probability" in config_html
