@@ -23,8 +23,10 @@ from .bounds import (
 from .certificate import Certificate, compute_certificate
 from .control import BacksteppingController, auto_gains, check_gain_conditions, estimate_psi_lipschitz
 from .data import DriftDataset, SubsystemData, build_dataset, collect_data
+from .design import Design, DesignSettings, greedy_variance_design, grid_design, sobol_design
 from .experiment.config import ConfigError, ExperimentConfig, load_config
 from .experiment.run_folder import RunFolder, inspect_run
+from .experiment.reuse import LoadedRun, load_run, simulate_run
 from .experiment.runner import RunResult, run_experiment
 from .gp import DriftGP, ExactPosterior, GPHyperparameters, ModelFittingError, fit_gp
 from .gp.multitask import (
@@ -51,6 +53,12 @@ __all__ = [
     "build_dataset",
     "DriftDataset",
     "SubsystemData",
+    # data design (SPEC §14)
+    "greedy_variance_design",
+    "grid_design",
+    "sobol_design",
+    "Design",
+    "DesignSettings",
     # GP
     "fit_gp",
     "DriftGP",
@@ -97,6 +105,9 @@ __all__ = [
     "load_config",
     "run_experiment",
     "RunResult",
+    "load_run",
+    "simulate_run",
+    "LoadedRun",
     "RunFolder",
     "inspect_run",
     "TensorBoardLogger",

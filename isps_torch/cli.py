@@ -1,4 +1,7 @@
-"""Command line: ``isps-torch run CONFIG [--set key=value ...]`` and ``isps-torch inspect RUN_DIR``.
+"""Command line: ``isps-torch run CONFIG [--set key=value ...]``, ``simulate RUN_DIR``, ``inspect RUN_DIR``.
+
+``isps-torch simulate RUN_DIR [--set sim.KEY=V ...] [--out DIR]`` simulates new pairs with a finished run's
+models, controller and certificate (no refit) into a new run folder that records its parent.
 
 Exit status: 0 on success, 2 for a bad config or bad input (one clear message, no traceback), 1 when the run
 itself failed (the run folder is then marked failed and has no ``metrics.json``).
@@ -26,8 +29,27 @@ def _build_parser() -> argparse.ArgumentParser:
     )
     r.add_argument("--no-progress", action="store_true", help="no progress bars")
     r.add_argument("--debug", action="store_true", help="show the traceback of an unexpected error")
+    from .experiment._workers import add_shard_arguments
+
+    add_shard_arguments(r)  # --workers N [--backend ray] [--address ADDR]: sharded pairs (SPEC §15)
     i = sub.add_parser("inspect", help="say whether a run folder is complete, and summarize it")
     i.add_argument("run_dir")
+    s = sub.add_parser(
+        "simulate",
+        help="simulate new pairs with a finished run's models, controller and certificate (no refit)",
+    )
+    s.add_argument("run_dir", help="a finished run folder (with metrics.json)")
+    s.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="change a sim.* or output.* value, e.g. --set sim.pairs=10000 (repeatable; any other key: exit 2)",
+    )
+    s.add_argument("--out", default=None, help="where the new run folder goes (default: beside RUN_DIR)")
+    s.add_argument("--no-progress", action="store_true", help="no progress bars")
+    s.add_argument("--debug", action="store_true", help="show the traceback of an unexpected error")
     rep = sub.add_parser("reproduce", help="run the case studies and write the reproduction report")
     rep.add_argument("--out", default="runs/reproduction.md")
     rep.add_argument("--quick", action="store_true", help="small settings (minutes, not the paper's sizes)")
@@ -96,14 +118,23 @@ def main(argv: list[str] | None = None) -> int:
     from .experiment.config import ConfigError, load_config
     from .experiment.run_folder import RunFolderError
     from .gp import ModelFittingError
+    from .gp.drift import GPFileError
     from .systems import SystemFactoryError
 
     try:
-        cfg = load_config(args.config, args.overrides)
-        from .experiment.runner import run_experiment
+        if args.command == "simulate":
+            from .experiment.reuse import simulate_run
 
-        result = run_experiment(cfg, progress=not args.no_progress, config_path=str(Path(args.config)))
-    except (ConfigError, SystemFactoryError, RunFolderError) as exc:
+            progress = not args.no_progress
+            result = simulate_run(args.run_dir, args.overrides, out_dir=args.out, progress=progress)
+        else:
+            from .experiment._workers import shard_overrides
+
+            cfg = load_config(args.config, [*args.overrides, *shard_overrides(args)])
+            from .experiment.runner import run_experiment
+
+            result = run_experiment(cfg, progress=not args.no_progress, config_path=str(Path(args.config)))
+    except (ConfigError, SystemFactoryError, RunFolderError, GPFileError) as exc:
         print(f"isps-torch: error: {exc}", file=sys.stderr)
         return 2
     except (DataError, ModelFittingError, DeterministicBoundError) as exc:

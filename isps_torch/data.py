@@ -526,6 +526,8 @@ def greedy_variance_dataset(
 
 #: The values of ``data.source``.
 SOURCES = ("uniform", "trajectory", "file", "sobol", "grid", "greedy_variance")
+#: The designed sources (SPEC §14).
+DESIGNED_SOURCES = ("sobol", "grid", "greedy_variance")
 
 
 def collect_data(

@@ -80,7 +80,7 @@ class DesignSettings:
     candidates: int | None = None
     face_points: int = 256
     edge_points: int = 8
-    ascent_steps: int = 10
+    ascent_steps: int = 5
     top_k: int = 2
     lr: float = 0.05
     restarts: int = 3
@@ -386,7 +386,7 @@ def greedy_variance_design(
     candidates: int | None = None,
     face_points: int = 256,
     edge_points: int = 8,
-    ascent_steps: int = 10,
+    ascent_steps: int = 5,
     top_k: int = 2,
     lr: float = 0.05,
     seed: int = 0,

@@ -703,15 +703,20 @@ def _grid_lower_bound(
     return min(remaining, pruned_min), evals
 
 
-def _gain_min_singular(controller: BacksteppingController, x: Tensor) -> float:
+def _gain_min_singular(controller: BacksteppingController, x: Tensor) -> tuple[float, bool]:
+    """``(min sigma_min(G(x)), sign change)`` over states ``x``: a sign change of ``det G`` over the connected
+    set they sample proves that ``G`` is singular somewhere in it (intermediate values), which sampling
+    ``sigma_min`` alone could miss."""
     g = controller.system.input_gain(x)
     if g.dim() == x.dim() + 1:
         s = torch.linalg.svdvals(g).amin(-1)
+        det = torch.linalg.det(g)
     else:
         s = g.abs()
+        det = g
     if not bool(torch.isfinite(s).all()):
-        return math.nan
-    return float(s.min())
+        return math.nan, False
+    return float(s.min()), bool((det > 0).any() and (det < 0).any())
 
 
 # ---------------------------------------------------------------------------------------------- main function
@@ -921,12 +926,13 @@ def certified_region(
     )
     with torch.no_grad():
         xr = phi_inverse(controller, (zeta_star + eps).to(dev))
-        g_min = _gain_min_singular(controller, xr)
+        g_min, sign_change = _gain_min_singular(controller, xr)
     known["G_min_singular_value"] = g_min if math.isfinite(g_min) else None
-    if not (math.isfinite(g_min) and g_min > 1e-12):
+    if not (math.isfinite(g_min) and g_min > 1e-12) or sign_change:
+        why = "det G changes sign over R" if sign_change and math.isfinite(g_min) else "G is not invertible"
         return none(
-            f"G is singular (or undefined) on R: min sigma_min(G) = {g_min:.4g} over {eps.shape[0]} states of "
-            "R; shrink the region or change v_hat",
+            f"G is singular (or undefined) on R ({why}; min sigma_min(G) = {g_min:.4g} over {eps.shape[0]} "
+            "states of R): shrink the region or change v_hat",
             **known,
         )
 

@@ -41,30 +41,34 @@ ROOT = Path(__file__).resolve().parents[1]
 DOCS = ROOT / "docs"
 PAGES = sorted(p for p in DOCS.rglob("*.md"))
 
-#: Appended to every ``isps-torch run``/``sweep`` command and to ``load_config`` (a few seconds per run).
+#: Appended to every ``isps-torch run``/``sweep`` command and to ``load_config``: a few seconds per run. Figures
+#: and TensorBoard are off here (``tests/test_experiment_e2e.py`` checks them); the docs tests check that the
+#: commands, keys and APIs on the pages work and say what the pages claim.
 SMALL = [
-    "data.samples=40",
+    "data.samples=30",
     "gp.restarts=1",
     "gp.max_iter=50",
-    "bounds.samples=2000",
-    "bounds.rho_bar.starts=64",
-    "bounds.rho_bar.ascent_steps=3",
-    "controller.lipschitz.samples=64",
-    "controller.lipschitz.ascent_steps=2",
-    "sim.pairs=6",
+    "bounds.samples=2000",  # >= 1175: the Monte Carlo inverse at 0.98 and confidence 1 - 1e-10 needs them
+    "bounds.rho_bar.starts=32",
+    "bounds.rho_bar.ascent_steps=2",
+    "controller.lipschitz.samples=32",
+    "controller.lipschitz.ascent_steps=1",
+    "sim.pairs=3",
     "sim.save_every=5",
+    "output.figures=false",
+    "output.tensorboard=false",
 ]
 #: Per config: a short horizon the config's ``dt`` divides, and what else must shrink.
 HORIZON = {
-    "maglev_paper": ["sim.t_final=0.2", "bounds.deterministic.samples=300"],
-    "maglev_auto": ["sim.t_final=0.5"],
-    "manipulator_paper": ["sim.t_final=0.5", "bounds.samples=1296"],  # a grid: 6^4 points
-    "manipulator_auto": ["sim.t_final=0.5"],
-    "user_system_example": ["sim.t_final=0.5"],
+    "maglev_paper": ["sim.t_final=0.1", "bounds.deterministic.samples=200"],
+    "maglev_auto": ["sim.t_final=0.2"],
+    "manipulator_paper": ["sim.t_final=0.2", "bounds.samples=1296"],  # a grid: 6^4 points
+    "manipulator_auto": ["sim.t_final=0.2"],
+    "user_system_example": ["sim.t_final=0.2"],
 }
-DEFAULT_HORIZON = ["sim.t_final=0.5"]
+DEFAULT_HORIZON = ["sim.t_final=0.2"]
 #: Appended to ``isps-torch simulate`` (only ``sim.*``/``output.*`` keys may change there).
-SMALL_SIM = ["sim.pairs=6", "sim.t_final=0.5"]
+SMALL_SIM = ["sim.pairs=3", "sim.t_final=0.2", "output.figures=false", "output.tensorboard=false"]
 
 RUNNABLE = {"python", "py", "bash", "sh", "shell"}
 SKIP_RE = re.compile(r"<!--\s*docs-test:\s*skip\s*\((.+?)\)\s*-->", re.S)
@@ -146,12 +150,17 @@ def _with_sets(overrides: list[str]) -> list[str]:
     return [x for o in overrides for x in ("--set", o)]
 
 
+_DONE: set[tuple[str, ...]] = set()
+
+
 def run_isps_torch(argv: list[str], log: list[str]) -> None:
     from isps_torch import cli
 
     command = argv[0] if argv else ""
     if command in ("run", "sweep", "simulate"):
         argv = argv + _with_sets(small_overrides(command, argv))
+    if command == "run" and tuple(argv) in _DONE:
+        return  # the same run, in the same shared folder, already ran on an earlier page: its folder is there
     out, err = io.StringIO(), io.StringIO()
     with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
         try:
@@ -159,6 +168,8 @@ def run_isps_torch(argv: list[str], log: list[str]) -> None:
         except SystemExit as exc:  # argparse errors
             rc = exc.code
     log.append(f"$ isps-torch {shlex.join(argv)}\n{out.getvalue()}")
+    if rc == 0 and command == "run":
+        _DONE.add(tuple(argv))
     assert rc == 0, f"isps-torch {shlex.join(argv)} exited {rc}:\n{out.getvalue()}\n{err.getvalue()[-3000:]}"
 
 
@@ -178,20 +189,41 @@ def run_shell(code: str, env: dict, log: list[str]) -> None:
             run_isps_torch(argv[1:], log)
         elif argv[:2] == ["pip", "install"] or argv[:4] == ["python", "-m", "pip", "install"]:
             check_pip_install(argv)
+        elif argv[0] == "python" and len(argv) > 1 and argv[1].endswith(".py"):
+            run_python_script(argv[1:], log)
         else:
-            if argv[0] == "python":
-                argv[0] = sys.executable
             proc = subprocess.run(argv, env=env, capture_output=True, text=True, timeout=300)
             log.append(f"$ {cmd}\n{proc.stdout}")
             assert proc.returncode == 0, f"{cmd!r} exited {proc.returncode}:\n{proc.stdout}\n{proc.stderr[-3000:]}"
 
 
-@pytest.fixture
-def docs_workdir(tmp_path, monkeypatch):
-    """A temporary working folder with the repository's configs/, examples/ and docs/ linked in."""
+def run_python_script(argv: list[str], log: list[str]) -> None:
+    """``python FILE.py ARGS``, in this interpreter (``runpy``: no second 8 s import of torch and GPyTorch)."""
+    import runpy
+
+    old_argv = sys.argv
+    out = io.StringIO()
+    try:
+        sys.argv = list(argv)
+        with contextlib.redirect_stdout(out):
+            try:
+                runpy.run_path(argv[0], run_name="__main__")
+            except SystemExit as exc:
+                assert exc.code in (0, None), f"python {shlex.join(argv)} exited {exc.code}"
+    finally:
+        sys.argv = old_argv
+    log.append(f"$ python {shlex.join(argv)}\n{out.getvalue()}")
+
+
+@pytest.fixture(scope="module")
+def docs_workdir(tmp_path_factory):
+    """One temporary working folder for every page, with the repository's configs/, examples/, docs/ linked.
+
+    Shared so that a command that two pages show (``isps-torch run configs/maglev_auto.yaml``) runs once.
+    """
+    tmp_path = tmp_path_factory.mktemp("docs_workdir")
     for name in ("configs", "examples", "docs"):
         (tmp_path / name).symlink_to(ROOT / name, target_is_directory=True)
-    monkeypatch.chdir(tmp_path)
     import isps_torch
     import isps_torch.experiment.config as config_mod
 
@@ -200,9 +232,12 @@ def docs_workdir(tmp_path, monkeypatch):
     def small_load_config(path, overrides=None):
         return original(path, list(overrides or []) + small_overrides("run", [str(path)]))
 
-    monkeypatch.setattr(isps_torch, "load_config", small_load_config)
-    monkeypatch.setattr(config_mod, "load_config", small_load_config)
-    return tmp_path
+    with pytest.MonkeyPatch.context() as mp:
+        mp.chdir(tmp_path)
+        mp.setattr(isps_torch, "load_config", small_load_config)
+        mp.setattr(config_mod, "load_config", small_load_config)
+        yield tmp_path
+    _DONE.clear()
 
 
 def _page_id(p: Path) -> str:

@@ -350,3 +350,40 @@ def test_rho_bar_and_the_controller_take_the_multitask_posterior():
         assert taylor._mode_for(xs) == "taylor"
         scale = float(post.mean_model.alpha.abs().sum())
         assert_allclose(taylor(xs, v), forward(xs, v), atol=1e-11 * scale, msg="u taylor vs jvp")
+
+
+def test_equal_noise_same_inputs_is_independent_gps_on_the_rotated_outputs():
+    """With every output observed at the same inputs and the same noise ``sigma^2``, ``B = Q Lambda Q^T``
+    decouples the ICM posterior: ``mu = Q mu_z``, ``Sigma(x) = Q diag(rho_z^2) Q^T`` with ``z = Q^T y``
+    independent GPs of the shared kernel and signal variances ``lambda_k`` (Bonilla et al. 2008, §2.2: the
+    transfer between tasks vanishes as the noise does). This is why the case studies, whose data hold
+    every output at every input with one small ``rho_f``, gain only through the shared hyperparameters."""
+    x, y, _ = _data(num=50)
+    b = _hp(3).task_covariance_tensor()
+    hp = MultitaskHyperparameters(b, (0.7, 1.1), (0.05,) * 3)
+    lam, q = torch.linalg.eigh(b)
+    rot = ExactPosterior.from_data(
+        x, y @ q, GPHyperparameters(lam.sqrt().tolist(), ((0.7, 1.1),) * 3, (0.05,) * 3)
+    )
+    post = MultitaskPosterior.from_data(x, y, hp)
+    p = _queries(2, x)
+    assert_allclose(post.mean(p), rot.mean(p) @ q.T, atol=1e-10, msg="mean")
+    cov = q @ torch.diag_embed(rot.variance(p)) @ q.T
+    assert_allclose(post.covariance(p), cov, atol=1e-10, msg="covariance")
+
+
+@pytest.mark.gpu
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+def test_multitask_posterior_and_fit_on_cuda_match_cpu():
+    x, y, _ = _data(num=80)
+    model = MultitaskDriftGP(x, y, _hp(3))
+    q = _queries(2, x)
+    ref = (model.mean(q), model.variance(q), model.mean_jet([q, q])[1])
+    model.to("cuda")
+    qc = q.to("cuda")
+    got = (model.mean(qc), model.variance(qc), model.mean_jet([qc, qc])[1])
+    for a, b in zip(got, ref, strict=True):
+        assert a.device.type == "cuda"
+        assert_allclose(a.cpu(), b, atol=1e-10, msg="cuda vs cpu")
+    fitted = fit_multitask_gp(x.cuda(), y.cuda(), noise_std=0.05, restarts=1, max_iter=10, progress=False)
+    assert fitted.posterior.joint_cholesky.device.type == "cuda"

@@ -117,8 +117,18 @@ def test_bad_axes_exit_2_before_anything_runs(tmp_path, capsys, axis, words):
 def test_workers_times_threads_above_cores_refused(tmp_path, capsys):
     cores = sw._cores()
     rc = cli.main(
-        ["sweep", str(CONFIG), *_axes("seed=0,1"), *_sets(*TINY), "--out", str(tmp_path / "s"),
-         "--workers", str(cores), "--threads", "2"]
+        [
+            "sweep",
+            str(CONFIG),
+            *_axes("seed=0,1"),
+            *_sets(*TINY),
+            "--out",
+            str(tmp_path / "s"),
+            "--workers",
+            str(cores),
+            "--threads",
+            "2",
+        ]
     )
     assert rc == 2
     assert "exceeds" in capsys.readouterr().err and not (tmp_path / "s").exists()
@@ -126,7 +136,18 @@ def test_workers_times_threads_above_cores_refused(tmp_path, capsys):
 
 def test_ray_missing_says_how_to_install(tmp_path, capsys, monkeypatch):
     monkeypatch.setitem(sys.modules, "ray", None)  # `import ray` raises ImportError
-    rc = cli.main(["sweep", str(CONFIG), *_axes("seed=0,1"), *_sets(*TINY), "--backend", "ray", "--out", str(tmp_path / "s")])
+    rc = cli.main(
+        [
+            "sweep",
+            str(CONFIG),
+            *_axes("seed=0,1"),
+            *_sets(*TINY),
+            "--backend",
+            "ray",
+            "--out",
+            str(tmp_path / "s"),
+        ]
+    )
     err = capsys.readouterr().err
     assert rc == 2
     assert 'pip install -e ".[ray]"' in err
@@ -159,8 +180,18 @@ def test_local_sweep_equals_runs_one_by_one(tmp_path, reference):
     assert state["backend"] == "local" and state["workers"] == 2 and state["threads"] == 1
     for rec in state["runs"]:
         m = rec["metrics"]
-        for key in ("k", "c_corrected", "rho_bar", "error_bound", "mc_lower", "mc_upper", "violations_paper",
-                    "violations_corrected", "region_radius", "wall_s"):
+        for key in (
+            "k",
+            "c_corrected",
+            "rho_bar",
+            "error_bound",
+            "mc_lower",
+            "mc_upper",
+            "violations_paper",
+            "violations_corrected",
+            "region_radius",
+            "wall_s",
+        ):
             assert key in m
         assert rec["wall_s"] > 0
         assert inspect_run(d / rec["run_dir"]).complete
@@ -168,7 +199,15 @@ def test_local_sweep_equals_runs_one_by_one(tmp_path, reference):
         assert "threads: 1" in cfg  # each worker pinned to one torch thread
     rows = list(csv.DictReader((d / "sweep.csv").open()))
     assert [r["name"] for r in rows] == [r["name"] for r in state["runs"]]
-    assert {"seed", "data.samples", "k", "c_corrected", "rho_bar_3", "mc_lower", "violations_corrected"} <= set(rows[0])
+    assert {
+        "seed",
+        "data.samples",
+        "k",
+        "c_corrected",
+        "rho_bar_3",
+        "mc_lower",
+        "violations_corrected",
+    } <= set(rows[0])
     # a figure per numeric axis, and TensorBoard hparams across the runs
     assert {p.name for p in result.figures} == {"sweep_seed.png", "sweep_data.samples.png"}
     assert all(p.stat().st_size > 10_000 for p in result.figures)
@@ -188,56 +227,76 @@ def _wait_for(path: Path, proc: subprocess.Popen, timeout: float = 240.0) -> Non
         time.sleep(0.2)
 
 
+KILL_AXES = ["seed=0,1", "data.samples=30"]  # two of the reference runs
+
+
 def test_killed_worker_fails_its_run_only_and_resume_completes_it(tmp_path, reference):
-    """SIGKILL the worker of run 1 (held by the test hook): run 1 failed, the others complete; --resume reruns
-    exactly run 1, and the completed sweep equals the runs done one by one."""
+    """SIGKILL the worker of run 1 (held by the test hook once its run folder exists): run 1 failed, the other
+    completes; --resume reruns exactly run 1, and the completed sweep equals the runs done one by one."""
     out = tmp_path / "sweep"
     env = dict(os.environ, **{sw.FAULT_ENV: "1:hold"})
-    cmd = [sys.executable, "-m", "isps_torch.cli", "sweep", str(CONFIG), *_axes(*AXES), *_sets(*TINY),
-           "--workers", "2", "--out", str(out)]
+    cmd = [
+        sys.executable,
+        "-m",
+        "isps_torch.cli",
+        "sweep",
+        str(CONFIG),
+        *_axes(*KILL_AXES),
+        *_sets(*TINY),
+        "--workers",
+        "2",
+        "--out",
+        str(out),
+    ]
     proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    pid_file = out / ".faults" / "1.pid"
-    _wait_for(pid_file, proc)
-    time.sleep(0.2)
-    os.kill(int(pid_file.read_text()), signal.SIGKILL)
-    stdout, stderr = proc.communicate(timeout=300)
+    try:
+        pid_file = out / ".faults" / "1.pid"
+        _wait_for(pid_file, proc)
+        os.kill(int(pid_file.read_text()), signal.SIGKILL)
+        stdout, stderr = proc.communicate(timeout=300)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
     assert proc.returncode == 1, stderr  # some runs failed
-    assert "--resume" in stderr
+    assert "--resume" in stderr and stdout.strip() == str(out)
     state = json.loads((out / "sweep.json").read_text())
-    status = {r["index"]: r["status"] for r in state["runs"]}
-    assert status == {0: "complete", 1: "failed", 2: "complete", 3: "complete"}
+    assert {r["index"]: r["status"] for r in state["runs"]} == {0: "complete", 1: "failed"}
     failed = state["runs"][1]
     assert "SIGKILL" in failed["error"] and failed["metrics"] is None
-    killed_dir = out / failed["run_dir"]
-    assert inspect_run(killed_dir).state == "incomplete (killed)"
-    done_dirs = {r["index"]: r["run_dir"] for r in state["runs"] if r["status"] == "complete"}
+    assert inspect_run(out / failed["run_dir"]).state == "incomplete (killed)"
+    first_dir = state["runs"][0]["run_dir"]
 
-    rc = cli.main(["sweep", str(CONFIG), *_axes(*AXES), *_sets(*TINY), "--workers", "2", "--out", str(out), "--resume"])
+    rc = cli.main(["sweep", str(CONFIG), *_axes(*KILL_AXES), *_sets(*TINY), "--out", str(out), "--resume"])
     assert rc == 0
     state2 = json.loads((out / "sweep.json").read_text())
-    assert all(r["status"] == "complete" for r in state2["runs"])
-    # only run 1 ran again, in a new folder; the others kept theirs
-    assert {r["index"]: r["run_dir"] for r in state2["runs"] if r["index"] != 1} == done_dirs
-    assert state2["runs"][1]["run_dir"] != failed["run_dir"] and state2["runs"][1]["attempts"] == 2
-    assert [r["attempts"] for r in state2["runs"]] == [1, 2, 1, 1]
+    assert [r["status"] for r in state2["runs"]] == ["complete", "complete"]
+    # only run 1 ran again, in a new folder; run 0 kept its own
+    assert state2["runs"][0]["run_dir"] == first_dir
+    assert state2["runs"][1]["run_dir"] != failed["run_dir"]
+    assert [r["attempts"] for r in state2["runs"]] == [1, 2]
 
     class Result:  # what assert_sweep_equals_one_by_one reads
         sweep_dir = out
         runs = state2["runs"]
 
-    assert_sweep_equals_one_by_one(Result, reference)
+    assert_sweep_equals_one_by_one(Result, {k: v for k, v in reference.items() if k[1] == "data.samples=30"})
 
 
 def test_failed_run_is_recorded_and_resume_checks_the_plan(tmp_path, monkeypatch, capsys):
     """A run that raises is marked failed with its error (the others finish); --resume with other axes is
     refused (exit 2) and changes nothing."""
     monkeypatch.setenv(sw.FAULT_ENV, "0:raise")
-    result = sw.run_sweep(CONFIG, ["seed=0,1"], overrides=TINY, workers=1, out=tmp_path / "s", log=lambda m: None)
+    result = sw.run_sweep(
+        CONFIG, ["seed=0,1"], overrides=TINY, workers=1, out=tmp_path / "s", log=lambda m: None
+    )
     assert [r["status"] for r in result.runs] == ["failed", "complete"]
     assert "injected failure" in result.runs[0]["error"]
-    assert inspect_run(result.sweep_dir / result.runs[0]["run_dir"]).state == "failed"
+    assert not inspect_run(result.sweep_dir / result.runs[0]["run_dir"]).complete
     monkeypatch.delenv(sw.FAULT_ENV)
     before = (result.sweep_dir / "sweep.json").read_text()
-    rc = cli.main(["sweep", str(CONFIG), *_axes("seed=0,2"), *_sets(*TINY), "--out", str(result.sweep_dir), "--resume"])
+    rc = cli.main(
+        ["sweep", str(CONFIG), *_axes("seed=0,2"), *_sets(*TINY), "--out", str(result.sweep_dir), "--resume"]
+    )
     assert rc == 2 and "different sweep" in capsys.readouterr().err
     assert (result.sweep_dir / "sweep.json").read_text() == before

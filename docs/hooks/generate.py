@@ -265,17 +265,24 @@ def public_names() -> list[tuple[str, list[str]]]:
     return groups
 
 
-def stage_modules() -> list[str]:
-    """Modules of the pipeline stages (``isps_torch/experiment/stages/``), when that package exists."""
-    pkg = ROOT / "isps_torch" / "experiment" / "stages"
-    if not pkg.is_dir():
+def _static_all(path: Path) -> list[str]:
+    tree = ast.parse(path.read_text())
+    for n in tree.body:
+        if isinstance(n, ast.Assign) and any(getattr(t, "id", None) == "__all__" for t in n.targets):
+            return [e.value for e in n.value.elts if isinstance(e, ast.Constant)]  # type: ignore[attr-defined]
+    return []
+
+
+def stage_names() -> list[str]:
+    """The pipeline stages' public names (``isps_torch/experiment/stages/__init__.py::__all__``), if any,
+    followed by the run's report (``isps_torch/experiment/report.py::report``)."""
+    init = ROOT / "isps_torch" / "experiment" / "stages" / "__init__.py"
+    if not init.is_file():
         return []
-    mods = ["isps_torch.experiment.stages"] if (pkg / "__init__.py").is_file() else []
-    return mods + [
-        f"isps_torch.experiment.stages.{p.stem}"
-        for p in sorted(pkg.glob("*.py"))
-        if not p.stem.startswith("_")
-    ]
+    names = [f"isps_torch.experiment.stages.{n}" for n in _static_all(init) if n != "STREAMS"]
+    if (ROOT / "isps_torch" / "experiment" / "report.py").is_file():
+        names.append("isps_torch.experiment.report.report")
+    return names
 
 
 def api_reference() -> str:
@@ -284,15 +291,16 @@ def api_reference() -> str:
         out.append(f"## {group[:1].upper() + group[1:]}\n")
         for name in names:
             out.append(f"::: isps_torch.{name}\n    options:\n      heading_level: 3\n")
-    mods = stage_modules()
-    if mods:
+    names = stage_names()
+    if names:
         out.append("## Pipeline stages\n")
         out.append(
-            "The stages that `run_experiment` calls in order (see [Concepts](../concepts.md)); each takes "
-            "its config section and the previous stages' results and returns a frozen dataclass.\n"
+            "The stages that [`run_experiment`][isps_torch.run_experiment] calls in order (see "
+            "[Concepts](../concepts.md)), from `isps_torch.experiment.stages`: each is "
+            "`stage(ctx, *previous results) -> frozen result` and writes its own files into the run folder.\n"
         )
-        for mod in mods:
-            out.append(f"::: {mod}\n    options:\n      heading_level: 3\n      show_root_full_path: true\n")
+        for name in names:
+            out.append(f"::: {name}\n    options:\n      heading_level: 3\n      show_root_full_path: true\n")
     return "\n".join(out)
 
 

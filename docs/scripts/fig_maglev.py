@@ -22,7 +22,24 @@ from pathlib import Path
 import numpy as np
 
 PAPER = (6.5, 9.71)
-AUTO = (1.5, 3.075, 12.696875)  # maglev_auto's gains (README reproduction table, `isps-torch reproduce`)
+MARGIN, LIPSCHITZ_MARGIN = 0.5, 0.05  # the defaults of auto_gains / controller.margin, controller.lipschitz
+
+
+def exact_model_gains(lam1: float, lam2: float | None = None) -> tuple[float, float, float]:
+    """The gains ``auto_gains`` picks for the exact model, in closed form (``psi_1``, ``psi_2`` are linear).
+
+    ``psi_1 = -lambda1 xi1`` and ``psi_2 = Mg - (1 + lambda1 lambda2) xi1 - (lambda1 + lambda2) xi2``, so
+    ``L_{psi_1 xi_1} = lambda1``, ``L_{psi_2 xi_1} = 1 + lambda1 lambda2``, ``L_{psi_2 xi_2} = lambda1 + lambda2``
+    (each times ``1 + LIPSCHITZ_MARGIN``), and each gain is ``MARGIN`` above its threshold of Theorem 4.1.
+    """
+    m = 1.0 + LIPSCHITZ_MARGIN
+    if lam2 is None:
+        lam2 = 1.0 + m * lam1 + MARGIN
+    lam3 = 1.5 + m * ((1.0 + lam1 * lam2) + (lam1 + lam2)) + MARGIN
+    return (lam1, lam2, lam3)
+
+
+AUTO = exact_model_gains(1.5)  # (1.5, 3.075, 12.696875): maglev_auto's gains (README reproduction table)
 X0 = ([1.5, 0.5, 7.0], [2.5, -0.5, 2.0])  # the paper's initial states
 
 
@@ -32,9 +49,8 @@ def compute() -> dict:
     import isps_torch as ip
 
     plant = ip.maglev_system()
-    # lambda_3 for the paper's gains: from the theorem's condition (the exact model's Lipschitz estimate)
-    paper = ip.auto_gains(plant, list(plant.drifts), fixed=[*PAPER, None], samples=256, ascent_steps=5)
-    gains = {"paper": paper.gains, "auto": AUTO}
+    # lambda_3 for the paper's gains: from the theorem's condition, in closed form (the README's 86.34)
+    gains = {"paper": exact_model_gains(*PAPER), "auto": AUTO}
     g1, g2 = np.linspace(0.0, 4.0, 161), np.linspace(-6.0, 6.0, 161)
     grid = torch.tensor(np.stack(np.meshgrid(g1, g2), -1).reshape(-1, 2), dtype=torch.float64)
     x = torch.cat([grid, torch.full((grid.shape[0], 1), 9.81, dtype=torch.float64)], 1)
@@ -48,7 +64,7 @@ def compute() -> dict:
         out[f"frac_{key}"] = float((psi2 > 0).mean())
     x0 = torch.tensor(X0, dtype=torch.float64)
     v = torch.tensor([200.0], dtype=torch.float64)
-    for key, t_final, dt in (("paper", 2e-3, 1e-5), ("auto", 3.0, 1e-2)):
+    for key, t_final, dt in (("paper", 2e-3, 1e-5), ("auto", 3.0, 2e-2)):
         ctrl = ip.BacksteppingController.exact(plant, gains[key])
         sim = ip.simulate_pairs(
             plant, ctrl, x0[:1], x0[1:], v, t_final=t_final, dt=dt, record_states=[0], progress=False

@@ -94,7 +94,7 @@ class DesignConfig(_Strict):
     candidates: Int | None = Field(None, ge=1)  # default: max(4096, 8 N)
     face_points: Int = Field(256, ge=0)
     edge_points: Int = Field(8, ge=0)
-    ascent_steps: Int = Field(10, ge=0)
+    ascent_steps: Int = Field(5, ge=0)
     top_k: Int = Field(2, ge=1)
     lr: float = Field(0.05, gt=0)
 
@@ -223,6 +223,11 @@ class SimConfig(_Strict):
     input_scale: list[float] = Field(default_factory=lambda: [1e-3, 1e1])
     save_every: Int = Field(10, ge=1)
     chunk_size: Int | None = Field(None, ge=1)
+    #: sharded pairs (SPEC §15): shards simulated on this many workers (1: in the run's own process)
+    workers: Int = Field(1, ge=1)
+    #: where the shards run: local processes, or a Ray cluster (``address``; none: a local cluster)
+    backend: Literal["local", "ray"] = "local"
+    address: str | None = None
 
     @model_validator(mode="after")
     def _scales(self):

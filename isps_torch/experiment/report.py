@@ -193,6 +193,7 @@ def assemble_metrics(
         "status_counts": status_counts,
         "v_hat_time_varying": stages.simulation.drawn.v_hat_varying,
         "gp_fit": stages.models.fit_info,
+        **({"data_design": stages.data.design} if getattr(stages.data, "design", None) is not None else {}),
         "seed": cfg.seed,
         "device": str(ctx.device),
         "config_path": config_path,

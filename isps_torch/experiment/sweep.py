@@ -52,17 +52,13 @@ import csv
 import io
 import itertools
 import json
-import multiprocessing.connection as mpc
 import os
 import re
 import shutil
 import signal
-import socket
-import subprocess
 import sys
 import time
 import traceback
-from collections import deque
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -70,6 +66,7 @@ from typing import Any
 
 import yaml
 
+from . import _workers
 from .config import ConfigError, _resolve_paths, config_from_dict, parse_overrides, yaml_load
 from .run_folder import METRICS_FILE, STATUS_FILE, atomic_write, inspect_run, to_strict_json
 
@@ -482,281 +479,6 @@ def _faults_from_env() -> dict[int, str]:
     return out
 
 
-# ---------------------------------------------------------------------------------------------- backends
-def _describe_exit(code: int | None) -> str:
-    if code is None:
-        return "worker process vanished"
-    if code < 0:
-        try:
-            name = signal.Signals(-code).name
-        except ValueError:
-            name = f"signal {-code}"
-        return f"worker process killed by {name} (exit code {code}): the run did not finish"
-    return f"worker process exited with code {code} before the run finished"
-
-
-def _worker_entry() -> None:  # pragma: no cover - runs in a child process
-    """A local worker (``python -c ... FD THREADS``): pin the threads, run tasks until told to stop.
-
-    Tasks come and results go over the socket ``FD`` (pickled, :class:`multiprocessing.connection.Connection`).
-    The worker is started with ``subprocess``, not ``multiprocessing``, so that the caller's ``__main__`` is
-    never re-imported (a script without an ``if __name__ == "__main__"`` guard would otherwise sweep again).
-    """
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the sweep process handles Ctrl-C and stops its workers
-    fd, threads = int(sys.argv[1]), int(sys.argv[2])
-    conn = mpc.Connection(fd)
-    import torch
-
-    torch.set_num_threads(threads)
-    with contextlib.suppress(RuntimeError):
-        torch.set_num_interop_threads(1)
-    conn.send({"ready": os.getpid()})
-    while True:
-        try:
-            task = conn.recv()
-        except (EOFError, OSError):
-            return
-        if task is None:
-            return
-        conn.send(execute_task(task))
-
-
-@dataclass
-class _Worker:
-    proc: subprocess.Popen
-    conn: Any
-    log_path: Path
-    task: dict | None = None
-    started: float = 0.0
-
-    @property
-    def pid(self) -> int:
-        return self.proc.pid
-
-
-class _LocalBackend:
-    """``workers`` worker processes, each reused for many tasks, replaced when one dies.
-
-    Process deaths are seen through the exit status (``Popen.poll``) and the closed socket, so a worker killed
-    by SIGKILL fails exactly its own run.
-    """
-
-    name = "local"
-
-    def __init__(self, workers: int, threads: int, log_dir: Path) -> None:
-        self.workers, self.threads, self.log_dir = workers, threads, log_dir
-        self._pool: list[_Worker] = []
-        self._spawned = 0
-
-    def _spawn(self) -> _Worker:
-        parent, child = socket.socketpair()
-        env = dict(os.environ)
-        env.update(
-            {k: str(self.threads) for k in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS")}
-        )
-        self.log_dir.mkdir(parents=True, exist_ok=True)
-        self._spawned += 1
-        log_path = self.log_dir / f"worker-{self._spawned}.log"
-        code = "from isps_torch.experiment.sweep import _worker_entry; _worker_entry()"
-        with open(log_path, "ab") as log_fh:
-            proc = subprocess.Popen(
-                [sys.executable, "-c", code, str(child.fileno()), str(self.threads)],
-                pass_fds=(child.fileno(),),
-                env=env,
-                stdin=subprocess.DEVNULL,
-                stdout=log_fh,
-                stderr=log_fh,
-            )
-        child.close()
-        w = _Worker(proc=proc, conn=mpc.Connection(parent.detach()), log_path=log_path)
-        self._pool.append(w)
-        return w
-
-    def _dead(self, w: _Worker) -> dict:
-        w.proc.wait()
-        self._pool.remove(w)
-        with contextlib.suppress(Exception):
-            w.conn.close()
-        return {
-            "status": "failed",
-            "error": f"{_describe_exit(w.proc.returncode)} (worker log: {w.log_path})",
-            "pid": w.pid,
-            "wall_s": round(time.perf_counter() - w.started, 4),
-            "killed": True,
-        }
-
-    def run(self, tasks: Sequence[dict], on_start: Callable, on_done: Callable) -> None:
-        pending = deque(tasks)
-        try:
-            while pending or any(w.task is not None for w in self._pool):
-                for w in [w for w in self._pool if w.task is None and w.proc.poll() is not None]:
-                    self._pool.remove(w)  # an idle worker that died: drop it
-                while pending:
-                    idle = [w for w in self._pool if w.task is None]
-                    if idle:
-                        w = idle[0]
-                    elif len(self._pool) < self.workers:
-                        w = self._spawn()
-                    else:
-                        break
-                    task = pending.popleft()
-                    try:
-                        w.conn.send(task)
-                    except OSError:
-                        self._pool.remove(w)
-                        pending.appendleft(task)
-                        continue
-                    w.task, w.started = task, time.perf_counter()
-                    on_start(task, w.pid)
-                busy = [w for w in self._pool if w.task is not None]
-                if not busy:
-                    continue
-                mpc.wait([w.conn for w in busy], timeout=1.0)
-                for w in busy:
-                    result: Any = None
-                    eof = False
-                    try:
-                        while w.conn.poll():
-                            msg = w.conn.recv()
-                            if "ready" not in msg:
-                                result = msg
-                                break
-                    except (EOFError, OSError):
-                        eof = True  # the worker's end closed: it died
-                    if result is not None:
-                        task, w.task = w.task, None
-                        on_done(task, result)
-                    elif eof or w.proc.poll() is not None:
-                        task = w.task
-                        res = self._dead(w)
-                        w.task = None
-                        on_done(task, res)
-        finally:
-            self.close()
-
-    def close(self) -> None:
-        for w in self._pool:
-            with contextlib.suppress(Exception):
-                if w.task is None:
-                    w.conn.send(None)
-                else:
-                    w.proc.terminate()  # interrupted mid-run: its run folder stays incomplete
-        # an idle worker holds nothing: give it a moment to exit, then kill it (torch's teardown is slow)
-        deadline = time.monotonic() + 2.0
-        for w in self._pool:
-            try:
-                w.proc.wait(timeout=max(0.1, deadline - time.monotonic()))
-            except subprocess.TimeoutExpired:
-                w.proc.kill()
-                w.proc.wait()
-            with contextlib.suppress(Exception):
-                w.conn.close()
-        self._pool.clear()
-
-
-RAY_MISSING = (
-    'the ray backend needs Ray, an optional extra: pip install -e ".[ray]" (or pip install "ray>=2.9")'
-)
-
-
-def _import_ray():
-    try:
-        import ray
-    except ImportError:
-        raise SweepError(RAY_MISSING) from None
-    return ray
-
-
-def _ray_execute(task: dict) -> dict:  # pragma: no cover - runs in a Ray worker
-    return execute_task(task)
-
-
-class _RayBackend:
-    """One Ray task per run (``max_retries=0``) on ``ray.init(address=...)`` or a local cluster."""
-
-    name = "ray"
-
-    def __init__(self, workers: int | None, threads: int, address: str | None) -> None:
-        self.ray = _import_ray()
-        self.workers, self.threads, self.address = workers, threads, address
-        self._started_here = False
-
-    def _init(self) -> None:
-        ray = self.ray
-        if ray.is_initialized():
-            return  # e.g. a test module or a notebook that started its own cluster
-        import logging
-
-        kwargs: dict[str, Any] = {"include_dashboard": False, "logging_level": logging.WARNING}
-        if self.address:
-            kwargs["address"] = self.address
-        else:
-            kwargs["num_cpus"] = (self.workers or _cores()) * self.threads
-        try:
-            ray.init(**kwargs)
-        except Exception as exc:  # noqa: BLE001 - a cluster that cannot be reached: a bad --address
-            where = f"at {self.address!r}" if self.address else "(local cluster)"
-            raise SweepError(
-                f"cannot start or reach a Ray cluster {where}: {type(exc).__name__}: {exc}"
-            ) from None
-        self._started_here = True
-
-    def run(self, tasks: Sequence[dict], on_start: Callable, on_done: Callable) -> None:
-        ray = self.ray
-        self._init()
-        remote = ray.remote(_ray_execute).options(num_cpus=self.threads, max_retries=0)
-        pending = deque(tasks)
-        inflight: dict[Any, tuple[dict, float]] = {}
-        limit = self.workers or len(tasks) or 1
-        try:
-            while pending or inflight:
-                while pending and len(inflight) < limit:
-                    task = pending.popleft()
-                    inflight[remote.remote(task)] = (task, time.perf_counter())
-                    on_start(task, None)
-                ready, _ = ray.wait(list(inflight), num_returns=1, timeout=5.0)
-                for ref in ready:
-                    task, t0 = inflight.pop(ref)
-                    try:
-                        result = ray.get(ref)
-                    except ray.exceptions.WorkerCrashedError as exc:
-                        result = {
-                            "status": "failed",
-                            "killed": True,
-                            "error": f"Ray worker died (killed?): {_first_line(exc)}",
-                        }
-                    except ray.exceptions.RayError as exc:
-                        result = {
-                            "status": "failed",
-                            "error": f"Ray task failed: {type(exc).__name__}: {_first_line(exc)}",
-                        }
-                    result.setdefault("wall_s", round(time.perf_counter() - t0, 4))
-                    on_done(task, result)
-        except BaseException:
-            for ref in inflight:
-                with contextlib.suppress(Exception):
-                    ray.cancel(ref, force=True)
-            raise
-        finally:
-            if self._started_here:
-                ray.shutdown()
-
-    def close(self) -> None:
-        pass
-
-
-def _first_line(exc: BaseException) -> str:
-    lines = [ln for ln in str(exc).strip().splitlines() if ln.strip()]
-    return lines[-1] if lines else type(exc).__name__
-
-
-def _cores() -> int:
-    try:
-        return len(os.sched_getaffinity(0))
-    except AttributeError:  # not Linux
-        return os.cpu_count() or 1
-
-
 # ---------------------------------------------------------------------------------------------- folder
 def _claim_folder(out: Path) -> tuple[Path, int]:
     """A sweep folder no other sweep holds: ``out`` or ``out_2``, ... (the lock file is created atomically)."""
@@ -892,7 +614,7 @@ def run_sweep(
         raise SweepError("--address is for --backend ray")
     faults = _faults_from_env()
     plan = plan_sweep(config, axes, overrides=overrides)
-    cores = _cores()
+    cores = _workers.cores()
     if backend == "local" or not address:
         workers_eff = workers or max(1, cores // threads)
         if workers_eff * threads > cores and not oversubscribe:
@@ -906,7 +628,7 @@ def run_sweep(
         workers_eff = min(workers_eff, max(1, len(plan.runs)))
         engine: Any = None  # made once the folder is known
     else:
-        engine = _RayBackend(workers_eff, threads, address)
+        engine = _workers.RayPool(workers_eff, threads, address)
 
     # ------------------------------------------------------------------ the folder and the records
     if resume:
@@ -1007,7 +729,7 @@ def run_sweep(
 
         tasks = [_task_dict(plan, r, sweep_dir, threads, faults.get(r.index)) for r in todo]
         if engine is None:
-            engine = _LocalBackend(workers_eff, threads, sweep_dir / "logs")
+            engine = _workers.LocalPool(workers_eff, threads, sweep_dir / "logs")
         try:
             if tasks:
                 engine.run(tasks, on_start, on_done)

@@ -39,7 +39,7 @@ COMMON = [
     "sim.pairs=16",
     "sim.families=[uniform,near,input]",
     "region.enabled=false",  # the region adds keys only; off here for time
-    "sim.save_every=5",
+    "sim.save_every=4",
     "output.figures=false",
     "output.tensorboard=false",
 ]
@@ -48,13 +48,13 @@ COMMON = [
 #: cases are variants that reach the branches no shipped config takes (exact and zero models, the RKHS bound,
 #: a time-varying input).
 CASES: dict[str, tuple[str, list[str]]] = {
-    "maglev_paper": ("maglev_paper", ["sim.t_final=0.2", "bounds.deterministic.samples=200"]),
-    "maglev_auto": ("maglev_auto", ["sim.t_final=0.5"]),
+    "maglev_paper": ("maglev_paper", ["sim.t_final=0.05", "bounds.deterministic.samples=200"]),
+    "maglev_auto": ("maglev_auto", ["sim.t_final=0.25"]),
     # a 6^4 Monte Carlo grid (the config's is 25^4)
     "manipulator_paper": ("manipulator_paper", ["sim.t_final=0.5", "bounds.samples=1296"]),
     "manipulator_auto": ("manipulator_auto", ["sim.t_final=0.5"]),
     "user_system_example": ("user_system_example", ["sim.t_final=0.5"]),
-    "maglev_auto_exact": ("maglev_auto", ["sim.t_final=0.5", "model=exact"]),
+    "maglev_auto_exact": ("maglev_auto", ["sim.t_final=0.25", "model=exact"]),
     "manipulator_auto_zero_sine": (
         "manipulator_auto",
         [

@@ -206,6 +206,10 @@ def optional_bounds(ctx: StageContext, models: ModelsResult, rho_norm: dict[int,
 def _no_kernel(gp) -> dict | None:
     if isinstance(gp, DriftGP):
         return None
+    if getattr(gp, "kind", None) == "multitask":
+        from ...gp.multitask import UNAVAILABLE_BOUNDS_NOTE
+
+        return {"error": "not available for gp.kind = multitask", "note": UNAVAILABLE_BOUNDS_NOTE}
     return {"error": f"needs the kernel of an exact DriftGP; not available for {type(gp).__name__}"}
 
 

@@ -55,8 +55,12 @@ def region_record(region: object | None) -> Any:
     return to_dict() if to_dict is not None else None
 
 
-def region_from_record(ctx: StageContext, control: ControlResult, rec: Any) -> object | None:
-    """Rebuild the region from :func:`region_record`'s JSON (``load_run``). ``None`` for now."""
+def region_from_record(
+    ctx: StageContext, bounds: BoundsResult, control: ControlResult, certificate: Certificate, rec: Any
+) -> object | None:
+    """Rebuild the region from :func:`region_record`'s JSON (``load_run``; ``ctx.cfg`` is the reusing run's
+    config, whose ``sim`` may differ from the parent's: recompute here if the region depends on it). ``None``
+    for now."""
     return None
 
 
@@ -81,7 +85,7 @@ def certify_from_record(
     ctx: StageContext, bounds: BoundsResult, control: ControlResult, rec: dict
 ) -> CertifyResult:
     """Rebuild the stage's result (``load_run``): the certificate recomputed, the region from its record."""
+    cert = certificate_of(bounds, control)
     return CertifyResult(
-        certificate=certificate_of(bounds, control),
-        region=region_from_record(ctx, control, rec.get("region")),
+        certificate=cert, region=region_from_record(ctx, bounds, control, cert, rec.get("region"))
     )

@@ -7,8 +7,12 @@ hyperparameters or a fit of its own (e.g. a variance-driven design, SPEC §14) i
 
 from __future__ import annotations
 
-from ...data import DriftDataset, collect_data
+from typing import Any
+
+from ...data import DESIGNED_SOURCES, DriftDataset, collect_data
+from ...design import DesignSettings
 from .common import StageContext, stream_generator
+from .models import fixed_hyperparameters
 from .results import DataResult
 
 
@@ -32,8 +36,66 @@ def collect(ctx: StageContext) -> DataResult:
                 path=dc.path,
                 tau=dc.tau,
                 generator=stream_generator(ctx.cfg.seed, "data"),
+                **design_arguments(ctx),
             )
         arrays = dataset.arrays() if dataset is not None else {}
         if ctx.run is not None:
             ctx.run.write_npz("dataset.npz", **arrays)
-    return DataResult(dataset=dataset, arrays=arrays)
+    design = design_record(ctx, dataset)
+    return DataResult(dataset=dataset, arrays=arrays, design=design)
+
+
+def design_arguments(ctx: StageContext) -> dict[str, Any]:
+    """The extra arguments of the designed sources (SPEC §14): ``gp.hyperparameters`` where fixed, the
+    ``data.design`` options with the ``gp`` section's fitting options for the pilot fit and refits, the seed and
+    the progress bars. Empty for the other sources (``uniform`` etc. are called exactly as before)."""
+    cfg = ctx.cfg
+    if cfg.data.source not in DESIGNED_SOURCES:
+        return {}
+    unknown = [i for i in range(1, ctx.system.h + 1) if ctx.system.unknown[i - 1]]
+    fixed = {i: hp for i in unknown if (hp := fixed_hyperparameters(cfg, i)) is not None}
+    d = cfg.data.design
+    settings = DesignSettings(
+        pilot=d.pilot,
+        batches=d.batches,
+        candidates=d.candidates,
+        face_points=d.face_points,
+        edge_points=d.edge_points,
+        ascent_steps=d.ascent_steps,
+        top_k=d.top_k,
+        lr=d.lr,
+        restarts=cfg.gp.restarts,
+        max_iter=cfg.gp.max_iter,
+        learn_noise=cfg.gp.learn_noise,
+    )
+    if cfg.data.source == "greedy_variance":
+        how = ", ".join(
+            f"f_{i}: {'fixed hyperparameters' if i in fixed else 'pilot fit + refits'}" for i in unknown
+        )
+        ctx.log(f"data: greedy maximum-variance design ({how})")
+    return {
+        "hyperparameters": fixed,
+        "design": settings,
+        "seed": int(stream_generator(cfg.seed, "gp").initial_seed() % (2**31)),
+        "progress": ctx.progress,
+    }
+
+
+def design_record(ctx: StageContext, dataset: DriftDataset | None) -> dict[str, Any] | None:
+    """``metrics.json["data_design"]`` for a designed source: per subsystem the design's record with its wall
+    times moved to ``timings_s`` (``data_design_f<i>``), so that the metrics stay reproducible; and the actual
+    ``N`` (a grid may hold fewer than ``data.samples`` points). ``None`` for the other sources."""
+    if dataset is None or dataset.source not in DESIGNED_SOURCES:
+        return None
+    out: dict[str, Any] = {"source": dataset.source, "subsystems": {}}
+    for key, info in dataset.meta.get("design", {}).items():
+        info = dict(info)
+        for t in ("duration_s", "design_s", "fit_s"):
+            if t in info:
+                ctx.timings[f"data_design_f{key}{'' if t == 'duration_s' else '_' + t[:-2]}"] = round(
+                    float(info.pop(t)), 4
+                )
+        info["N"] = dataset[int(key)].size
+        out["subsystems"][key] = info
+        ctx.log(f"data: f_{key}: {info.get('method', dataset.source)} design, N = {info['N']}")
+    return out

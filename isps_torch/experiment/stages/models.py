@@ -11,6 +11,7 @@ from __future__ import annotations
 from typing import Any
 
 from ...gp import DriftGP, GPHyperparameters, fit_gp
+from ..config import ConfigError
 from .common import StageContext, stream_generator
 from .results import DataResult, ModelsResult
 
@@ -35,17 +36,37 @@ def fit_subsystem(ctx: StageContext, i: int, data: DataResult) -> DriftGP:
         f"GP f_{i}: {'fixed hyperparameters' if hp else f'fitting ({cfg.gp.restarts} restarts)'}, "
         f"N = {sub.size}"
     )
-    return fit_gp(
-        sub.inputs,
-        sub.targets,
-        hyperparameters=hp,
-        noise_std=max(cfg.data.noise_std, 1e-6),
-        learn_noise=cfg.gp.learn_noise,
-        restarts=cfg.gp.restarts,
-        max_iter=cfg.gp.max_iter,
-        seed=int(stream_generator(cfg.seed, "gp").initial_seed() % (2**31)) + i,
-        progress=ctx.progress,
-    )
+    options = {
+        "noise_std": max(cfg.data.noise_std, 1e-6),
+        "learn_noise": cfg.gp.learn_noise,
+        "restarts": cfg.gp.restarts,
+        "max_iter": cfg.gp.max_iter,
+        "seed": int(stream_generator(cfg.seed, "gp").initial_seed() % (2**31)) + i,
+        "progress": ctx.progress,
+    }
+    if cfg.gp.kind == "multitask":
+        return _fit_multitask(ctx, i, sub, hp, options)
+    return fit_gp(sub.inputs, sub.targets, hyperparameters=hp, **options)
+
+
+def _fit_multitask(ctx: StageContext, i: int, sub, hp: GPHyperparameters | None, options: dict):
+    """``gp.kind: multitask``: the ICM GP (:mod:`isps_torch.gp.multitask`); for ``n = 1`` the independent GP,
+    with a note in the log (both kinds are the same model then). Fixed ``gp.hyperparameters.<i>`` become
+    ``B = diag(sigma_k^2)`` with their (shared) lengthscales."""
+    from ...gp.multitask import MultitaskHyperparameters, fit_multitask_gp
+
+    n = sub.targets.shape[-1]
+    if n == 1:
+        ctx.log(f"note: GP f_{i}: gp.kind = multitask with n = 1 output is the independent GP; fitting that")
+        return fit_gp(sub.inputs, sub.targets, hyperparameters=hp, **options)
+    mt = None
+    if hp is not None:
+        try:
+            mt = MultitaskHyperparameters.from_independent(hp)
+        except ValueError as exc:
+            raise ConfigError(f"gp.hyperparameters.{i} with gp.kind = multitask: {exc}") from exc
+    ctx.log(f"GP f_{i}: multitask (ICM), task rank {ctx.cfg.gp.task_rank or n} of n = {n}")
+    return fit_multitask_gp(sub.inputs, sub.targets, task_rank=ctx.cfg.gp.task_rank, hyperparameters=mt, **options)
 
 
 def fit_models(ctx: StageContext, data: DataResult) -> ModelsResult:
@@ -77,6 +98,10 @@ def fit_models(ctx: StageContext, data: DataResult) -> ModelsResult:
             drift_models.append(gp.posterior)  # on the CPU for the bounds; moved with the controller
             kinds.append("gp")
             fit_info[str(i)] = _fit_record(ctx, i, gp)
+            if cfg.gp.kind == "multitask" and system.n == 1 and fit_info[str(i)] is not None:
+                fit_info[str(i)]["note"] = (
+                    "gp.kind = multitask with n = 1 output: the same model as the independent GP, which was fitted"
+                )
     result = ModelsResult(
         drift_models=tuple(drift_models), gps=gps, kinds=tuple(kinds), fit_info=fit_info, roundoff=roundoff
     )

@@ -33,6 +33,8 @@ class DataResult:
 
     dataset: DriftDataset | None
     arrays: Mapping[str, Any]
+    #: designed sources (SPEC §14): ``metrics.json["data_design"]`` (per subsystem the design and its ``N``)
+    design: Mapping[str, Any] | None = None
 
 
 @dataclass(frozen=True)

@@ -39,10 +39,15 @@ def simulate(ctx: StageContext, control: ControlResult, certified: CertifyResult
         f"dt = {sc.dt}"
     )
     with ctx.timed("simulation"):
-        outcomes = integrate_pairs(
-            sc, ctx.system, controller, drawn.pairs, drawn.v_hat,
-            record=drawn.n_config, device=ctx.device, progress=ctx.progress,
-        )  # fmt: skip
+        if sc.workers > 1 and len(drawn.pairs) > 1:  # SPEC §15: shards on sc.workers workers, gathered
+            from ..shards import integrate_sharded
+
+            outcomes = integrate_sharded(ctx, drawn, workers=sc.workers, backend=sc.backend, address=sc.address)
+        else:
+            outcomes = integrate_pairs(
+                sc, ctx.system, controller, drawn.pairs, drawn.v_hat,
+                record=drawn.n_config, device=ctx.device, progress=ctx.progress,
+            )  # fmt: skip
     with ctx.timed("falsify"):
         fals = falsify(ctx.cfg.sim, certified.certificate, drawn, outcomes)
         write_closeness(ctx, drawn, outcomes, fals)

@@ -75,6 +75,17 @@ def check_against_system(cfg: ExperimentConfig, system: StrictFeedbackSystem) ->
             )
         if len(hp.lengthscales) != n or any(len(row) != i * n for row in hp.lengthscales):
             errors.append(f"gp.hyperparameters.{i}.lengthscales: expected {n} rows of i*n = {i * n} values")
+    if cfg.gp.kind == "multitask":
+        if cfg.gp.task_rank is not None and cfg.gp.task_rank > n:
+            errors.append(
+                f"gp.task_rank: must be between 1 and n = {n} (the outputs of each f_i), got {cfg.gp.task_rank}"
+            )
+        for i, hp in cfg.gp.hyperparameters.items():
+            if n > 1 and len({tuple(row) for row in hp.lengthscales}) > 1:
+                errors.append(
+                    f"gp.hyperparameters.{i}.lengthscales: gp.kind = multitask shares one kernel between the "
+                    "outputs: give the same lengthscales in every row"
+                )
     if cfg.model == "gp" and not any(system.unknown):
         errors.append("model: 'gp' but the system has no unknown drift (use model: exact)")
     try:

@@ -1,0 +1,361 @@
+"""Worker processes for sweeps and pair shards (SPEC §15; issue 13): a local pool and a Ray pool.
+
+Both run *tasks* (plain dicts: ``kind`` ``"run"`` for a sweep run, ``"shard"`` for a shard of one run's pairs)
+through :func:`dispatch` and hand each result (a dict) to a callback as it arrives, so that a caller can stream
+results and never holds more than it keeps.
+
+* :class:`LocalPool`: ``workers`` processes started with :mod:`subprocess` (never :mod:`multiprocessing`, so the
+  caller's ``__main__`` is not re-imported), each importing the package once and reused for many tasks, torch
+  threads pinned. Deaths are seen through the exit status and the closed socket: a worker killed by SIGKILL
+  fails its own task only (the result says which signal), and is replaced for the tasks still to run.
+* :class:`RayPool`: one Ray task per task (``max_retries=0``: a killed task is reported, not retried) on
+  ``ray.init(address=...)`` or a local cluster of ``workers x threads`` CPUs; a Ray that the caller already
+  initialized is used and left running.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import multiprocessing.connection as mpc
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from collections import deque
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from .config import ConfigError
+
+__all__ = ["BackendError", "LocalPool", "RayPool", "cores", "dispatch", "describe_exit", "import_ray"]
+
+
+class BackendError(ConfigError):
+    """A backend that cannot be used (Ray missing, a cluster out of reach, bad workers): nothing has run."""
+
+
+def dispatch(task: Mapping[str, Any]) -> dict:
+    """Run one task in this process: a sweep run (``kind == "run"``) or a shard of pairs (``"shard"``)."""
+    if task.get("kind") == "shard":
+        from .shards import execute_shard
+
+        return execute_shard(task)
+    from .sweep import execute_task
+
+    return execute_task(task)
+
+
+def make_pool(backend: str, workers: int | None, threads: int, *, address: str | None = None, log_dir: Path):
+    """A :class:`LocalPool` or :class:`RayPool`."""
+    if backend == "local":
+        return LocalPool(workers or 1, threads, log_dir)
+    if backend == "ray":
+        return RayPool(workers, threads, address)
+    raise BackendError(f"backend must be 'local' or 'ray', got {backend!r}")
+
+
+def describe_exit(code: int | None) -> str:
+    if code is None:
+        return "worker process vanished"
+    if code < 0:
+        try:
+            name = signal.Signals(-code).name
+        except ValueError:
+            name = f"signal {-code}"
+        return f"worker process killed by {name} (exit code {code}): its task did not finish"
+    return f"worker process exited with code {code} before its task finished"
+
+
+def worker_entry() -> None:  # pragma: no cover - runs in a child process
+    """A local worker (``python -c ... FD THREADS``): pin the threads, run tasks until told to stop.
+
+    Tasks come and results go over the socket ``FD`` (pickled, :class:`multiprocessing.connection.Connection`).
+    The worker is started with ``subprocess``, not ``multiprocessing``, so that the caller's ``__main__`` is
+    never re-imported (a script without an ``if __name__ == "__main__"`` guard would otherwise sweep again).
+    """
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the sweep process handles Ctrl-C and stops its workers
+    fd, threads = int(sys.argv[1]), int(sys.argv[2])
+    conn = mpc.Connection(fd)
+    import torch
+
+    torch.set_num_threads(threads)
+    with contextlib.suppress(RuntimeError):
+        torch.set_num_interop_threads(1)
+    conn.send({"ready": os.getpid()})
+    while True:
+        try:
+            task = conn.recv()
+        except (EOFError, OSError):
+            return
+        if task is None:
+            return
+        conn.send(dispatch(task))
+
+
+@dataclass
+class _Worker:
+    proc: subprocess.Popen
+    conn: Any
+    log_path: Path
+    task: dict | None = None
+    started: float = 0.0
+
+    @property
+    def pid(self) -> int:
+        return self.proc.pid
+
+
+class LocalPool:
+    """``workers`` worker processes, each reused for many tasks, replaced when one dies.
+
+    Process deaths are seen through the exit status (``Popen.poll``) and the closed socket, so a worker killed
+    by SIGKILL fails exactly its own run.
+    """
+
+    name = "local"
+
+    def __init__(self, workers: int, threads: int, log_dir: Path) -> None:
+        self.workers, self.threads, self.log_dir = workers, threads, log_dir
+        self._pool: list[_Worker] = []
+        self._spawned = 0
+
+    def _spawn(self) -> _Worker:
+        parent, child = socket.socketpair()
+        env = dict(os.environ)
+        env.update(
+            {k: str(self.threads) for k in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS")}
+        )
+        self.log_dir.mkdir(parents=True, exist_ok=True)
+        self._spawned += 1
+        log_path = self.log_dir / f"worker-{self._spawned}.log"
+        code = "from isps_torch.experiment._workers import worker_entry; worker_entry()"
+        with open(log_path, "ab") as log_fh:
+            proc = subprocess.Popen(
+                [sys.executable, "-c", code, str(child.fileno()), str(self.threads)],
+                pass_fds=(child.fileno(),),
+                env=env,
+                stdin=subprocess.DEVNULL,
+                stdout=log_fh,
+                stderr=log_fh,
+            )
+        child.close()
+        w = _Worker(proc=proc, conn=mpc.Connection(parent.detach()), log_path=log_path)
+        self._pool.append(w)
+        return w
+
+    def _dead(self, w: _Worker) -> dict:
+        w.proc.wait()
+        self._pool.remove(w)
+        with contextlib.suppress(Exception):
+            w.conn.close()
+        return {
+            "status": "failed",
+            "error": f"{describe_exit(w.proc.returncode)} (worker log: {w.log_path})",
+            "pid": w.pid,
+            "wall_s": round(time.perf_counter() - w.started, 4),
+            "killed": True,
+        }
+
+    def run(self, tasks: Sequence[dict], on_start: Callable, on_done: Callable) -> None:
+        pending = deque(tasks)
+        try:
+            while pending or any(w.task is not None for w in self._pool):
+                for w in [w for w in self._pool if w.task is None and w.proc.poll() is not None]:
+                    self._pool.remove(w)  # an idle worker that died: drop it
+                while pending:
+                    idle = [w for w in self._pool if w.task is None]
+                    if idle:
+                        w = idle[0]
+                    elif len(self._pool) < self.workers:
+                        w = self._spawn()
+                    else:
+                        break
+                    task = pending.popleft()
+                    try:
+                        w.conn.send(task)
+                    except OSError:
+                        self._pool.remove(w)
+                        pending.appendleft(task)
+                        continue
+                    w.task, w.started = task, time.perf_counter()
+                    on_start(task, w.pid)
+                busy = [w for w in self._pool if w.task is not None]
+                if not busy:
+                    continue
+                mpc.wait([w.conn for w in busy], timeout=1.0)
+                for w in busy:
+                    result: Any = None
+                    eof = False
+                    try:
+                        while w.conn.poll():
+                            msg = w.conn.recv()
+                            if "ready" not in msg:
+                                result = msg
+                                break
+                    except (EOFError, OSError):
+                        eof = True  # the worker's end closed: it died
+                    if result is not None:
+                        task, w.task = w.task, None
+                        on_done(task, result)
+                    elif eof or w.proc.poll() is not None:
+                        task = w.task
+                        res = self._dead(w)
+                        w.task = None
+                        on_done(task, res)
+        finally:
+            self.close()
+
+    def close(self) -> None:
+        for w in self._pool:
+            with contextlib.suppress(Exception):
+                if w.task is None:
+                    w.conn.send(None)
+                else:
+                    w.proc.terminate()  # interrupted mid-run: its run folder stays incomplete
+        # an idle worker holds nothing: give it a moment to exit, then kill it (torch's teardown is slow)
+        deadline = time.monotonic() + 2.0
+        for w in self._pool:
+            try:
+                w.proc.wait(timeout=max(0.1, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                w.proc.kill()
+                w.proc.wait()
+            with contextlib.suppress(Exception):
+                w.conn.close()
+        self._pool.clear()
+
+
+RAY_MISSING = (
+    'the ray backend needs Ray, an optional extra: pip install -e ".[ray]" (or pip install "ray>=2.9")'
+)
+
+
+def import_ray():
+    try:
+        import ray
+    except ImportError:
+        raise BackendError(RAY_MISSING) from None
+    return ray
+
+
+def _ray_execute(task: dict) -> dict:  # pragma: no cover - runs in a Ray worker
+    return dispatch(task)
+
+
+class RayPool:
+    """One Ray task per run (``max_retries=0``) on ``ray.init(address=...)`` or a local cluster."""
+
+    name = "ray"
+
+    def __init__(self, workers: int | None, threads: int, address: str | None) -> None:
+        self.ray = import_ray()
+        self.workers, self.threads, self.address = workers, threads, address
+        self._started_here = False
+
+    def _init(self) -> None:
+        ray = self.ray
+        if ray.is_initialized():
+            return  # e.g. a test module or a notebook that started its own cluster
+        import logging
+
+        kwargs: dict[str, Any] = {"include_dashboard": False, "logging_level": logging.WARNING}
+        if self.address:
+            kwargs["address"] = self.address
+        else:
+            kwargs["num_cpus"] = (self.workers or cores()) * self.threads
+        try:
+            ray.init(**kwargs)
+        except Exception as exc:  # noqa: BLE001 - a cluster that cannot be reached: a bad --address
+            where = f"at {self.address!r}" if self.address else "(local cluster)"
+            raise BackendError(
+                f"cannot start or reach a Ray cluster {where}: {type(exc).__name__}: {exc}"
+            ) from None
+        self._started_here = True
+
+    def run(self, tasks: Sequence[dict], on_start: Callable, on_done: Callable) -> None:
+        ray = self.ray
+        self._init()
+        remote = ray.remote(_ray_execute).options(num_cpus=self.threads, max_retries=0)
+        pending = deque(tasks)
+        inflight: dict[Any, tuple[dict, float]] = {}
+        limit = self.workers or len(tasks) or 1
+        try:
+            while pending or inflight:
+                while pending and len(inflight) < limit:
+                    task = pending.popleft()
+                    inflight[remote.remote(task)] = (task, time.perf_counter())
+                    on_start(task, None)
+                ready, _ = ray.wait(list(inflight), num_returns=1, timeout=5.0)
+                for ref in ready:
+                    task, t0 = inflight.pop(ref)
+                    try:
+                        result = ray.get(ref)
+                    except ray.exceptions.WorkerCrashedError as exc:
+                        result = {
+                            "status": "failed",
+                            "killed": True,
+                            "error": f"Ray worker died (killed?): {first_line(exc)}",
+                        }
+                    except ray.exceptions.RayError as exc:
+                        result = {
+                            "status": "failed",
+                            "error": f"Ray task failed: {type(exc).__name__}: {first_line(exc)}",
+                        }
+                    result.setdefault("wall_s", round(time.perf_counter() - t0, 4))
+                    on_done(task, result)
+        except BaseException:
+            for ref in inflight:
+                with contextlib.suppress(Exception):
+                    ray.cancel(ref, force=True)
+            raise
+        finally:
+            if self._started_here:
+                ray.shutdown()
+
+    def close(self) -> None:
+        pass
+
+
+def first_line(exc: BaseException) -> str:
+    lines = [ln for ln in str(exc).strip().splitlines() if ln.strip()]
+    return lines[-1] if lines else type(exc).__name__
+
+
+def cores() -> int:
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not Linux
+        return os.cpu_count() or 1
+
+
+# ------------------------------------------------------------------------------------------------ CLI
+def add_shard_arguments(parser) -> None:
+    """``--workers``, ``--backend``, ``--address`` of ``isps-torch run`` / ``simulate`` (sharded pairs)."""
+    parser.add_argument(
+        "--workers",
+        type=int,
+        default=None,
+        help="simulate the pairs in shards on N workers (sets sim.workers; 1: in this process)",
+    )
+    parser.add_argument(
+        "--backend", choices=("local", "ray"), default=None, help="where the shards run (sets sim.backend)"
+    )
+    parser.add_argument("--address", default=None, help="Ray cluster address for --backend ray (sim.address)")
+
+
+def shard_overrides(args) -> list[str]:
+    """The ``--set`` overrides that ``--workers/--backend/--address`` stand for."""
+    import json
+
+    out = []
+    if getattr(args, "workers", None) is not None:
+        out.append(f"sim.workers={args.workers}")
+    if getattr(args, "backend", None) is not None:
+        out.append(f"sim.backend={args.backend}")
+    if getattr(args, "address", None) is not None:
+        out.append(f"sim.address={json.dumps(args.address)}")
+    return out

@@ -1,0 +1,287 @@
+"""Sharded pairs: one run's pairs simulated in parallel shards (SPEC §15; issue 13).
+
+``sim.workers: N`` (``isps-torch run --workers N``) splits step (b) of the simulate stage
+(:func:`~isps_torch.experiment.stages.simulate.integrate_pairs`) over ``N`` workers, after the data, the GPs, the
+bounds, the controller and the certificate were computed once:
+
+1. the pairs are all drawn before sharding (step (a), :func:`~isps_torch.experiment.stages.simulate.draw_pairs`),
+   then cut into consecutive shards (:func:`shard_bounds`: at least ``N``, each at most
+   :data:`MAX_SHARD_PAIRS` pairs, so that a worker's memory is bounded by the shard, not by the run);
+2. each worker rebuilds the plant and the controller from the run's persisted stage state
+   (``config.yaml``, ``model/gp_f<i>.pt``, ``stages/*.json`` through
+   :func:`~isps_torch.experiment.reuse.load_stages`: nothing is refitted or re-estimated), once per worker,
+   and integrates its shards with the same ``integrate_pairs``;
+3. the parent streams the shards' results into preallocated arrays as they arrive (no list of every shard's
+   trajectories), in pair order, into the :class:`~isps_torch.experiment.stages.results.PairOutcomes` the
+   unsharded run would have made (``simulation`` is ``None``).
+
+Gathered results equal the unsharded run's: the same pairs, identical statuses, exit steps and violation
+counts, and closeness equal to round-off (the closed loop is batched, so a pair's arithmetic does not depend on
+its neighbours; a different batch size can only change the order of BLAS reductions, ~1e-16 relative).
+
+Backends: ``sim.backend: local`` (processes of :class:`~isps_torch.experiment._workers.LocalPool`) or ``ray``
+(``sim.address``, or a local cluster). A shard whose worker fails or is killed fails the run with an error
+naming the shard (the run folder is marked failed, never finalized with missing pairs).
+
+Fault-injection hook for tests: ``ISPS_TORCH_SHARD_FAULT="INDEX:kill|raise[,...]"``.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import signal
+import time
+import traceback
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from ._workers import BackendError, cores, make_pool
+from .stages.common import STAGES_DIR, StageContext
+from .stages.results import DrawnPairs, PairOutcomes
+
+__all__ = ["MAX_SHARD_PAIRS", "ShardError", "execute_shard", "integrate_sharded", "shard_bounds"]
+
+#: The most pairs in one shard (bounds a worker's memory: its closeness is ``(T, shard)`` float64).
+MAX_SHARD_PAIRS = 2500
+SHARD_FAULT_ENV = "ISPS_TORCH_SHARD_FAULT"
+#: The stage records a worker needs to rebuild the controller.
+_RECORDS = ("models", "bounds", "control", "certify")
+_PER_PAIR = ("d0", "dv_inf", "status", "status_a", "status_b", "exit_step", "nonfinite_step")
+
+
+class ShardError(RuntimeError):
+    """A shard failed or its worker was killed: the run fails (the message names the shard and the cause)."""
+
+
+def shard_bounds(num_pairs: int, workers: int, *, max_pairs: int = MAX_SHARD_PAIRS) -> list[tuple[int, int]]:
+    """Consecutive ``[start, stop)`` shards of ``range(num_pairs)``: a multiple of ``workers`` (as long as there
+    are pairs), each of at most ``max_pairs`` pairs, sizes differing by at most one.
+
+    Example:
+        >>> shard_bounds(10, 2, max_pairs=3)
+        [(0, 2), (2, 5), (5, 7), (7, 10)]
+    """
+    if num_pairs <= 0:
+        return []
+    if workers < 1 or max_pairs < 1:
+        raise ValueError(f"workers and max_pairs must be >= 1, got {workers}, {max_pairs}")
+    count = max(workers, math.ceil(num_pairs / max_pairs))
+    count = min(num_pairs, math.ceil(count / workers) * workers)
+    edges = [k * num_pairs // count for k in range(count + 1)]
+    return [(edges[k], edges[k + 1]) for k in range(count)]
+
+
+def _faults() -> dict[int, str]:
+    raw = os.environ.get(SHARD_FAULT_ENV, "").strip()
+    out = {}
+    for item in filter(None, (s.strip() for s in raw.split(","))):
+        idx, _, mode = item.partition(":")
+        if not idx.isdigit() or mode not in ("kill", "raise"):
+            raise BackendError(f"{SHARD_FAULT_ENV}: expected INDEX:kill|raise, got {item!r}")
+        out[int(idx)] = mode
+    return out
+
+
+# ------------------------------------------------------------------------------------------------ parent
+def integrate_sharded(
+    ctx: StageContext,
+    drawn: DrawnPairs,
+    *,
+    workers: int,
+    backend: str = "local",
+    address: str | None = None,
+) -> PairOutcomes:
+    """Step (b) of the simulate stage over shards on ``workers`` workers, gathered in pair order.
+
+    Args:
+        ctx: the run's context; its run folder must hold the stage records (``stages/models.json``,
+            ``bounds.json``, ``control.json``, ``certify.json``) and the models, from which every worker
+            rebuilds the controller.
+        drawn: every pair of the run (step (a)); ``drawn.n_config`` leading pairs have their states recorded.
+        workers: parallel workers (``sim.workers``); each pins ``cfg.threads`` (default 1) torch threads.
+        backend: ``"local"`` processes or ``"ray"``. address: the Ray cluster (``None``: a local one).
+
+    Returns:
+        The :class:`PairOutcomes` of all pairs (``simulation`` is ``None``).
+
+    Raises:
+        ShardError: a shard failed or was killed. BackendError: Ray missing or out of reach.
+    """
+    if ctx.run is None:
+        raise ShardError(
+            "sharded pairs (sim.workers > 1) need the run folder: the workers rebuild the controller from it"
+        )
+    run_dir = Path(ctx.run.root)
+    missing = [r for r in _RECORDS if not (run_dir / STAGES_DIR / f"{r}.json").is_file()]
+    if missing:
+        raise ShardError(f"{run_dir}: no stage record(s) {missing} for the shard workers to load")
+    pairs, P = drawn.pairs, len(drawn.pairs)
+    bounds = shard_bounds(P, workers)
+    threads = ctx.cfg.threads or 1
+    if backend == "local" and workers * threads > cores():
+        ctx.log(
+            f"warning: sim.workers {workers} x threads {threads} exceeds the {cores()} cores of this machine: "
+            "the shards compete for them"
+        )
+    ctx.log(
+        f"simulating {P} pairs in {len(bounds)} shards on {workers} {backend} workers "
+        f"(each rebuilds the controller from {run_dir.name}/{STAGES_DIR})"
+    )
+    faults = _faults()
+    sim_section = ctx.cfg.sim.model_dump(mode="json")
+    tasks = []
+    for k, (a, b) in enumerate(bounds):
+        sub = pairs.subset(slice(a, b))
+        tasks.append(
+            {
+                "kind": "shard",
+                "index": k,
+                "run_dir": str(run_dir),
+                "start": a,
+                "stop": b,
+                "x": sub.x.detach().cpu().numpy(),
+                "x_prime": sub.x_prime.detach().cpu().numpy(),
+                "v_hat": sub.v_hat.detach().cpu().numpy(),
+                "v_hat_prime": sub.v_hat_prime.detach().cpu().numpy(),
+                "record": [i - a for i in range(drawn.n_config) if a <= i < b],
+                "sim": sim_section,
+                "device": str(ctx.device),
+                "threads": threads,
+                "fault": faults.get(k),
+            }
+        )
+    gather = _Gather(P, drawn.n_config)
+    bar = None
+    if ctx.progress:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=P, unit="pair", desc=f"pairs ({workers} workers)", leave=False)
+
+    def on_done(task: dict, result: dict) -> None:
+        if result.get("status") != "complete":
+            raise ShardError(
+                f"shard {task['index']} (pairs {task['start']}..{task['stop'] - 1}) failed: "
+                f"{result.get('error') or 'no result'}"
+            )
+        gather.add(task, result)
+        if bar is not None:
+            bar.update(task["stop"] - task["start"])
+
+    pool = make_pool(backend, workers, threads, address=address, log_dir=run_dir / "logs")
+    try:
+        pool.run(tasks, lambda task, pid: None, on_done)
+    finally:
+        if bar is not None:
+            bar.close()
+    return gather.outcomes()
+
+
+class _Gather:
+    """The shards' results copied, as they arrive, into arrays for all ``P`` pairs (pair order)."""
+
+    def __init__(self, num_pairs: int, n_config: int) -> None:
+        self.P, self.K = num_pairs, n_config
+        self.arrays: dict[str, np.ndarray] | None = None
+        self.seen: list[tuple[int, int]] = []
+
+    def add(self, task: Mapping[str, Any], r: Mapping[str, Any]) -> None:
+        a, b = task["start"], task["stop"]
+        if self.arrays is None:
+            T, states = len(r["t"]), np.asarray(r["states"])
+            self.t, self.state_t, self.steps = np.array(r["t"]), np.array(r["state_t"]), int(r["steps"])
+            self.arrays = {"closeness": np.empty((T, self.P), dtype=np.asarray(r["closeness"]).dtype)}
+            for k in _PER_PAIR:
+                self.arrays[k] = np.empty(self.P, dtype=np.asarray(r[k]).dtype)
+            self.states = np.full((states.shape[0], self.K, 2, states.shape[-1]), np.nan, dtype=states.dtype)
+        elif int(r["steps"]) != self.steps or not np.array_equal(np.asarray(r["t"]), self.t):
+            raise ShardError(f"shard {task['index']}: a different time grid than the other shards")
+        self.arrays["closeness"][:, a:b] = r["closeness"]
+        for k in _PER_PAIR:
+            self.arrays[k][a:b] = r[k]
+        rec = [a + i for i in task["record"]]
+        if rec:
+            self.states[:, rec] = r["states"]
+        self.seen.append((a, b))
+
+    def outcomes(self) -> PairOutcomes:
+        covered = sorted(self.seen)
+        if self.arrays is None or sum(b - a for a, b in covered) != self.P:
+            raise ShardError(f"the shards cover {sum(b - a for a, b in covered)} of the {self.P} pairs")
+        t = {k: torch.from_numpy(v) for k, v in self.arrays.items()}
+        return PairOutcomes(
+            t=torch.from_numpy(self.t),
+            steps=self.steps,
+            state_t=torch.from_numpy(self.state_t),
+            states=torch.from_numpy(self.states),
+            simulation=None,
+            **t,
+        )
+
+
+# ------------------------------------------------------------------------------------------------ worker
+_LOADED: dict[tuple[str, str], tuple[Any, Any]] = {}
+
+
+def _load(run_dir: str, device: str):
+    """The plant and the controller of ``run_dir``, rebuilt from its stage records once per worker process."""
+    key = (run_dir, device)
+    if key not in _LOADED:
+        from .reuse import load_config_of, load_stages
+        from .stages import build_system
+
+        _LOADED.clear()  # one run at a time: a long-lived worker never accumulates controllers
+        cfg = load_config_of(Path(run_dir))
+        system = build_system(cfg)
+        ctx = StageContext(cfg=cfg, system=system, log=lambda msg: None, progress=False)
+        stages = load_stages(ctx, Path(run_dir))
+        _LOADED[key] = (system, stages.control.controller.to(torch.device(device)))
+    return _LOADED[key]
+
+
+def execute_shard(task: Mapping[str, Any]) -> dict:
+    """Integrate one shard in this process (a local or Ray worker); never raises on a failed shard.
+
+    Returns ``{"status": "complete", "t", "closeness", "d0", ..., "states", "steps", "wall_s"}`` as numpy
+    arrays, or ``{"status": "failed", "error", "traceback"}``.
+    """
+    from ..sim.pairs import PairSet
+    from .config import SimConfig
+    from .stages.simulate import integrate_pairs, v_hat_function
+
+    t0 = time.perf_counter()
+    try:
+        if task.get("fault") == "kill":
+            os.kill(os.getpid(), signal.SIGKILL)
+        if task.get("fault") == "raise":
+            raise RuntimeError(f"injected failure ({SHARD_FAULT_ENV})")
+        torch.set_num_threads(int(task["threads"]))
+        device = torch.device(task["device"])
+        system, controller = _load(task["run_dir"], task["device"])
+        sc = SimConfig.model_validate(task["sim"])
+        v_fn, _ = v_hat_function(sc, device)
+        x = torch.tensor(np.asarray(task["x"]))
+        pairs = PairSet(
+            x=x,
+            x_prime=torch.tensor(np.asarray(task["x_prime"])),
+            v_hat=torch.tensor(np.asarray(task["v_hat"])),
+            v_hat_prime=torch.tensor(np.asarray(task["v_hat_prime"])),
+            family=torch.zeros(x.shape[0], dtype=torch.int64),
+        )
+        out = integrate_pairs(
+            sc, system, controller, pairs, v_fn, record=list(task["record"]), device=device, progress=False
+        )
+        result = {k: getattr(out, k).numpy() for k in ("t", "closeness", "state_t", "states", *_PER_PAIR)}
+        result.update(status="complete", steps=int(out.steps), pid=os.getpid())
+    except Exception as exc:  # noqa: BLE001 - reported to the parent, which fails the run
+        result = {
+            "status": "failed",
+            "error": f"{type(exc).__name__}: {exc}",
+            "traceback": traceback.format_exc(),
+        }
+    result["wall_s"] = round(time.perf_counter() - t0, 4)
+    return result
