@@ -6,6 +6,11 @@ repo_name: isps_torch
 docs_dir: docs
 site_dir: site
 strict: true
+# the build's own code, not pages
+exclude_docs: |
+  hooks/
+  scripts/
+  __pycache__/
 
 nav:
   - Home: index.md

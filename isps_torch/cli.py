@@ -59,6 +59,22 @@ def _build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _region_line(r: dict) -> str:
+    """One line for the certified invariant region (SPEC §13) and its falsification counts."""
+    if not r["certified"]:
+        return f"region: NONE ({r['why_none']})"
+    bound = "n/a" if r["r_X_bound"] is None else f"{r['r_X_bound']:.4g}"
+    vf = r["volume_fraction"]
+    counts = (
+        f"{r['pairs']} region pairs: {r['exits']} exits, {r['nonfinite']} non-finite, "
+        f"{r['absolute_violations']} absolute- and {r['corrected_violations']} corrected-bound violations"
+    )
+    return (
+        f"region: radius = {r['radius']:.4g}, r_inf = {r['r_inf']:.4g}, r_X >= {bound} (sampled "
+        f"{r['r_X_sampled']:.4g}), volume fraction [{vf[0]:.3g}, {vf[1]:.3g}]; {counts}"
+    )
+
+
 def _summary(metrics: dict, run_dir: Path) -> str:
     v = metrics["violations"]
     mc = metrics["mc_probability"]
@@ -86,6 +102,8 @@ def _summary(metrics: dict, run_dir: Path) -> str:
     )
     if metrics.get("final_closeness_max") is not None:
         lines.append(f"final closeness (max over ok pairs): {metrics['final_closeness_max']:.3e}")
+    if metrics.get("region") is not None:
+        lines.append(_region_line(metrics["region"]))
     lines.append(f"run folder: {run_dir}")
     return "\n".join(lines)
 
@@ -119,6 +137,7 @@ def main(argv: list[str] | None = None) -> int:
     from .experiment.run_folder import RunFolderError
     from .gp import ModelFittingError
     from .gp.drift import GPFileError
+    from .region import RegionError
     from .systems import SystemFactoryError
 
     try:
@@ -137,7 +156,7 @@ def main(argv: list[str] | None = None) -> int:
     except (ConfigError, SystemFactoryError, RunFolderError, GPFileError) as exc:
         print(f"isps-torch: error: {exc}", file=sys.stderr)
         return 2
-    except (DataError, ModelFittingError, DeterministicBoundError) as exc:
+    except (DataError, ModelFittingError, DeterministicBoundError, RegionError) as exc:
         print(
             f"isps-torch: error: {exc}\n(the run folder, if one was made, is marked failed: no metrics.json)",
             file=sys.stderr,

@@ -236,6 +236,7 @@ class CertifiedRegion:
         volume_samples, volume_confidence: its settings.
         G_min_singular_value: the smallest ``σ_min(G(x))`` found over samples of ``R`` (an estimate).
         lower, upper: the box ``X``.
+        error_bounds, lipschitz: the ``b_i`` and the ``L_{psi_j xi_k}`` table the region was computed from.
         controller: the controller ``φ`` belongs to (not serialised; needed by :meth:`contains` and
             :meth:`sample`; :meth:`with_controller` attaches one to a region read back by :meth:`from_dict`).
     """
@@ -264,6 +265,8 @@ class CertifiedRegion:
     G_min_singular_value: float | None
     lower: tuple[float, ...]
     upper: tuple[float, ...]
+    error_bounds: tuple[float | None, ...] = ()
+    lipschitz: tuple[tuple[float, ...], ...] = ()
     controller: BacksteppingController | None = field(default=None, repr=False, compare=False)
 
     # ------------------------------------------------------------------ views
@@ -384,6 +387,8 @@ class CertifiedRegion:
             "G_min_singular_value": _jf(self.G_min_singular_value),
             "lower": list(self.lower),
             "upper": list(self.upper),
+            "error_bounds": [None if b is None else _jf(b) for b in self.error_bounds],
+            "lipschitz": [[_jf(v) for v in row] for row in self.lipschitz],
         }
 
     @classmethod
@@ -429,6 +434,10 @@ class CertifiedRegion:
             G_min_singular_value=opt("G_min_singular_value"),
             lower=tuple(float(v) for v in data["lower"]),
             upper=tuple(float(v) for v in data["upper"]),
+            error_bounds=tuple(None if b is None else float(b) for b in data.get("error_bounds") or []),
+            lipschitz=tuple(
+                tuple(math.inf if v is None else float(v) for v in row) for row in data.get("lipschitz") or []
+            ),
             controller=controller,
         )
 
@@ -821,6 +830,8 @@ def certified_region(
         volume_confidence=float(volume_confidence),
         lower=tuple(lo.tolist()),
         upper=tuple(hi.tolist()),
+        error_bounds=tuple(None if b is None else float(b) for b in error_bounds),
+        lipschitz=tuple(tuple(float(v) for v in row) for row in _lipschitz_table(lipschitz, h)),
         controller=controller,
     )
     empty = dict(

@@ -55,6 +55,11 @@ SMALL = [
     "controller.lipschitz.ascent_steps=1",
     "sim.pairs=3",
     "sim.save_every=5",
+    "region.face_points=64",
+    "region.descent_steps=2",
+    "region.grid_evaluations=4096",
+    "region.lipschitz_samples=256",
+    "region.volume_samples=1000",
     "output.figures=false",
     "output.tensorboard=false",
 ]

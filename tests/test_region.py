@@ -174,7 +174,7 @@ def test_x_star_is_the_simulated_equilibrium():
     assert reg.certified, reg.why_none
     x0 = torch.tensor([[0.5, -0.4, 0.3], [-0.6, 0.2, -0.1]], dtype=F64)
     sol = ip.odeint_rk4(
-        ctrl.closed_loop(torch.tensor([0.8], dtype=F64)), x0, t_final=40.0, dt=0.01, save_every=None
+        ctrl.closed_loop(torch.tensor([0.8], dtype=F64)), x0, t_final=12.0, dt=0.04, save_every=None
     )
     final = sol.y[-1]
     assert torch.allclose(final, torch.tensor(reg.x_star, dtype=F64).expand(2, -1), atol=1e-9)

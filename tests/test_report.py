@@ -27,4 +27,9 @@ def test_reproduce_writes_a_table_beside_the_paper(tmp_path, monkeypatch):
     manip = text.split("## manipulator")[1]
     row = next(line for line in manip.splitlines() if line.startswith("| c (corrected"))
     assert row.split("|")[3].strip() == "∞"
-    assert len(list((tmp_path / "runs").glob("*/metrics.json"))) == 4
+    # the row set with designed data (SPEC §14), one per case study
+    for system in ("maglev", "manipulator"):
+        assert f"### {system}: designed data (`configs/{system}_design.yaml`" in text
+    design = text.split("### manipulator: designed data")[1]
+    assert "| certified region exists (SPEC §13) |" in design
+    assert len(list((tmp_path / "runs").glob("*/metrics.json"))) == 6

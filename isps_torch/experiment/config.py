@@ -66,10 +66,15 @@ class _Strict(BaseModel):
 class SystemConfig(_Strict):
     """``kind`` (a case study, with ``params``) or ``factory`` (``"file.py:function"``, with ``kwargs``)."""
 
+    #: a case study built in (SPEC §10): ``maglev`` or ``manipulator``
     kind: Literal["maglev", "manipulator"] | None = None
+    #: a user system: ``"path/to/file.py:function"`` returning a StrictFeedbackSystem (relative to the config)
     factory: str | None = None
+    #: parameters of ``kind`` (maglev: mass, gravity, resistance, alpha; manipulator: mass, length, gravity)
     params: dict[str, float] = Field(default_factory=dict)
+    #: keyword arguments of ``factory``
     kwargs: dict[str, Any] = Field(default_factory=dict)
+    #: the box ``X`` (length d each), replacing the system's own
     lower: list[float] | None = None
     upper: list[float] | None = None
 
@@ -100,10 +105,14 @@ class DesignConfig(_Strict):
 
 
 class DataConfig(_Strict):
+    #: where the training data come from (SPEC §4, §14; see the Theory page, data design)
     source: Literal["uniform", "trajectory", "file", "sobol", "grid", "greedy_variance"] = "uniform"
     samples: Int | None = Field(None, ge=1)  # default 200; for a file: every row
+    #: ``rho_f``: the std of the measurement noise ``w`` (and the GP's fixed noise unless gp.learn_noise)
     noise_std: float = Field(0.01, ge=0)
+    #: the ``.npz``/``.csv`` file of ``source: file`` (relative to the config)
     path: str | None = None
+    #: the sampling time of ``source: trajectory`` (finite differences: an O(tau) bias)
     tau: float = Field(1e-3, gt=0)
     design: DesignConfig = Field(default_factory=DesignConfig)
 
@@ -127,9 +136,13 @@ class GPHyperConfig(_Strict):
 
 
 class GPConfig(_Strict):
+    #: fixed hyperparameters per subsystem ``i`` (1-based; no fit for those): the paper's values, for example
     hyperparameters: dict[int, GPHyperConfig] = Field(default_factory=dict)
+    #: L-BFGS-B runs per output (the first from a data-driven point); the best marginal likelihood wins
     restarts: Int = Field(3, ge=1)
+    #: L-BFGS-B iterations per run
     max_iter: Int = Field(200, ge=1)
+    #: fit the noise std per output instead of fixing it to data.noise_std
     learn_noise: bool = False
     #: ``independent``: n independent GPs (batch_shape=[n]); ``multitask``: correlated outputs, the ICM GP
     #: ``B ⊗ k`` with one shared kernel (isps_torch.gp.multitask; for n = 1 the same model, with a note)
@@ -151,7 +164,9 @@ class LipschitzConfig(_Strict):
 
 
 class ControllerConfig(_Strict):
+    #: ``[lambda_1..lambda_h]``, ``auto``, or a list with ``null`` where a gain is to be chosen (Theorem 4.1)
     gains: Literal["auto"] | list[float | None] = "auto"
+    #: automatic gains: each ``lambda_i`` this far above its threshold (so every ``k_i`` is ``2 margin``)
     margin: float = Field(0.5, gt=0)
     lipschitz: LipschitzConfig = Field(default_factory=LipschitzConfig)
     #: how the controller differentiates psi along the nominal drift (all exact; "auto" picks the fastest)
@@ -180,10 +195,15 @@ class RKHSConfig(_Strict):
 
 
 class BoundsConfig(_Strict):
+    #: Monte Carlo states ``M`` (uniform in X, or the grid points of ``grid``)
     samples: Int = Field(100_000, ge=1)
+    #: ``1 - delta`` of the Clopper-Pearson interval (the paper: delta = 1e-10)
     confidence: float = Field(1 - 1e-10, gt=0, lt=1)
+    #: Monte Carlo on a regular grid of about ``samples`` points instead of uniform samples
     grid: bool = False
+    #: a preset ``b_i = ||eta_i|| ||rho_bar_i||``: one value, a list per subsystem, or ``{i: b_i}``
     error_bound: float | list[float | None] | dict[int, float] | None = None
+    #: instead of error_bound: the smallest bounds whose Monte Carlo lower limit reaches this probability
     target_probability: float | None = Field(None, gt=0, lt=1)
     rho_bar: RhoBarConfig = Field(default_factory=RhoBarConfig)
     deterministic: DeterministicConfig | None = None
@@ -211,17 +231,27 @@ class VHatConfig(_Strict):
 
 
 class SimConfig(_Strict):
+    #: the fixed RK4 step
     dt: float = Field(1e-3, gt=0)
+    #: the horizon; ``dt`` must divide it
     t_final: float = Field(5.0, gt=0)
+    #: the external input ``v_hat`` (length n): constant, or a section for a sine around a constant
     v_hat: list[float] | VHatConfig
+    #: explicit pairs ``[[x, x'], ...]`` (each of length d), simulated first
     initial_states: list[list[list[float]]] = Field(default_factory=list)
+    #: sampled pairs, split over ``families``
     pairs: Int = Field(100, ge=1)
+    #: how pairs are sampled: independent, near (x' = x + delta), input-perturbed, and in the region
     families: list[Literal["uniform", "near", "input", "region", "region_near", "region_input"]] = Field(
         default_factory=lambda: ["uniform", "near", "input"]
     )
+    #: ``[low, high]`` of ``||delta||`` of near pairs (log-uniform)
     near_scale: list[float] = Field(default_factory=lambda: [1e-6, 1e-1])
+    #: ``[low, high]`` of ``||Delta||`` of input-perturbed pairs (log-uniform)
     input_scale: list[float] = Field(default_factory=lambda: [1e-3, 1e1])
+    #: keep every ``save_every``-th step in closeness.npz (violations are counted at every step)
     save_every: Int = Field(10, ge=1)
+    #: pairs integrated at once (bounds memory; default: all)
     chunk_size: Int | None = Field(None, ge=1)
     #: sharded pairs (SPEC §15): shards simulated on this many workers (1: in the run's own process)
     workers: Int = Field(1, ge=1)
@@ -261,18 +291,26 @@ class RegionConfig(_Strict):
 
 
 class OutputConfig(_Strict):
+    #: the run folder is ``<dir>/<name>``
     dir: str = "runs"
+    #: write TensorBoard events into ``tb/``
     tensorboard: bool = True
+    #: write ``figures/*.png``
     figures: bool = True
 
 
 class ExperimentConfig(_Strict):
+    #: names the run folder (letters, digits, ``_``, ``-``, ``.``)
     name: str = Field(min_length=1)
+    #: seeds every random stream (data, fits, Monte Carlo, pairs)
     seed: Int = 0
+    #: the torch device of every computation (``cpu``, ``cuda``, ``cuda:1``)
     device: str = "cpu"
+    #: torch intra-op threads (default 1: the closed loop is many small ops)
     threads: Int | None = Field(None, ge=1)
     system: SystemConfig
     data: DataConfig = Field(default_factory=DataConfig)
+    #: ``mu_i``: the GP means, the true drifts (``exact``, a baseline) or zero
     model: Literal["gp", "exact", "zero"] = "gp"
     gp: GPConfig = Field(default_factory=GPConfig)
     controller: ControllerConfig = Field(default_factory=ControllerConfig)

@@ -17,7 +17,7 @@ import torch
 from ..sim import TrajectoryStatus
 from .stages.common import StageContext, json_float
 from .stages.results import StageResults
-from .stages.simulate import status_labels
+from .stages.simulate import recorded_extra, region_mask, status_labels
 
 
 def report(ctx: StageContext, stages: StageResults, *, config_path: str | None = None) -> dict:
@@ -121,7 +121,82 @@ def write_figures(ctx: StageContext, stages: StageResults, pairs: list[dict]) ->
             mask=f.ok,
         )
     )
+    figures += region_figures(ctx, stages)
     return figures
+
+
+def region_figures(ctx: StageContext, stages: StageResults) -> list[Path]:
+    """``figures/region_slices.png`` and ``figures/region_distance.png`` (SPEC §13) when a region exists."""
+    from ..viz.region import plot_region_distance, plot_region_slices
+
+    region = stages.certify.region
+    if region is None or not region.certified:
+        return []
+    sim = stages.simulation
+    out, n_cfg = sim.outcomes, sim.drawn.n_config
+    extra_region, extra_other = recorded_extra(sim.drawn)
+    reg_states = oth_states = None
+    if out.states.shape[1] == n_cfg + len(extra_region) + len(extra_other) and extra_region:
+        k1 = n_cfg + len(extra_region)
+        # (T_s, K, 2, d) -> (T_s, 2K, d): both trajectories of each recorded pair
+        reg_states = out.states[:, n_cfg:k1].flatten(1, 2)
+        oth_states = out.states[:, k1:].flatten(1, 2)
+    figures = [
+        plot_region_slices(
+            region,
+            ctx.run.path("figures/region_slices.png"),
+            region_trajectories=reg_states,
+            other_trajectories=oth_states,
+            state_names=state_names(ctx.system),
+            title=f"{ctx.system.name}: {region.summary()}",
+        )
+    ]
+    mask = region_mask(sim.falsification.families)
+    if out.ref_distance is not None and bool(mask.any()):
+        dist = out.ref_distance[:, :, mask].flatten(1, 2)  # (T_s, 2 * region pairs)
+        figures.append(
+            plot_region_distance(
+                out.state_t,
+                dist,
+                region,
+                ctx.run.path("figures/region_distance.png"),
+                title=f"{ctx.system.name}: {int(mask.sum())} region pairs, ||zeta - zeta*|| and the absolute bound",
+            )
+        )
+    return figures
+
+
+#: ``metrics.json["region"]``: exactly these keys (issue 11).
+REGION_KEYS = (
+    "certified", "why_none", "zeta_star", "x_star", "k_a", "W", "r_inf", "r_X_bound", "r_X_sampled", "radius",
+    "volume_fraction", "G_min_singular_value", "pairs", "exits", "nonfinite", "absolute_violations",
+    "corrected_violations",
+)  # fmt: skip
+
+
+def region_metrics(stages: StageResults) -> dict | None:
+    """``metrics.json["region"]`` (exactly :data:`REGION_KEYS`; ``None`` when ``region.enabled`` is false):
+    the region (strict JSON) and, over its pairs, the falsification counts (``0`` pairs when none were
+    sampled)."""
+    region = stages.certify.region
+    if region is None:
+        return None
+    d = region.to_dict()
+    counts = dict(stages.simulation.falsification.region or {}) if stages.simulation is not None else {}
+    for key in ("pairs", "exits", "nonfinite", "absolute_violations", "corrected_violations"):
+        counts.setdefault(key, 0)
+    return {k: (d[k] if k in d else counts[k]) for k in REGION_KEYS}
+
+
+def region_detail(stages: StageResults) -> dict | None:
+    """``metrics.json["region_detail"]``: everything the region holds (``radius_basis``, ``L_phi``, ``W_i``,
+    the input deviation, ...) and the largest ``||zeta - zeta*|| / bound`` over its pairs."""
+    region = stages.certify.region
+    if region is None:
+        return None
+    f = stages.simulation.falsification if stages.simulation is not None else None
+    ratio = (f.region or {}).get("absolute_max_ratio") if f is not None else None
+    return {**region.to_dict(), "absolute_max_ratio": json_float(ratio)}
 
 
 def envelope_mask(stages: StageResults) -> tuple[torch.Tensor, str]:
@@ -148,6 +223,17 @@ def log_tensorboard(ctx: StageContext, stages: StageResults, figures: list[Path]
     fin = f.final[f.ok & torch.isfinite(f.final) & (f.final > 0)]
     if fin.numel():
         tb.log_histogram("final_closeness/log10", torch.log10(fin))
+    region = stages.certify.region
+    if region is not None:
+        from ..viz.region import log_region_tensorboard
+
+        mask = region_mask(f.families)
+        dist = None
+        if out.ref_distance is not None and bool(mask.any()):
+            dist = out.ref_distance[:, :, mask].flatten(1, 2)
+        log_region_tensorboard(
+            tb, region_metrics(stages), out.state_t, dist, region if dist is not None else None
+        )
     for fig in figures:
         tb.log_figure(f"figures/{Path(fig).stem}", fig)
 
@@ -193,6 +279,8 @@ def assemble_metrics(
         "status_counts": status_counts,
         "v_hat_time_varying": stages.simulation.drawn.v_hat_varying,
         "gp_fit": stages.models.fit_info,
+        "region": region_metrics(stages),
+        "region_detail": region_detail(stages),
         **({"data_design": stages.data.design} if getattr(stages.data, "design", None) is not None else {}),
         "seed": cfg.seed,
         "device": str(ctx.device),

@@ -77,12 +77,55 @@ def _row_values(m: dict) -> dict:
         "c_corrected": m["c_corrected"] if m["certified"] else math.inf,
         "final_closeness": pair.get("final_closeness"),
         "pair_status": pair.get("status"),
+        "region": _region_exists(m),
         "violations": (
             m["violations"]["paper"],
             m["violations"]["corrected"],
             m["violations"]["pairs_counted"],
         ),
     }
+
+
+#: The config with designed data (SPEC §14) of each case study.
+DESIGN_CONFIGS = {"maglev": "maglev_design", "manipulator": "manipulator_design"}
+
+
+def _region_exists(m: dict):
+    """Whether the certified region (SPEC §13) exists; ``None`` (shown as "—") when the run has no region."""
+    region = m.get("region")
+    if not isinstance(region, dict):
+        return None
+    return region.get("certified")
+
+
+def design_rows(system: str, results: dict, paper: dict) -> list[str]:
+    """The row set with designed data (SPEC §14): the designed config beside the auto config (uniform data)."""
+    name = DESIGN_CONFIGS[system]
+    run_dir, rd = results[name]
+    _, ra = results[f"{system}_auto"]
+    what = (
+        "the paper's kernels and box, 400 greedy maximum-variance inputs"
+        if system == "manipulator"
+        else "fitted hyperparameters, 200 greedy maximum-variance inputs (pilot Sobol set, refits between batches)"
+    )
+    rows = [
+        ("ρ̄ (max posterior std, norm)", paper["rho_bar"], ra["rho_bar"], rd["rho_bar"]),
+        ("error bound ‖η‖‖ρ̄‖ (MC inverse)", paper["error_bound"], ra["error_bound"], rd["error_bound"]),
+        ("MC probability interval", paper["mc"], ra["mc"], rd["mc"]),
+        ("k", "—", ra["k"], rd["k"]),
+        ("c (corrected, √(c̃/k))", "—", ra["c_corrected"], rd["c_corrected"]),
+        ("certified region exists (SPEC §13)", "—", ra.get("region"), rd.get("region")),
+    ]
+    lines = [
+        "",
+        f"### {system}: designed data (`configs/{name}.yaml`: {what}; automatic gains)",
+        "",
+        "| quantity | paper | ours, auto config (uniform data) | ours, designed data |",
+        "|---|---|---|---|",
+    ]
+    lines += [f"| {q} | {_fmt(a)} | {_fmt(b)} | {_fmt(c)} |" for q, a, b, c in rows]
+    lines += ["", f"Run folder: `{run_dir}`."]
+    return lines
 
 
 WHY = {
@@ -103,7 +146,8 @@ def reproduce(
 ) -> Path:
     """Run the four case-study configs and write a Markdown table comparing with the paper."""
     results = {}
-    for name in ("maglev_paper", "maglev_auto", "manipulator_paper", "manipulator_auto"):
+    names = ("maglev_paper", "maglev_auto", "manipulator_paper", "manipulator_auto", *DESIGN_CONFIGS.values())
+    for name in names:
         overrides = list(QUICK) if quick else []
         if output_dir is not None:
             overrides.append(f"output.dir={output_dir}")
@@ -116,9 +160,6 @@ def reproduce(
         "The paper leaves parameters unstated (SPEC §10), so agreement is in kind, not to the digit."
     )
     for system in ("maglev", "manipulator"):
-        p = PAPER[system]
-        _, rp = results[f"{system}_paper"]
-        _, ra = results[f"{system}_auto"]
         lines += [
             "",
             f"## {system}",
@@ -126,70 +167,77 @@ def reproduce(
             "| quantity | paper | ours, paper config | ours, auto config | why they differ |",
             "|---|---|---|---|---|",
         ]
-        rows = [
-            ("ρ̄ (max posterior std, norm)", p["rho_bar"], rp["rho_bar"], ra["rho_bar"], WHY["rho_bar"]),
-            (
-                "error bound ‖η‖‖ρ̄‖",
-                p["error_bound"],
-                rp["error_bound"],
-                ra["error_bound"],
-                "paper preset; auto: Monte Carlo inverse at the target probability",
-            ),
-            ("MC probability interval", p["mc"], rp["mc"], ra["mc"], WHY["mc"]),
-        ]
-        if "eta_tilde_rho_bar" in p:
-            rows.append(
-                (
-                    "deterministic bound ‖η̃‖‖ρ̄‖",
-                    p["eta_tilde_rho_bar"],
-                    rp["eta_tilde_rho_bar"],
-                    ra["eta_tilde_rho_bar"],
-                    WHY["eta_tilde_rho_bar"],
-                )
-            )
-        rows += [
-            (
-                "gains λ",
-                "—",
-                rp["gains"],
-                ra["gains"],
-                "paper config: the paper's gains (maglev λ3 from the condition)",
-            ),
-            (
-                "k (certificate exists if > 0)",
-                "—",
-                rp["k"],
-                ra["k"],
-                "k = 0 means the paper's gains sit on the theorem's boundary",
-            ),
-            ("c (paper's formula 3c̃/(ek))", p["c"], rp["c_paper"], ra["c_paper"], WHY["c"]),
-            ("c (corrected, √(c̃/k))", "—", rp["c_corrected"], ra["c_corrected"], "SPEC §8"),
-            (
-                "final closeness, the paper's pair",
-                p["final_closeness"],
-                rp["final_closeness"],
-                ra["final_closeness"],
-                WHY["final_closeness"],
-            ),
-            (
-                "status of the paper's pair",
-                "—",
-                rp["pair_status"],
-                ra["pair_status"],
-                "left_box/non_finite: see the run's metrics.json",
-            ),
-            (
-                "violations paper/corrected (over finite pairs)",
-                "—",
-                rp["violations"],
-                ra["violations"],
-                "the paper's printed bound is not a bound (SPEC §8)",
-            ),
-        ]
+        rows = _table_rows(PAPER[system], results[f"{system}_paper"][1], results[f"{system}_auto"][1])
         for q, a, b, c, why in rows:
             lines.append(f"| {q} | {_fmt(a)} | {_fmt(b)} | {_fmt(c)} | {why} |")
         lines += ["", f"Run folders: `{results[f'{system}_paper'][0]}`, `{results[f'{system}_auto'][0]}`."]
+        lines += design_rows(system, results, PAPER[system])
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text("\n".join(lines) + "\n")
     return out
+
+
+def _table_rows(p: dict, rp: dict, ra: dict) -> list[tuple]:
+    """The rows ``(quantity, paper, ours with the paper config, ours with the auto config, why)``."""
+    rows = [
+        ("ρ̄ (max posterior std, norm)", p["rho_bar"], rp["rho_bar"], ra["rho_bar"], WHY["rho_bar"]),
+        (
+            "error bound ‖η‖‖ρ̄‖",
+            p["error_bound"],
+            rp["error_bound"],
+            ra["error_bound"],
+            "paper preset; auto: Monte Carlo inverse at the target probability",
+        ),
+        ("MC probability interval", p["mc"], rp["mc"], ra["mc"], WHY["mc"]),
+    ]
+    if "eta_tilde_rho_bar" in p:
+        rows.append(
+            (
+                "deterministic bound ‖η̃‖‖ρ̄‖",
+                p["eta_tilde_rho_bar"],
+                rp["eta_tilde_rho_bar"],
+                ra["eta_tilde_rho_bar"],
+                WHY["eta_tilde_rho_bar"],
+            )
+        )
+    rows += [
+        (
+            "gains λ",
+            "—",
+            rp["gains"],
+            ra["gains"],
+            "paper config: the paper's gains (maglev λ3 from the condition)",
+        ),
+        (
+            "k (certificate exists if > 0)",
+            "—",
+            rp["k"],
+            ra["k"],
+            "k = 0 means the paper's gains sit on the theorem's boundary",
+        ),
+        ("c (paper's formula 3c̃/(ek))", p["c"], rp["c_paper"], ra["c_paper"], WHY["c"]),
+        ("c (corrected, √(c̃/k))", "—", rp["c_corrected"], ra["c_corrected"], "SPEC §8"),
+        (
+            "final closeness, the paper's pair",
+            p["final_closeness"],
+            rp["final_closeness"],
+            ra["final_closeness"],
+            WHY["final_closeness"],
+        ),
+        (
+            "status of the paper's pair",
+            "—",
+            rp["pair_status"],
+            ra["pair_status"],
+            "left_box/non_finite: see the run's metrics.json",
+        ),
+        (
+            "violations paper/corrected (over finite pairs)",
+            "—",
+            rp["violations"],
+            ra["violations"],
+            "the paper's printed bound is not a bound (SPEC §8)",
+        ),
+    ]
+    return rows

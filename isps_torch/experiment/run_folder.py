@@ -1,5 +1,10 @@
 """Run folders with atomic files and an explicit completion marker (SPEC §11, reliability).
 
+(Why one module of ~680 lines: it is self-contained — numpy and the standard library only, no package
+imports — so that a process can load it by path without importing torch; the kill tests in
+tests/test_run_folder.py do exactly that. Its parts: strict-JSON conversion, atomic writes, ``RunFolder``,
+``inspect_run``.)
+
 A run folder ``<output_dir>/<name>/`` is created once and never reused: a second run with the same name
 gets ``<name>_2``, ``<name>_3``, ... Every file is written atomically (a temporary file in the same folder,
 flushed, ``fsync``-ed, then ``os.replace``-d onto its final name), so a run that is killed at any moment
@@ -167,6 +172,22 @@ def _fsync_dir(directory: Path) -> None:
         os.close(fd)
 
 
+def _umask() -> int:
+    """The process umask, read without changing it where Linux says it (``/proc/self/status``)."""
+    with contextlib.suppress(OSError, ValueError):
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("Umask:"):
+                return int(line.split()[1], 8)
+    mask = os.umask(0o022)  # elsewhere: the classic read-and-restore
+    os.umask(mask)
+    return mask
+
+
+def file_mode() -> int:
+    """The mode of a new run-folder file: ``0o666 & ~umask`` (e.g. 0644 under the usual umask 022)."""
+    return 0o666 & ~_umask()
+
+
 def atomic_write(path: str | os.PathLike, writer: Callable[[IO[bytes]], None]) -> Path:
     """Write a file atomically: ``writer`` fills a temporary file beside ``path``, which then replaces it.
 
@@ -184,6 +205,9 @@ def atomic_write(path: str | os.PathLike, writer: Callable[[IO[bytes]], None]) -
     path = Path(path)
     fd, tmp_name = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=_TMP_SUFFIX)
     try:
+        # mkstemp makes the file 0600; a run folder is for colleagues and TensorBoard servers too: give it the
+        # mode a plain open() would (0666 less the umask), as the figures already have
+        os.fchmod(fd, file_mode())
         with os.fdopen(fd, "wb") as fh:
             writer(fh)
             fh.flush()

@@ -47,7 +47,7 @@ from .stages.results import DrawnPairs, PairOutcomes
 __all__ = ["MAX_SHARD_PAIRS", "ShardError", "execute_shard", "integrate_sharded", "shard_bounds"]
 
 #: The most pairs in one shard (bounds a worker's memory: its closeness is ``(T, shard)`` float64).
-MAX_SHARD_PAIRS = 2500
+MAX_SHARD_PAIRS = 10_000
 SHARD_FAULT_ENV = "ISPS_TORCH_SHARD_FAULT"
 #: The stage records a worker needs to rebuild the controller.
 _RECORDS = ("models", "bounds", "control", "certify")
@@ -58,21 +58,34 @@ class ShardError(RuntimeError):
     """A shard failed or its worker was killed: the run fails (the message names the shard and the cause)."""
 
 
-def shard_bounds(num_pairs: int, workers: int, *, max_pairs: int = MAX_SHARD_PAIRS) -> list[tuple[int, int]]:
-    """Consecutive ``[start, stop)`` shards of ``range(num_pairs)``: a multiple of ``workers`` (as long as there
-    are pairs), each of at most ``max_pairs`` pairs, sizes differing by at most one.
+def shard_bounds(
+    num_pairs: int, workers: int, *, chunk_size: int | None = None, max_pairs: int | None = None
+) -> list[tuple[int, int]]:
+    """Consecutive ``[start, stop)`` shards of ``range(num_pairs)``.
+
+    A multiple of ``workers`` shards (as long as there are pairs or chunks), each of at most ``max_pairs``
+    (default :data:`MAX_SHARD_PAIRS`) pairs where the chunking allows. With ``chunk_size`` (``sim.chunk_size``)
+    every shard is a run of whole chunks of the unsharded run (``[k c, (k+1) c)``), so that each chunk is
+    integrated exactly as without shards; without it, sizes differ by at most one.
 
     Example:
         >>> shard_bounds(10, 2, max_pairs=3)
         [(0, 2), (2, 5), (5, 7), (7, 10)]
+        >>> shard_bounds(10, 2, chunk_size=3)
+        [(0, 6), (6, 10)]
     """
+    max_pairs = MAX_SHARD_PAIRS if max_pairs is None else max_pairs
     if num_pairs <= 0:
         return []
-    if workers < 1 or max_pairs < 1:
-        raise ValueError(f"workers and max_pairs must be >= 1, got {workers}, {max_pairs}")
+    if workers < 1 or max_pairs < 1 or (chunk_size is not None and chunk_size < 1):
+        raise ValueError(
+            f"workers, max_pairs, chunk_size must be >= 1, got {workers}, {max_pairs}, {chunk_size}"
+        )
+    unit = chunk_size or 1  # shards are made of whole units
+    units = math.ceil(num_pairs / unit)
     count = max(workers, math.ceil(num_pairs / max_pairs))
-    count = min(num_pairs, math.ceil(count / workers) * workers)
-    edges = [k * num_pairs // count for k in range(count + 1)]
+    count = min(units, math.ceil(count / workers) * workers)
+    edges = [min(num_pairs, (k * units // count) * unit) for k in range(count + 1)]
     return [(edges[k], edges[k + 1]) for k in range(count)]
 
 
@@ -121,7 +134,7 @@ def integrate_sharded(
     if missing:
         raise ShardError(f"{run_dir}: no stage record(s) {missing} for the shard workers to load")
     pairs, P = drawn.pairs, len(drawn.pairs)
-    bounds = shard_bounds(P, workers)
+    bounds = shard_bounds(P, workers, chunk_size=ctx.cfg.sim.chunk_size)
     threads = ctx.cfg.threads or 1
     if backend == "local" and workers * threads > cores():
         ctx.log(
@@ -158,7 +171,7 @@ def integrate_sharded(
     gather = _Gather(P, drawn.n_config)
     bar = None
     if ctx.progress:
-        from tqdm.auto import tqdm
+        from .._progress import progress_bar as tqdm
 
         bar = tqdm(total=P, unit="pair", desc=f"pairs ({workers} workers)", leave=False)
 
@@ -189,16 +202,17 @@ class _Gather:
         self.arrays: dict[str, np.ndarray] | None = None
         self.seen: list[tuple[int, int]] = []
 
-    def add(self, task: Mapping[str, Any], r: Mapping[str, Any]) -> None:
+    def add(self, task: Mapping[str, Any], result: Mapping[str, Any]) -> None:
         a, b = task["start"], task["stop"]
+        r, steps = result["arrays"], int(result["steps"])
         if self.arrays is None:
             T, states = len(r["t"]), np.asarray(r["states"])
-            self.t, self.state_t, self.steps = np.array(r["t"]), np.array(r["state_t"]), int(r["steps"])
+            self.t, self.state_t, self.steps = np.array(r["t"]), np.array(r["state_t"]), steps
             self.arrays = {"closeness": np.empty((T, self.P), dtype=np.asarray(r["closeness"]).dtype)}
             for k in _PER_PAIR:
                 self.arrays[k] = np.empty(self.P, dtype=np.asarray(r[k]).dtype)
             self.states = np.full((states.shape[0], self.K, 2, states.shape[-1]), np.nan, dtype=states.dtype)
-        elif int(r["steps"]) != self.steps or not np.array_equal(np.asarray(r["t"]), self.t):
+        elif steps != self.steps or not np.array_equal(np.asarray(r["t"]), self.t):
             raise ShardError(f"shard {task['index']}: a different time grid than the other shards")
         self.arrays["closeness"][:, a:b] = r["closeness"]
         for k in _PER_PAIR:
@@ -246,8 +260,8 @@ def _load(run_dir: str, device: str):
 def execute_shard(task: Mapping[str, Any]) -> dict:
     """Integrate one shard in this process (a local or Ray worker); never raises on a failed shard.
 
-    Returns ``{"status": "complete", "t", "closeness", "d0", ..., "states", "steps", "wall_s"}`` as numpy
-    arrays, or ``{"status": "failed", "error", "traceback"}``.
+    Returns ``{"status": "complete", "arrays": {"t", "closeness", "d0", ..., "states"} (numpy), "steps",
+    "wall_s"}``, or ``{"status": "failed", "error", "traceback"}``.
     """
     from ..sim.pairs import PairSet
     from .config import SimConfig
@@ -275,8 +289,8 @@ def execute_shard(task: Mapping[str, Any]) -> dict:
         out = integrate_pairs(
             sc, system, controller, pairs, v_fn, record=list(task["record"]), device=device, progress=False
         )
-        result = {k: getattr(out, k).numpy() for k in ("t", "closeness", "state_t", "states", *_PER_PAIR)}
-        result.update(status="complete", steps=int(out.steps), pid=os.getpid())
+        arrays = {k: getattr(out, k).numpy() for k in ("t", "closeness", "state_t", "states", *_PER_PAIR)}
+        result = {"status": "complete", "arrays": arrays, "steps": int(out.steps), "pid": os.getpid()}
     except Exception as exc:  # noqa: BLE001 - reported to the parent, which fails the run
         result = {
             "status": "failed",

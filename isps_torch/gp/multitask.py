@@ -57,8 +57,8 @@ import numpy as np
 import torch
 from gpytorch.constraints import GreaterThan
 from torch import Tensor
-from tqdm.auto import tqdm
 
+from .._progress import progress_bar as tqdm
 from ._checks import prepare_training_data
 from ._linalg import (
     RELATIVE_JITTERS,

@@ -153,6 +153,10 @@ class PairOutcomes:
         state_t: ``(T_s,)``; states: ``(T_s, K, 2, d)`` recorded states of the first ``K`` (config) pairs.
         simulation: the :class:`~isps_torch.sim.PairSimulation` when made in one piece (``None`` when
             gathered from shards).
+        ref_distance: ``(T_s, 2, P)`` ``||phi(xi(t)) - zeta*||`` of both trajectories on the recorded-state grid,
+            when a certified region was tracked (SPEC §13), else ``None``; ref_exceed_step: ``(2, P)`` int64
+            first step above the region's absolute bound (``-1``: never); ref_max_ratio: ``(2, P)`` the
+            largest ``||phi - zeta*|| / bound``.
     """
 
     t: Tensor
@@ -168,6 +172,9 @@ class PairOutcomes:
     state_t: Tensor
     states: Tensor
     simulation: PairSimulation | None = None
+    ref_distance: Tensor | None = None
+    ref_exceed_step: Tensor | None = None
+    ref_max_ratio: Tensor | None = None
 
 
 @dataclass(frozen=True)
@@ -183,6 +190,8 @@ class Falsification:
         keep: indices of the saved grid (``sim.save_every``).
         violations: ``metrics.json["violations"]`` (with ``by_family``).
         families: the family label of each pair.
+        region: the counts over the region pairs (SPEC §13): ``pairs``, ``exits``, ``nonfinite``,
+            ``absolute_violations``, ``corrected_violations`` (``None`` without a region or region pairs).
     """
 
     status: Tensor
@@ -196,6 +205,7 @@ class Falsification:
     keep: Any
     violations: Mapping[str, Any]
     families: tuple[str, ...]
+    region: Mapping[str, Any] | None = None
 
 
 @dataclass(frozen=True)

@@ -11,6 +11,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Callable, Sequence
 
@@ -19,16 +20,21 @@ import torch
 from torch import Tensor
 
 from ...certificate import Certificate
+from ...region import RegionError
 from ...sim import TrajectoryStatus, simulate_pairs
-from ...sim.pairs import PairSet, concat_pairs, config_pairs, sample_pairs
+from ...sim.pairs import REGION_FAMILIES, PairSet, concat_pairs, config_pairs, sample_pairs
 from ...sim.rk4 import save_indices
 from ..config import SimConfig
+from .certify import current_region, region_inputs
 from .common import F64, StageContext, stream_generator
 from .results import CertifyResult, ControlResult, DrawnPairs, Falsification, PairOutcomes, SimulationResult
 
 
 def simulate(ctx: StageContext, control: ControlResult, certified: CertifyResult) -> SimulationResult:
     """Steps (a), (b), (c) on the run's device; writes ``closeness.npz``."""
+    region = current_region(ctx, control, certified.region)  # recomputed if sim.v_hat changed (a reused run)
+    if region is not certified.region:
+        certified = dataclasses.replace(certified, region=region)
     with ctx.timed("pairs"):
         drawn = draw_pairs(ctx, certified)
     # Fitting, bounds and gains ran on the CPU; the hot loop runs on the configured device.
@@ -44,12 +50,14 @@ def simulate(ctx: StageContext, control: ControlResult, certified: CertifyResult
 
             outcomes = integrate_sharded(ctx, drawn, workers=sc.workers, backend=sc.backend, address=sc.address)
         else:
+            extra_region, extra_other = recorded_extra(drawn)
+            record = [*range(drawn.n_config), *extra_region, *extra_other]
             outcomes = integrate_pairs(
                 sc, ctx.system, controller, drawn.pairs, drawn.v_hat,
-                record=drawn.n_config, device=ctx.device, progress=ctx.progress,
+                record=record, device=ctx.device, progress=ctx.progress, region=region,
             )  # fmt: skip
     with ctx.timed("falsify"):
-        fals = falsify(ctx.cfg.sim, certified.certificate, drawn, outcomes)
+        fals = falsify(ctx.cfg.sim, certified.certificate, drawn, outcomes, region=region)
         write_closeness(ctx, drawn, outcomes, fals)
     return SimulationResult(drawn=drawn, outcomes=outcomes, falsification=fals)
 
@@ -82,14 +90,32 @@ def draw_pairs(ctx: StageContext, certified: CertifyResult | None = None) -> Dra
     sc, system = ctx.cfg.sim, ctx.system
     zero = torch.zeros(system.n, dtype=F64)
     explicit = config_pairs(sc.initial_states, zero) if sc.initial_states else None
+    families = tuple(sc.families)
+    region_kw = {}
+    wanted = [f for f in families if f in REGION_FAMILIES]
+    if wanted:  # SPEC §13: drawn after the families listed before them, from the same stream
+        region = certified.region if certified is not None else None
+        if region is None:
+            raise RegionError(
+                f"sim.families {wanted} sample the certified invariant region, which was not computed "
+                "(region.enabled: true computes it in the certify stage)"
+            )
+        if not region.certified:
+            raise RegionError(f"sim.families {wanted}: no certified region exists: {region.why_none}")
+        _, _, pairs_dev = region_inputs(ctx.cfg)
+        region_kw = {
+            "region": region,
+            "region_input_deviation": pairs_dev if "region_input" in wanted else None,
+        }
     sampled = sample_pairs(
         system,
         count=sc.pairs,
         v_hat=zero,
-        families=tuple(sc.families),
+        families=families,
         generator=stream_generator(ctx.cfg.seed, "pairs"),
         near_scale=tuple(sc.near_scale),
         input_scale=tuple(sc.input_scale),
+        **region_kw,
     )
     pairs: PairSet = concat_pairs([explicit, sampled]) if explicit is not None else sampled
     v_fn, varying = v_hat_function(sc, ctx.device)
@@ -107,6 +133,7 @@ def integrate_pairs(
     record: int | Sequence[int] = 0,
     device: torch.device | str = "cpu",
     progress: bool = False,
+    region=None,
 ) -> PairOutcomes:
     """Integrate ``pairs`` in closed loop (RK4 on ``sim.dt``, ``sim.t_final``) into per-pair raw results.
 
@@ -118,6 +145,8 @@ def integrate_pairs(
         v_hat: the common input ``v_hat(t) -> (n,)``.
         record: the pairs (indices into ``pairs``, or a count of leading pairs) whose states are recorded.
         device: where to integrate. progress: a progress bar over the steps.
+        region: a certified :class:`~isps_torch.region.CertifiedRegion`: also track ``||phi - zeta*||`` of every
+            trajectory against its absolute bound (SPEC §13; ``PairOutcomes.ref_*``).
     """
     off_a, off_b = pairs.v_hat.to(device), pairs.v_hat_prime.to(device)
     rec = tuple(range(record)) if isinstance(record, int) else tuple(record)
@@ -134,9 +163,29 @@ def integrate_pairs(
         state_every=sc.save_every,
         chunk_size=sc.chunk_size,
         progress=progress,
+        **_reference(region, device),
     )
     cpu = {k: getattr(sim, k).detach().cpu() for k in _OUTCOME_TENSORS}
-    return PairOutcomes(**cpu, steps=int(sim.steps), simulation=sim)
+    ref = {}
+    if sim.reference_distance is not None:
+        ref = {
+            "ref_distance": sim.reference_distance.detach().cpu().transpose(1, 2).contiguous(),
+            "ref_exceed_step": sim.reference_exceed_step.detach().cpu().T.contiguous(),
+            "ref_max_ratio": sim.reference_max_ratio.detach().cpu().T.contiguous(),
+        }
+    return PairOutcomes(**cpu, steps=int(sim.steps), simulation=sim, **ref)
+
+
+def _reference(region, device) -> dict:
+    """``simulate_pairs``' reference arguments for a certified region (none without one)."""
+    if region is None or not region.certified:
+        return {}
+    zs = torch.tensor(region.zeta_star, dtype=F64, device=device)
+
+    def bound(t: float, eps0: Tensor) -> Tensor:
+        return region.bound(eps0, [t])[0]
+
+    return {"reference": zs, "reference_bound": bound}
 
 
 _OUTCOME_TENSORS = (
@@ -155,6 +204,9 @@ def gather_outcomes(parts: Sequence[PairOutcomes]) -> PairOutcomes:
     if any(p.steps != first.steps or not torch.equal(p.t, first.t) for p in parts):
         raise ValueError("shards must share the time grid (same sim.dt and sim.t_final)")
     cat = {k: torch.cat([getattr(p, k) for p in parts], dim=-1) for k in ("closeness", *_PER_PAIR)}
+    if all(p.ref_exceed_step is not None for p in parts):
+        for k in ("ref_distance", "ref_exceed_step", "ref_max_ratio"):
+            cat[k] = torch.cat([getattr(p, k) for p in parts], dim=-1)
     states = torch.cat([p.states for p in parts], dim=1)
     return PairOutcomes(t=first.t, state_t=first.state_t, states=states, steps=first.steps, **cat)
 
@@ -169,8 +221,11 @@ def exceeds(closeness: Tensor, bound: Tensor, *, rtol: float = 1e-9, atol: float
     return over.any(dim=0)
 
 
-def falsify(sc: SimConfig, cert: Certificate, drawn: DrawnPairs, out: PairOutcomes) -> Falsification:
-    """Both bounds of the certificate along each pair, and the pairs whose closeness exceeds them."""
+def falsify(
+    sc: SimConfig, cert: Certificate, drawn: DrawnPairs, out: PairOutcomes, *, region=None
+) -> Falsification:
+    """Both bounds of the certificate along each pair, and the pairs whose closeness exceeds them; with a
+    certified ``region``, the region pairs' counts (:func:`region_counts`)."""
     t, clos, d0, dv = out.t, out.closeness, out.d0, out.dv_inf
     status = out.status.clone()
     # A pair whose closeness is NaN while both states stayed finite (phi itself failed, e.g. a user model
@@ -200,11 +255,53 @@ def falsify(sc: SimConfig, cert: Certificate, drawn: DrawnPairs, out: PairOutcom
     }
     families = tuple(drawn.pairs.family_labels)
     violations["by_family"] = by_family(families, ok, finite, viol_paper, viol_corr)
+    region_stats = region_counts(families, status, out, viol_corr) if region is not None else None
     return Falsification(
         status=status, ok=ok, finite=finite, bound_paper=b_paper, bound_corrected=b_corr,
         exceeds_paper=viol_paper, exceeds_corrected=viol_corr, final=clos[-1],
         keep=save_indices(out.steps, sc.save_every), violations=violations, families=families,
+        region=region_stats,
     )  # fmt: skip
+
+
+def recorded_extra(drawn: DrawnPairs, per_group: int = 8) -> tuple[list[int], list[int]]:
+    """Pairs whose states are recorded beside the config's, for the region figures (SPEC §13): the first
+    ``per_group`` region pairs and the first ``per_group`` other sampled pairs (none without region pairs)."""
+    labels = drawn.pairs.family_labels
+    region = [p for p, f in enumerate(labels) if f in REGION_FAMILIES][:per_group]
+    if not region:
+        return [], []
+    other = [p for p, f in enumerate(labels) if p >= drawn.n_config and f not in REGION_FAMILIES][:per_group]
+    return region, other
+
+
+def region_mask(families: Sequence[str]) -> Tensor:
+    """``(P,)`` bool: the pairs of the region families (SPEC §13)."""
+    return torch.tensor([f in REGION_FAMILIES for f in families], dtype=torch.bool)
+
+
+def region_counts(families: Sequence[str], status: Tensor, out: PairOutcomes, viol_corr: Tensor) -> dict:
+    """Falsification of the region over its pairs (SPEC §13; each must be 0 when the claims hold):
+    ``exits`` (a trajectory was outside ``X`` at some step, non-finite states included), ``nonfinite``,
+    ``absolute_violations`` (``||phi - zeta*||`` above the absolute bound at some step, either trajectory;
+    ``None`` when it was not tracked, e.g. gathered from shards), ``corrected_violations`` (closeness above the
+    certificate's corrected bound, over the finite region pairs)."""
+    m = region_mask(families)
+    finite = status != int(TrajectoryStatus.NON_FINITE)
+    absolute = None
+    if out.ref_exceed_step is not None:
+        absolute = int(((out.ref_exceed_step >= 0).any(dim=0) & m).sum())
+    ratio = None
+    if out.ref_max_ratio is not None and bool(m.any()):
+        ratio = float(out.ref_max_ratio[:, m].max())
+    return {
+        "pairs": int(m.sum()),
+        "exits": int(((out.exit_step >= 0) & m).sum()),
+        "nonfinite": int(((status == int(TrajectoryStatus.NON_FINITE)) & m).sum()),
+        "absolute_violations": absolute,
+        "corrected_violations": int((viol_corr & finite & m).sum()),
+        "absolute_max_ratio": ratio,
+    }
 
 
 def by_family(families, ok: Tensor, finite: Tensor, viol_paper: Tensor, viol_corr: Tensor) -> dict:

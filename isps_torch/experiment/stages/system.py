@@ -97,5 +97,12 @@ def check_against_system(cfg: ExperimentConfig, system: StrictFeedbackSystem) ->
         errors.append(f"sim.save_every: {cfg.sim.save_every} exceeds the {steps} steps of the horizon")
     if cfg.device.startswith("cuda") and not torch.cuda.is_available():
         errors.append(f"device: {cfg.device!r} requested but CUDA is not available")
+    if cfg.sim.workers > 1 and cfg.sim.backend == "ray":  # sharded pairs on Ray (SPEC §15): say it now
+        import importlib.util
+
+        if importlib.util.find_spec("ray") is None:
+            errors.append('sim.backend: "ray" needs Ray, an optional extra: pip install -e ".[ray]"')
+    if cfg.sim.address is not None and cfg.sim.backend != "ray":
+        errors.append("sim.address: is the Ray cluster of sim.backend: ray (the backend is local)")
     if errors:
         raise ConfigError("invalid config for system " + repr(system.name) + ":\n  " + "\n  ".join(errors))
