@@ -66,6 +66,8 @@ plugins:
         python:
           paths: [.]
           options:
+            extensions:
+              - docs/hooks/griffe_sphinx.py:SphinxToMarkdown
             docstring_style: google
             # The codebase documents related arguments together ("x, x_prime: ...") and leaves some untyped
             # (duck-typed controllers, models); griffe would warn on both. Everything else still warns.

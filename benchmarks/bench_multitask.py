@@ -103,13 +103,11 @@ def one_run(system, kind: str, N: int, seed: int, opts, device: torch.device) ->
         )
         fit_s += time.perf_counter() - t0
         mll += gp.fit_result.mll
-        post = gp.posterior
+        post = gp.to("cpu").posterior  # the device (--device) serves the fit, the dominant cost
         lo, hi = system.subsystem_box(i)
-        rb = max_posterior_std(
-            post, lo.to(device), hi.to(device), starts=opts.rho_starts, ascent_steps=opts.rho_steps, seed=seed
-        )
+        rb = max_posterior_std(post, lo, hi, starts=opts.rho_starts, ascent_steps=opts.rho_steps, seed=seed)
         rho[i] = float(rb.norm)
-        xs = system.sample_uniform(opts.error_samples, generator=gen).to(device)
+        xs = system.sample_uniform(opts.error_samples, generator=gen)
         nu = system.nu(xs, i)
         with torch.no_grad():
             e = system.drifts[i - 1](nu) - post.mean(nu)
@@ -197,7 +195,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--systems", default="manipulator,coupled2")
     ap.add_argument("--restarts", type=int, default=None, help="L-BFGS-B restarts (default 2; quick 1)")
     ap.add_argument("--max-iter", type=int, default=None, help="per stage (default 150; quick 60)")
-    ap.add_argument("--device", default="cpu")
+    ap.add_argument("--device", default="cpu", help="where the GPs are fitted (the rest runs on the CPU)")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--out", default=None)
     args = ap.parse_args(argv)

@@ -28,7 +28,8 @@ sim:
   initial_states:
     - [[1.5, 0.5, 7.0], [2.5, -0.5, 2.0]]
   pairs: 1000
-  families: [uniform, near, input]
+  # region*: pairs in the certified invariant region R (SPEC §13), which provably stays in X
+  families: [uniform, near, input, region, region_near, region_input]
   save_every: 20
 output:
   dir: runs

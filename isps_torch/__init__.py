@@ -25,9 +25,10 @@ from .control import BacksteppingController, auto_gains, check_gain_conditions, 
 from .data import DriftDataset, SubsystemData, build_dataset, collect_data
 from .design import Design, DesignSettings, greedy_variance_design, grid_design, sobol_design
 from .experiment.config import ConfigError, ExperimentConfig, load_config
-from .experiment.run_folder import RunFolder, inspect_run
 from .experiment.reuse import LoadedRun, load_run, simulate_run
+from .experiment.run_folder import RunFolder, inspect_run
 from .experiment.runner import RunResult, run_experiment
+from .experiment.sweep import SweepError, SweepResult, plan_sweep, run_sweep
 from .gp import DriftGP, ExactPosterior, GPHyperparameters, ModelFittingError, fit_gp
 from .gp.multitask import (
     MultitaskDriftGP,
@@ -108,6 +109,10 @@ __all__ = [
     "load_run",
     "simulate_run",
     "LoadedRun",
+    "run_sweep",
+    "plan_sweep",
+    "SweepResult",
+    "SweepError",
     "RunFolder",
     "inspect_run",
     "TensorBoardLogger",

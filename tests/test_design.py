@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import itertools
+from pathlib import Path
 
 import pytest
 import torch
@@ -28,6 +29,7 @@ from isps_torch.gp import PAPER_HYPERPARAMETERS, ExactPosterior, GPHyperparamete
 from isps_torch.gp._linalg import se_kernel
 
 F64 = torch.float64
+REPO = Path(__file__).resolve().parents[1]
 
 #: Two outputs with different kernels on a 2-D box (a small multi-output problem).
 HP2 = GPHyperparameters(signal_std=(1.5, 0.7), lengthscales=((0.3, 0.8), (0.6, 0.25)), noise_std=(0.01, 0.02))
@@ -290,3 +292,33 @@ def test_config_accepts_the_design_sources():
 def test_config_validation_errors_name_the_key(data, pattern):
     with pytest.raises(ConfigError, match=pattern):
         config_from_dict(_cfg(**data))
+
+
+# ---------------------------------------------------------------------------------------------- data stage
+def test_data_stage_designs_with_the_gp_sections_fixed_hyperparameters():
+    from isps_torch.experiment.config import load_config
+    from isps_torch.experiment.stages import StageContext, build_system
+    from isps_torch.experiment.stages.data import collect
+
+    overrides = [
+        "data.source=greedy_variance",
+        "data.samples=30",
+        "data.design.candidates=256",
+        "data.design.face_points=8",
+        "data.design.pilot=10",
+        "data.design.batches=2",
+        "gp.restarts=1",
+        "gp.max_iter=20",
+    ]
+    cfg = load_config(REPO / "configs" / "maglev_paper.yaml", overrides=overrides)
+    ctx = StageContext(cfg=cfg, system=build_system(cfg), run=None, log=lambda m: None, progress=False)
+    data = collect(ctx)
+    subs = data.design["subsystems"]
+    # f_3 has the paper's kernel (fixed: designed directly), f_2 none (pilot fit + refits)
+    assert subs["3"]["hyperparameters"] == "fixed" and subs["3"]["N"] == 30
+    assert subs["2"]["hyperparameters"] == "fitted" and subs["2"]["pilot"] == 10 and subs["2"]["N"] == 30
+    assert "duration_s" not in subs["3"] and "data_design_f3" in ctx.timings  # wall times only in timings_s
+    # uniform is called as before: no design record
+    cfg_u = load_config(REPO / "configs" / "maglev_paper.yaml", overrides=["data.samples=30"])
+    ctx_u = StageContext(cfg=cfg_u, system=build_system(cfg_u), run=None, log=lambda m: None, progress=False)
+    assert collect(ctx_u).design is None

@@ -31,7 +31,6 @@ import re
 import shlex
 import subprocess
 import sys
-import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -104,7 +103,7 @@ def extract_blocks(path: Path) -> list[Block]:
         body = []
         i += 1
         while i < len(lines) and not lines[i].strip().startswith(fence):
-            body.append(lines[i][len(indent):] if lines[i].startswith(indent) else lines[i].lstrip())
+            body.append(lines[i][len(indent) :] if lines[i].startswith(indent) else lines[i].lstrip())
             i += 1
         i += 1
         prev = start - 1
@@ -179,7 +178,9 @@ def run_isps_torch(argv: list[str], log: list[str]) -> None:
 
 
 def check_pip_install(argv: list[str]) -> None:
-    extras = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["optional-dependencies"]
+    text = (ROOT / "pyproject.toml").read_text()  # (tomllib is Python 3.11+; the package supports 3.10)
+    section = re.search(r"^\[project\.optional-dependencies\]\n(.*?)(?=^\[)", text, re.M | re.S).group(1)
+    extras = set(re.findall(r"^([A-Za-z0-9_-]+)\s*=", section, re.M))
     for arg in argv:
         m = re.fullmatch(r"\.?\[([A-Za-z0-9_,\- ]+)\]", arg.strip("'\""))
         if m:
@@ -199,7 +200,9 @@ def run_shell(code: str, env: dict, log: list[str]) -> None:
         else:
             proc = subprocess.run(argv, env=env, capture_output=True, text=True, timeout=300)
             log.append(f"$ {cmd}\n{proc.stdout}")
-            assert proc.returncode == 0, f"{cmd!r} exited {proc.returncode}:\n{proc.stdout}\n{proc.stderr[-3000:]}"
+            assert proc.returncode == 0, (
+                f"{cmd!r} exited {proc.returncode}:\n{proc.stdout}\n{proc.stderr[-3000:]}"
+            )
 
 
 def run_python_script(argv: list[str], log: list[str]) -> None:
@@ -285,7 +288,9 @@ def test_skip_markers_give_a_reason_and_mark_a_runnable_block():
 
 
 def test_shell_parsing():
-    cmds = shell_commands('pip install -e ".[docs]" && mkdocs serve   # read it\nisps-torch run a.yaml \\\n  --set x=1\n')
+    cmds = shell_commands(
+        'pip install -e ".[docs]" && mkdocs serve   # read it\nisps-torch run a.yaml \\\n  --set x=1\n'
+    )
     assert cmds == ["pip install -e '.[docs]'", "mkdocs serve", "isps-torch run a.yaml --set x=1"]
 
 
@@ -335,15 +340,41 @@ def test_api_reference_lists_every_public_name():
 
 @pytest.mark.slow
 def test_mkdocs_build_strict(tmp_path):
-    proc = subprocess.run(
-        [sys.executable, "-m", "mkdocs", "build", "--strict", "--site-dir", str(tmp_path / "site")],
-        cwd=ROOT, capture_output=True, text=True, timeout=600,
-    )
-    assert proc.returncode == 0, proc.stdout + proc.stderr[-6000:]
+    """``mkdocs build --strict`` (in this process: the package is imported once for the figure scripts)."""
+    import logging
+
+    from mkdocs.commands.build import build
+    from mkdocs.config import load_config
+    from mkdocs.exceptions import Abort
+
     site = tmp_path / "site"
-    for page in ("index.html", "theory/index.html", "reference/config/index.html", "reference/api/index.html"):
+    records: list[str] = []
+
+    class Collect(logging.Handler):
+        def emit(self, record):
+            if record.levelno >= logging.WARNING:
+                records.append(record.getMessage())
+
+    handler = Collect()
+    logging.getLogger("mkdocs").addHandler(handler)
+    try:
+        cfg = load_config(str(ROOT / "mkdocs.yml"), site_dir=str(site), strict=True)
+        try:
+            build(cfg)
+        except Abort as exc:
+            raise AssertionError(f"mkdocs build --strict failed: {exc}\n" + "\n".join(records)) from None
+    finally:
+        logging.getLogger("mkdocs").removeHandler(handler)
+    assert not records, records
+    for page in (
+        "index.html",
+        "theory/index.html",
+        "reference/config/index.html",
+        "reference/api/index.html",
+    ):
         assert (site / page).is_file(), page
-    for fig in ("counterexample.png", "maglev_psi2.png"):
+    for fig in ("counterexample.png", "maglev_psi2.png", "region.png"):
         assert (site / "figures" / fig).stat().st_size > 10_000, fig
+    assert not (site / "hooks").exists() and not (site / "scripts").exists()
     config_html = (site / "reference" / "config" / "index.html").read_text()
     assert "sim.t_final" in config_html and "bounds.target_probability" in config_html

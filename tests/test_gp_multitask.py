@@ -355,8 +355,8 @@ def test_rho_bar_and_the_controller_take_the_multitask_posterior():
 def test_equal_noise_same_inputs_is_independent_gps_on_the_rotated_outputs():
     """With every output observed at the same inputs and the same noise ``sigma^2``, ``B = Q Lambda Q^T``
     decouples the ICM posterior: ``mu = Q mu_z``, ``Sigma(x) = Q diag(rho_z^2) Q^T`` with ``z = Q^T y``
-    independent GPs of the shared kernel and signal variances ``lambda_k`` (Bonilla et al. 2008, §2.2: the
-    transfer between tasks vanishes as the noise does). This is why the case studies, whose data hold
+    independent GPs of the shared kernel and signal variances ``lambda_k`` (Bonilla, Chai & Williams, NIPS
+    2007: noise-free observations on a block design cancel the inter-task transfer). This is why the case studies, whose data hold
     every output at every input with one small ``rho_f``, gain only through the shared hyperparameters."""
     x, y, _ = _data(num=50)
     b = _hp(3).task_covariance_tensor()

@@ -39,7 +39,9 @@ def reference(tmp_path_factory) -> dict[tuple, dict]:
 
 
 def test_ray_sweep_equals_runs_one_by_one(tmp_path, reference):
-    result = sw.run_sweep(CONFIG, AXES, overrides=TINY, backend="ray", out=tmp_path / "sweep", log=lambda m: None)
+    result = sw.run_sweep(
+        CONFIG, AXES, overrides=TINY, backend="ray", out=tmp_path / "sweep", log=lambda m: None
+    )
     assert result.ok
     assert_sweep_equals_one_by_one(result, reference)
     state = json.loads((result.sweep_dir / "sweep.json").read_text())
@@ -52,7 +54,15 @@ def test_ray_killed_task_is_failed_and_resume_completes_it(tmp_path, monkeypatch
     Ray reruns only run 1."""
     monkeypatch.setenv(sw.FAULT_ENV, "1:kill")
     out = tmp_path / "sweep"
-    args = ["sweep", str(CONFIG), "--axis", "seed=0,1", *sum((["--set", s] for s in TINY), []), "--backend", "ray"]
+    args = [
+        "sweep",
+        str(CONFIG),
+        "--axis",
+        "seed=0,1",
+        *sum((["--set", s] for s in TINY), []),
+        "--backend",
+        "ray",
+    ]
     assert cli.main([*args, "--out", str(out)]) == 1
     state = json.loads((out / "sweep.json").read_text())
     assert [r["status"] for r in state["runs"]] == ["complete", "failed"]
@@ -64,3 +74,25 @@ def test_ray_killed_task_is_failed_and_resume_completes_it(tmp_path, monkeypatch
     assert [r["status"] for r in state2["runs"]] == ["complete", "complete"]
     assert state2["runs"][0]["run_dir"] == state["runs"][0]["run_dir"]
     assert [r["attempts"] for r in state2["runs"]] == [1, 2]
+
+
+def test_ray_sharded_pairs_equal_unsharded(tmp_path):
+    """One run's pairs in shards on Ray tasks (workers rebuild the controller from the run folder) equal the
+    unsharded run bitwise (whole chunks)."""
+    import numpy as np
+    from sweep_helpers import comparable
+
+    from isps_torch.experiment.config import load_config
+    from isps_torch.experiment.runner import run_experiment
+
+    small = [*TINY, "sim.pairs=12", "sim.t_final=0.3", "sim.chunk_size=4"]
+    results = []
+    for extra in ([], ["sim.workers=2", "sim.backend=ray"]):
+        cfg = load_config(CONFIG, [*small, f"output.dir={tmp_path}", *extra])
+        results.append(run_experiment(cfg, progress=False, log=lambda m: None, config_path=str(CONFIG)))
+    alone, sharded = results
+    assert sharded.simulation is None
+    assert comparable(sharded.metrics) == comparable(alone.metrics)
+    with np.load(alone.run_dir / "closeness.npz") as a, np.load(sharded.run_dir / "closeness.npz") as b:
+        for k in a.files:
+            assert np.array_equal(a[k], b[k], equal_nan=a[k].dtype.kind == "f"), k

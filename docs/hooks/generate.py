@@ -103,7 +103,14 @@ def _sections_in(tp: Any) -> list[tuple[str, type]]:
 
 def _constraints(field: Any) -> str:
     out = []
-    names = {"ge": "≥", "gt": ">", "le": "≤", "lt": "<", "min_length": "min length", "max_length": "max length"}
+    names = {
+        "ge": "≥",
+        "gt": ">",
+        "le": "≤",
+        "lt": "<",
+        "min_length": "min length",
+        "max_length": "max length",
+    }
     for meta in field.metadata:
         for attr, sym in names.items():
             v = getattr(meta, attr, None)
@@ -216,7 +223,9 @@ def config_reference() -> str:
                     how = (
                         f"Nested under `{key}`; the section is absent (off) unless the config gives it."
                         if optional and not suffix
-                        else f"One entry per `{suffix.strip('.<>[]')}` key under `{key}`." if suffix else ""
+                        else f"One entry per `{suffix.strip('.<>[]')}` key under `{key}`."
+                        if suffix
+                        else ""
                     )
                     nested.append((sub_key, sub, how))
                     if notes:
@@ -346,9 +355,7 @@ def expand_markers(markdown: str) -> str:
         kind, arg = m.group(1), (m.group(2) or "").strip()
         return _MARKERS[kind](arg)
 
-    return re.sub(
-        r"<!--\s*generated:(" + "|".join(_MARKERS) + r")(?:\s+(.*?))?\s*-->", repl, markdown
-    )
+    return re.sub(r"<!--\s*generated:(" + "|".join(_MARKERS) + r")(?:\s+(.*?))?\s*-->", repl, markdown)
 
 
 def on_files(files, config, **kwargs):

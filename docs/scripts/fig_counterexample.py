@@ -12,7 +12,6 @@ Run alone: ``python docs/scripts/fig_counterexample.py --out DIR`` (about a seco
 from __future__ import annotations
 
 import argparse
-
 from pathlib import Path
 
 import numpy as np
@@ -127,4 +126,3 @@ if __name__ == "__main__":
     ap.add_argument("--out", default=".")
     for p in make(Path(ap.parse_args().out)):
         print(p)
-

@@ -86,16 +86,27 @@ def make(out_dir: Path) -> list[Path]:
     fig, axes = plt.subplots(1, 4, figsize=(17, 3.8), constrained_layout=True)
     for ax, key in zip(axes[:2], ("paper", "auto"), strict=True):
         lam = c["gains"][key]
-        ax.contourf(c["xi1"], c["xi2"], c[f"psi2_{key}"] > 0, levels=[-0.5, 0.5, 1.5],
-                    colors=["#f4c7c3", "#c6e2c6"])
+        ax.contourf(
+            c["xi1"], c["xi2"], c[f"psi2_{key}"] > 0, levels=[-0.5, 0.5, 1.5], colors=["#f4c7c3", "#c6e2c6"]
+        )
         xs = np.linspace(0, 4, 50)
-        ax.plot(xs, (9.81 - (1 + lam[0] * lam[1]) * xs) / (lam[0] + lam[1]), "k--", lw=1,
-                label=r"$\psi_2 = 0$ (closed form)")
+        ax.plot(
+            xs,
+            (9.81 - (1 + lam[0] * lam[1]) * xs) / (lam[0] + lam[1]),
+            "k--",
+            lw=1,
+            label=r"$\psi_2 = 0$ (closed form)",
+        )
         for x0, m in zip(X0, ("o", "s"), strict=True):
             ax.plot(x0[0], x0[1], m, color="C0", ms=7)
-        ax.set(xlim=(0, 4), ylim=(-6, 6), xlabel=r"$\xi_1$", ylabel=r"$\xi_2$",
-               title=rf"$\lambda = ({', '.join(f'{g:.3g}' for g in lam)})$: "
-                     rf"$\psi_2 > 0$ on {100 * c[f'frac_{key}']:.0f} % (green)")
+        ax.set(
+            xlim=(0, 4),
+            ylim=(-6, 6),
+            xlabel=r"$\xi_1$",
+            ylabel=r"$\xi_2$",
+            title=rf"$\lambda = ({', '.join(f'{g:.3g}' for g in lam)})$: "
+            rf"$\psi_2 > 0$ on {100 * c[f'frac_{key}']:.0f} % (green)",
+        )
         ax.legend(fontsize=8, loc="upper right")
     for ax, key, unit in ((axes[2], "paper", 1e3), (axes[3], "auto", 1.0)):
         t, xi3 = c[f"t_{key}"] * unit, c[f"xi3_{key}"]
@@ -105,8 +116,11 @@ def make(out_dir: Path) -> list[Path]:
         ax.axhline(0, color="k", lw=0.8)
         step = c[f"nonfinite_step_{key}"][0]
         status = c[f"status_{key}"][0].lower() + (f" at step {step}" if step >= 0 else "")
-        ax.set(xlabel="t (ms)" if unit > 1 else "t (s)", ylabel=r"$\xi_3$",
-               title=f"{key} gains: pair status {status}")
+        ax.set(
+            xlabel="t (ms)" if unit > 1 else "t (s)",
+            ylabel=r"$\xi_3$",
+            title=f"{key} gains: pair status {status}",
+        )
         ax.legend(fontsize=8)
     Path(out_dir).mkdir(parents=True, exist_ok=True)
     path = Path(out_dir) / "maglev_psi2.png"

@@ -78,6 +78,8 @@ def _row_values(m: dict) -> dict:
         "final_closeness": pair.get("final_closeness"),
         "pair_status": pair.get("status"),
         "region": _region_exists(m),
+        "region_detail": m.get("region_detail"),
+        "region_counts": m.get("region"),
         "violations": (
             m["violations"]["paper"],
             m["violations"]["corrected"],
@@ -128,6 +130,55 @@ def design_rows(system: str, results: dict, paper: dict) -> list[str]:
     return lines
 
 
+#: The config with a certified invariant region (SPEC §13) of each case study, set beside the auto config.
+REGION_CONFIGS = {"maglev": "maglev_auto", "manipulator": "manipulator_region"}
+
+FORWARD_INVARIANCE = (
+    "The paper assumes (§2, after its notation) that the box X is forward invariant; for both case studies it "
+    "is not (sampled pairs leave X, the manipulator's velocity box at once), and outside X the error bounds, "
+    "the Lipschitz constants and so the certificate say nothing. The certified region R = {x : ||phi(x) - "
+    "zeta*|| <= r} (SPEC §13) is a subset of X that provably stays in X under the controller, given the error "
+    "bounds: its pairs are the ones the certificate covers, and every count below must be 0."
+)
+
+
+def region_rows(system: str, results: dict) -> list[str]:
+    """The certified-region rows (SPEC §13): the auto config and the region config of ``system``."""
+    names = list(dict.fromkeys([f"{system}_auto", REGION_CONFIGS[system]]))
+    regions = [
+        (n, (results[n][1].get("region_detail") or {}), results[n][1].get("region_counts") or {})
+        for n in names
+    ]
+
+    def row(label, fn):
+        return f"| {label} | " + " | ".join(_fmt(fn(r, c)) for _, r, c in regions) + " |"
+
+    lines = [
+        "",
+        f"### {system}: certified invariant region (SPEC §13)",
+        "",
+        FORWARD_INVARIANCE,
+        "",
+        "| quantity | " + " | ".join(f"`{n}`" for n in names) + " |",
+        "|---|" + "---|" * len(names),
+        row("region exists", lambda r, c: r.get("certified")),
+        row("why none", lambda r, c: r.get("why_none")),
+        row("radius r (used)", lambda r, c: r.get("radius")),
+        row("r_inf = W / sqrt(k_a)", lambda r, c: r.get("r_inf")),
+        row("r_X lower bound (grid + L_phi)", lambda r, c: r.get("r_X_bound")),
+        row("r_X sampled (Sobol + descent)", lambda r, c: r.get("r_X_sampled")),
+        row("volume fraction of X (Clopper-Pearson)", lambda r, c: r.get("volume_fraction")),
+        row("region pairs", lambda r, c: c.get("pairs")),
+        row("exits / non-finite", lambda r, c: (c.get("exits"), c.get("nonfinite")) if c else None),
+        row(
+            "absolute / corrected bound violations",
+            lambda r, c: (c.get("absolute_violations"), c.get("corrected_violations")) if c else None,
+        ),
+    ]
+    lines += ["", "Run folders: " + ", ".join(f"`{results[n][0]}`" for n in names) + "."]
+    return lines
+
+
 WHY = {
     "rho_bar": "the paper's training inputs and (for maglev) the f_2 kernel are unknown; ours are seeded uniform samples",
     "mc": "different training data and Monte Carlo samples; the paper's interval is one realization too",
@@ -146,7 +197,10 @@ def reproduce(
 ) -> Path:
     """Run the four case-study configs and write a Markdown table comparing with the paper."""
     results = {}
-    names = ("maglev_paper", "maglev_auto", "manipulator_paper", "manipulator_auto", *DESIGN_CONFIGS.values())
+    names = (
+        "maglev_paper", "maglev_auto", "manipulator_paper", "manipulator_auto", *DESIGN_CONFIGS.values(),
+        *[n for n in REGION_CONFIGS.values() if n not in ("maglev_auto", "manipulator_auto")],
+    )  # fmt: skip
     for name in names:
         overrides = list(QUICK) if quick else []
         if output_dir is not None:
@@ -172,6 +226,7 @@ def reproduce(
             lines.append(f"| {q} | {_fmt(a)} | {_fmt(b)} | {_fmt(c)} | {why} |")
         lines += ["", f"Run folders: `{results[f'{system}_paper'][0]}`, `{results[f'{system}_auto'][0]}`."]
         lines += design_rows(system, results, PAPER[system])
+        lines += region_rows(system, results)
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text("\n".join(lines) + "\n")

@@ -41,8 +41,10 @@ import numpy as np
 import torch
 
 from ._workers import BackendError, cores, make_pool
+from .stages.certify import region_record
 from .stages.common import STAGES_DIR, StageContext
 from .stages.results import DrawnPairs, PairOutcomes
+from .stages.simulate import recorded_extra
 
 __all__ = ["MAX_SHARD_PAIRS", "ShardError", "execute_shard", "integrate_sharded", "shard_bounds"]
 
@@ -52,6 +54,7 @@ SHARD_FAULT_ENV = "ISPS_TORCH_SHARD_FAULT"
 #: The stage records a worker needs to rebuild the controller.
 _RECORDS = ("models", "bounds", "control", "certify")
 _PER_PAIR = ("d0", "dv_inf", "status", "status_a", "status_b", "exit_step", "nonfinite_step")
+_REF = ("ref_distance", "ref_exceed_step", "ref_max_ratio")
 
 
 class ShardError(RuntimeError):
@@ -108,6 +111,7 @@ def integrate_sharded(
     workers: int,
     backend: str = "local",
     address: str | None = None,
+    region=None,
 ) -> PairOutcomes:
     """Step (b) of the simulate stage over shards on ``workers`` workers, gathered in pair order.
 
@@ -118,6 +122,8 @@ def integrate_sharded(
         drawn: every pair of the run (step (a)); ``drawn.n_config`` leading pairs have their states recorded.
         workers: parallel workers (``sim.workers``); each pins ``cfg.threads`` (default 1) torch threads.
         backend: ``"local"`` processes or ``"ray"``. address: the Ray cluster (``None``: a local one).
+        region: the certified region whose absolute bound the trajectories are tracked against (SPEC §13),
+            sent to the workers as its record; ``None``: not tracked.
 
     Returns:
         The :class:`PairOutcomes` of all pairs (``simulation`` is ``None``).
@@ -147,9 +153,14 @@ def integrate_sharded(
     )
     faults = _faults()
     sim_section = ctx.cfg.sim.model_dump(mode="json")
+    # the pairs whose states are recorded, in the unsharded run's order (config pairs, then region figures')
+    extra_region, extra_other = recorded_extra(drawn)
+    record = [*range(drawn.n_config), *extra_region, *extra_other]
+    region_rec = region_record(region) if region is not None and region.certified else None
     tasks = []
     for k, (a, b) in enumerate(bounds):
         sub = pairs.subset(slice(a, b))
+        mine = [(j, i - a) for j, i in enumerate(record) if a <= i < b]
         tasks.append(
             {
                 "kind": "shard",
@@ -161,14 +172,16 @@ def integrate_sharded(
                 "x_prime": sub.x_prime.detach().cpu().numpy(),
                 "v_hat": sub.v_hat.detach().cpu().numpy(),
                 "v_hat_prime": sub.v_hat_prime.detach().cpu().numpy(),
-                "record": [i - a for i in range(drawn.n_config) if a <= i < b],
+                "record": [local for _, local in mine],
+                "record_pos": [j for j, _ in mine],
+                "region": region_rec,
                 "sim": sim_section,
                 "device": str(ctx.device),
                 "threads": threads,
                 "fault": faults.get(k),
             }
         )
-    gather = _Gather(P, drawn.n_config)
+    gather = _Gather(P, len(record))
     bar = None
     if ctx.progress:
         from .._progress import progress_bar as tqdm
@@ -197,8 +210,8 @@ def integrate_sharded(
 class _Gather:
     """The shards' results copied, as they arrive, into arrays for all ``P`` pairs (pair order)."""
 
-    def __init__(self, num_pairs: int, n_config: int) -> None:
-        self.P, self.K = num_pairs, n_config
+    def __init__(self, num_pairs: int, recorded: int) -> None:
+        self.P, self.K = num_pairs, recorded
         self.arrays: dict[str, np.ndarray] | None = None
         self.seen: list[tuple[int, int]] = []
 
@@ -211,15 +224,21 @@ class _Gather:
             self.arrays = {"closeness": np.empty((T, self.P), dtype=np.asarray(r["closeness"]).dtype)}
             for k in _PER_PAIR:
                 self.arrays[k] = np.empty(self.P, dtype=np.asarray(r[k]).dtype)
+            for k in _REF:  # (..., P): the region's absolute-bound tracking, when there is a region
+                if k in r:
+                    v = np.asarray(r[k])
+                    self.arrays[k] = np.empty((*v.shape[:-1], self.P), dtype=v.dtype)
             self.states = np.full((states.shape[0], self.K, 2, states.shape[-1]), np.nan, dtype=states.dtype)
         elif steps != self.steps or not np.array_equal(np.asarray(r["t"]), self.t):
             raise ShardError(f"shard {task['index']}: a different time grid than the other shards")
         self.arrays["closeness"][:, a:b] = r["closeness"]
         for k in _PER_PAIR:
             self.arrays[k][a:b] = r[k]
-        rec = [a + i for i in task["record"]]
-        if rec:
-            self.states[:, rec] = r["states"]
+        for k in _REF:
+            if k in self.arrays:
+                self.arrays[k][..., a:b] = r[k]
+        if task["record_pos"]:
+            self.states[:, task["record_pos"]] = r["states"]
         self.seen.append((a, b))
 
     def outcomes(self) -> PairOutcomes:
@@ -286,10 +305,16 @@ def execute_shard(task: Mapping[str, Any]) -> dict:
             v_hat_prime=torch.tensor(np.asarray(task["v_hat_prime"])),
             family=torch.zeros(x.shape[0], dtype=torch.int64),
         )
+        region = None
+        if task.get("region") is not None:
+            from ..region import CertifiedRegion
+
+            region = CertifiedRegion.from_dict(task["region"], controller=controller)
         out = integrate_pairs(
-            sc, system, controller, pairs, v_fn, record=list(task["record"]), device=device, progress=False
+            sc, system, controller, pairs, v_fn, record=list(task["record"]), device=device, region=region
         )
         arrays = {k: getattr(out, k).numpy() for k in ("t", "closeness", "state_t", "states", *_PER_PAIR)}
+        arrays.update({k: getattr(out, k).numpy() for k in _REF if getattr(out, k) is not None})
         result = {"status": "complete", "arrays": arrays, "steps": int(out.steps), "pid": os.getpid()}
     except Exception as exc:  # noqa: BLE001 - reported to the parent, which fails the run
         result = {

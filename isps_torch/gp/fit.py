@@ -23,8 +23,8 @@ import numpy as np
 import torch
 from scipy.optimize import minimize
 from torch import Tensor
-from .._progress import progress_bar as tqdm
 
+from .._progress import progress_bar as tqdm
 from ._checks import prepare_training_data
 from ._linalg import RELATIVE_JITTERS, CholeskyError, robust_cholesky, se_kernel
 from .drift import DriftGP

@@ -49,8 +49,8 @@ from typing import Literal
 
 import torch
 from torch import Tensor
-from .._progress import progress_bar as tqdm
 
+from .._progress import progress_bar as tqdm
 from ..systems.base import StrictFeedbackSystem
 from .rk4 import num_steps, rk4_step, save_indices
 from .status import TrajectoryStatus, count_statuses

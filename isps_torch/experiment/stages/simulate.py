@@ -48,7 +48,9 @@ def simulate(ctx: StageContext, control: ControlResult, certified: CertifyResult
         if sc.workers > 1 and len(drawn.pairs) > 1:  # SPEC §15: shards on sc.workers workers, gathered
             from ..shards import integrate_sharded
 
-            outcomes = integrate_sharded(ctx, drawn, workers=sc.workers, backend=sc.backend, address=sc.address)
+            outcomes = integrate_sharded(
+                ctx, drawn, workers=sc.workers, backend=sc.backend, address=sc.address, region=region
+            )
         else:
             extra_region, extra_other = recorded_extra(drawn)
             record = [*range(drawn.n_config), *extra_region, *extra_other]

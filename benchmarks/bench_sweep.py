@@ -1,0 +1,245 @@
+"""Benchmark of sweeps and sharded pairs (issue 13; SPEC §15). Prints a table and writes JSON.
+
+Items, each measured side by side in this one process (the ratios are what to read on a loaded machine):
+
+1. **Sharded pairs**: ``manipulator_paper`` with 10,000 sampled pairs over the paper horizon (20 s, dt 0.01),
+   ``sim.workers=2`` against ``sim.workers=1`` (target: the simulation stage at most 0.6x), and the numbers
+   equal (``sim.chunk_size`` = half the pairs for both, so the two shards are exactly the unsharded chunks:
+   metrics.json and closeness.npz bitwise equal).
+2. **Local sweep**: 12 runs (3 seeds x 4 sample sizes, ``maglev_auto``, short horizon) on 2 local workers
+   against the same 12 runs one after another in this process (target: at most 0.6x), with every run's
+   metrics equal to the serial run's.
+3. **Ray sweep**: the same sweep on a local Ray cluster (``ray.init(num_cpus=2)``): identical ``sweep.json``
+   metrics (wall times aside) and its wall time.
+4. **Overheads**: a local worker's start (spawn to ready: importing the package), and the Ray backend's
+   per-task round trip (an empty task with a headline-sized result), plus the Ray sweep's wall time above the
+   local one per run.
+
+Usage::
+
+    python benchmarks/bench_sweep.py --quick                  # minutes: 1,000 pairs / 2 s, a 4-run sweep
+    python benchmarks/bench_sweep.py --json runs/bench_sweep.json   # the issue's sizes (about 10-15 minutes)
+
+Item 3 is skipped (and said so) when Ray is not installed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+CONFIGS = REPO / "configs"
+VOLATILE = {"timings_s", "config_path"}
+
+#: maglev_auto at a short horizon, as a sweep run.
+SWEEP_BASE = ["sim.t_final=2.0", "sim.pairs=200", "output.figures=false"]
+SWEEP_BASE_QUICK = [
+    "sim.t_final=0.5",
+    "sim.pairs=20",
+    "gp.restarts=1",
+    "bounds.samples=20000",
+    "bounds.rho_bar.starts=256",
+    "controller.lipschitz.samples=256",
+    "output.figures=false",
+]
+
+
+def _comparable(m: dict) -> dict:
+    return {k: v for k, v in m.items() if k not in VOLATILE}
+
+
+def _npz_equal(a: Path, b: Path) -> bool:
+    with np.load(a / "closeness.npz") as x, np.load(b / "closeness.npz") as y:
+        return x.files == y.files and all(
+            np.array_equal(x[k], y[k], equal_nan=x[k].dtype.kind == "f") for k in x.files
+        )
+
+
+def bench_shards(work: Path, quick: bool) -> dict:
+    from isps_torch.experiment.config import load_config
+    from isps_torch.experiment.runner import run_experiment
+
+    pairs, t_final = (1000, 2.0) if quick else (10_000, 20.0)
+    base = load_config(CONFIGS / "manipulator_paper.yaml")
+    total = pairs + len(base.sim.initial_states)
+    chunk = math.ceil(total / 2)  # two chunks: the two shards of the 2-worker run, exactly
+    sets = [f"sim.pairs={pairs}", f"sim.t_final={t_final}", f"sim.chunk_size={chunk}", "output.figures=false"]
+    out = {}
+    for w in (1, 2):
+        cfg = load_config(
+            CONFIGS / "manipulator_paper.yaml", [*sets, f"sim.workers={w}", f"output.dir={work}"]
+        )
+        t0 = time.perf_counter()
+        r = run_experiment(cfg, progress=False, log=lambda m: None)
+        out[w] = {
+            "wall_s": time.perf_counter() - t0,
+            "simulation_s": r.metrics["timings_s"]["simulation"],
+            "r": r,
+        }
+    equal = _comparable(out[1]["r"].metrics) == _comparable(out[2]["r"].metrics) and _npz_equal(
+        out[1]["r"].run_dir, out[2]["r"].run_dir
+    )
+    return {
+        "pairs": total,
+        "t_final": t_final,
+        "chunk_size": chunk,
+        "simulation_s": {w: out[w]["simulation_s"] for w in (1, 2)},
+        "wall_s": {w: round(out[w]["wall_s"], 3) for w in (1, 2)},
+        "ratio_simulation": out[2]["simulation_s"] / out[1]["simulation_s"],
+        "ratio_wall": out[2]["wall_s"] / out[1]["wall_s"],
+        "equal_numbers": bool(equal),
+    }
+
+
+def _sweep_axes(quick: bool) -> list[str]:
+    return ["seed=0,1", "data.samples=60,120"] if quick else ["seed=0,1,2", "data.samples=50,100,150,200"]
+
+
+def bench_sweeps(work: Path, quick: bool) -> dict:
+    from isps_torch.experiment.config import load_config
+    from isps_torch.experiment.runner import run_experiment
+    from isps_torch.experiment.sweep import plan_sweep, run_sweep
+
+    config = CONFIGS / "maglev_auto.yaml"
+    base = SWEEP_BASE_QUICK if quick else SWEEP_BASE
+    axes = _sweep_axes(quick)
+    plan = plan_sweep(config, axes, overrides=base)
+    # serial: the runs one after another in this process (what one does without the sweep)
+    t0 = time.perf_counter()
+    serial = {}
+    for run in plan.runs:
+        cfg = load_config(config, [*base, *run.sets, f"output.dir={work / 'serial'}"])
+        serial[run.sets] = run_experiment(cfg, progress=False, log=lambda m: None).metrics
+    t_serial = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    local = run_sweep(config, axes, overrides=base, workers=2, out=work / "local", log=lambda m: None)
+    t_local = time.perf_counter() - t0
+
+    def same_as_serial(result) -> bool:
+        for rec in result.runs:
+            if rec["status"] != "complete":
+                return False
+            m = json.loads((result.sweep_dir / rec["run_dir"] / "metrics.json").read_text())
+            if _comparable(m) != _comparable(serial[tuple(rec["sets"])]):
+                return False
+        return True
+
+    out = {
+        "runs": len(plan.runs),
+        "axes": axes,
+        "serial_s": round(t_serial, 3),
+        "local_2_workers_s": round(t_local, 3),
+        "ratio_local": t_local / t_serial,
+        "local_equal_serial": same_as_serial(local),
+    }
+    try:
+        import ray
+    except ImportError:
+        out["ray"] = "skipped: Ray is not installed (pip install -e '.[ray]')"
+        return out
+    t0 = time.perf_counter()
+    ray.init(num_cpus=2, include_dashboard=False, logging_level="WARNING")
+    t_init = time.perf_counter() - t0
+    try:
+        t0 = time.perf_counter()
+        rs = run_sweep(config, axes, overrides=base, backend="ray", out=work / "ray", log=lambda m: None)
+        t_ray = time.perf_counter() - t0
+
+        def headline(result) -> list:
+            return [{k: v for k, v in r["metrics"].items() if k != "wall_s"} for r in result.runs]
+
+        out.update(
+            ray_init_s=round(t_init, 3),
+            ray_sweep_s=round(t_ray, 3),
+            ratio_ray=t_ray / t_serial,
+            ray_equal_local=headline(rs) == headline(local) and same_as_serial(rs),
+            ray_overhead_per_run_s=round((t_ray - t_local) / len(plan.runs), 3),
+            ray_task_roundtrip_s=_ray_roundtrip(ray),
+        )
+    finally:
+        ray.shutdown()
+    return out
+
+
+def _noop(payload: dict) -> dict:
+    return payload
+
+
+def _ray_roundtrip(ray, n: int = 20) -> float:
+    """Mean wall time of an empty task that returns a headline-sized dict (after one warm-up)."""
+    f = ray.remote(_noop).options(num_cpus=1, max_retries=0)
+    payload = {f"k{i}": float(i) for i in range(40)}
+    ray.get(f.remote(payload))
+    t0 = time.perf_counter()
+    for _ in range(n):
+        ray.get(f.remote(payload))
+    return round((time.perf_counter() - t0) / n, 4)
+
+
+def local_worker_start() -> float:
+    """Spawn-to-ready of one local worker (it imports the package): the local backend's per-worker cost."""
+    from isps_torch.experiment._workers import LocalPool
+
+    with tempfile.TemporaryDirectory() as d:
+        pool = LocalPool(1, 1, Path(d))
+        t0 = time.perf_counter()
+        w = pool._spawn()
+        msg = w.conn.recv()  # {"ready": pid} once imported
+        dt = time.perf_counter() - t0
+        assert "ready" in msg
+        pool.close()
+    return round(dt, 3)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="small sizes (minutes)")
+    ap.add_argument("--json", default=None, help="write the results here (default: print only)")
+    ap.add_argument("--workdir", default=None, help="where the runs go (default: a temporary folder)")
+    args = ap.parse_args(argv)
+    import torch
+
+    torch.set_num_threads(1)
+    with tempfile.TemporaryDirectory() as tmp:
+        work = Path(args.workdir or tmp)
+        res = {"quick": args.quick, "local_worker_start_s": local_worker_start()}
+        res["shards"] = bench_shards(work / "shards", args.quick)
+        res["sweep"] = bench_sweeps(work / "sweeps", args.quick)
+    s, w = res["shards"], res["sweep"]
+    rows = [
+        ("sharded pairs", f"{s['pairs']} pairs, {s['t_final']} s", f"{s['simulation_s'][1]:.1f} s", f"{s['simulation_s'][2]:.1f} s",
+         f"{s['ratio_simulation']:.2f}x (wall {s['ratio_wall']:.2f}x)", "<= 0.6x", s["equal_numbers"]),
+        ("local sweep", f"{w['runs']} runs", f"{w['serial_s']:.1f} s", f"{w['local_2_workers_s']:.1f} s",
+         f"{w['ratio_local']:.2f}x", "<= 0.6x", w["local_equal_serial"]),
+    ]  # fmt: skip
+    if "ray_sweep_s" in w:
+        rows.append(("Ray sweep", f"{w['runs']} runs", f"{w['serial_s']:.1f} s", f"{w['ray_sweep_s']:.1f} s",
+                     f"{w['ratio_ray']:.2f}x", "same metrics", w["ray_equal_local"]))  # fmt: skip
+    print(f"{'item':<14} {'size':<22} {'1 worker':>10} {'2 workers':>10} {'ratio':>24} {'target':>13} equal")
+    for r in rows:
+        print(f"{r[0]:<14} {r[1]:<22} {r[2]:>10} {r[3]:>10} {r[4]:>24} {r[5]:>13} {r[6]}")
+    print(f"local worker start (import): {res['local_worker_start_s']:.2f} s")
+    if "ray_sweep_s" in w:
+        print(
+            f"Ray: init {w['ray_init_s']:.1f} s, task round trip {w['ray_task_roundtrip_s'] * 1e3:.1f} ms, "
+            f"sweep overhead vs local {w['ray_overhead_per_run_s']:+.2f} s per run"
+        )
+    else:
+        print(f"Ray: {w['ray']}")
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(json.dumps(res, indent=2, default=str) + "\n")
+        print(f"wrote {args.json}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,39 @@
+# Two-link manipulator with a velocity box large enough for a certified invariant region (SPEC §13).
+# The paper's box [-3, 3]^2 x [-0.1, 0.1]^2 has none: its velocity faces are r_X = 0.1 / sqrt(1 + lambda_1^2)
+# ~ 0.055 from the equilibrium in zeta, against r_inf = W / sqrt(k_a) ~ 0.059 with the automatic gains, so
+# almost every trajectory leaves X at once. Here the velocities range over [-1, 1] (r_X ~ 0.55), and 1000
+# uniform samples keep the model error (so W and r_inf) an order of magnitude below the region's radius.
+name: manipulator_region
+seed: 0
+system:
+  kind: manipulator
+  params: {mass: 1.0, length: 1.0, gravity: 9.81}
+  lower: [-3.0, -3.0, -1.0, -1.0]
+  upper: [3.0, 3.0, 1.0, 1.0]
+data:
+  source: uniform
+  samples: 1000
+  noise_std: 0.01
+model: gp
+gp:
+  restarts: 3
+  max_iter: 200
+controller:
+  gains: auto
+  margin: 0.5
+bounds:
+  samples: 200000
+  confidence: 0.9999999999
+  target_probability: 0.98
+sim:
+  dt: 1.0e-2
+  t_final: 10.0
+  v_hat: [-1.0, 2.0]
+  initial_states:
+    - [[3.0, -2.65, 0.1, 0.1], [-3.0, 1.65, -0.1, -0.1]]
+  pairs: 1000
+  # region*: pairs in the certified invariant region R, which provably stays in X
+  families: [uniform, near, input, region, region_near, region_input]
+  save_every: 10
+output:
+  dir: runs

@@ -1,0 +1,96 @@
+"""Sharded pairs (issue 13; SPEC §15): one run's pairs on 2 local workers equal the unsharded run's.
+
+The workers rebuild the controller from the run's stage records (no refit). With ``sim.chunk_size`` set the
+shards are whole chunks and the gathered results are bitwise those of the unsharded run; without it, statuses,
+exit steps and violation counts are identical and the closeness agrees to round-off (a different batch size
+changes BLAS's summation order in the GP means). A killed shard fails the run. The Ray backend is in
+``test_sweep_ray.py``.
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from sweep_helpers import CONFIG, TINY, comparable
+
+from isps_torch import cli
+from isps_torch.experiment import shards
+from isps_torch.experiment.config import load_config
+from isps_torch.experiment.run_folder import inspect_run
+from isps_torch.experiment.runner import run_experiment
+
+SMALL = [*TINY, "sim.pairs=12", "sim.t_final=0.3"]
+
+
+def _run(out, *extra):
+    cfg = load_config(CONFIG, [*SMALL, f"output.dir={out}", *extra])
+    return run_experiment(cfg, progress=False, log=lambda m: None, config_path=str(CONFIG))
+
+
+def _npz(run_dir):
+    with np.load(run_dir / "closeness.npz") as z:
+        return {k: z[k] for k in z.files}
+
+
+def test_shard_bounds_cover_the_pairs_in_order():
+    for P in (1, 2, 7, 13, 100, 10_001):
+        for w in (1, 2, 3):
+            for chunk in (None, 1, 4, 5000):
+                b = shards.shard_bounds(P, w, chunk_size=chunk, max_pairs=10)
+                assert b[0][0] == 0 and b[-1][1] == P
+                assert all(s1 == s0 for (_, s0), (s1, _) in zip(b, b[1:], strict=False))
+                assert all(a < e for a, e in b)
+                if chunk is not None:  # whole chunks of the unsharded run
+                    assert all(a % chunk == 0 for a, _ in b)
+                units = P if chunk is None else -(-P // chunk)
+                assert len(b) % w == 0 or len(b) == units
+    assert shards.shard_bounds(0, 2) == []
+    with pytest.raises(ValueError):
+        shards.shard_bounds(5, 0)
+
+
+def test_sharded_equals_unsharded_bitwise_with_chunks(tmp_path, monkeypatch):
+    """13 pairs in chunks of 4 on 2 workers, 4 shards (2 per worker, streamed): metrics.json and closeness.npz
+    exactly those of the unsharded run."""
+    monkeypatch.setattr(shards, "MAX_SHARD_PAIRS", 4)
+    alone = _run(tmp_path / "one", "sim.chunk_size=4")
+    sharded = _run(tmp_path / "two", "sim.chunk_size=4", "sim.workers=2")
+    assert sharded.simulation is None and alone.simulation is not None  # gathered from shards
+    assert comparable(sharded.metrics) == comparable(alone.metrics)
+    a, b = _npz(alone.run_dir), _npz(sharded.run_dir)
+    assert a.keys() == b.keys()
+    for k in a:
+        assert np.array_equal(a[k], b[k], equal_nan=a[k].dtype.kind == "f"), k
+    assert len(list((sharded.run_dir / "logs").glob("worker-*.log"))) == 2
+
+
+def test_run_workers_flag_matches_unsharded_to_roundoff(tmp_path, capsys):
+    """``isps-torch run --workers 2`` (no chunks): identical statuses, exit steps and violations; the
+    closeness equal to round-off."""
+    alone = _run(tmp_path / "one")
+    out = tmp_path / "two"
+    sets = sum((["--set", s] for s in [*SMALL, f"output.dir={out}"]), [])
+    assert cli.main(["run", str(CONFIG), *sets, "--workers", "2", "--no-progress"]) == 0
+    (run_dir,) = [p for p in out.iterdir() if p.is_dir()]
+    metrics = json.loads((run_dir / "metrics.json").read_text())
+    assert "workers: 2" in (run_dir / "config.yaml").read_text()
+    for key in ("status_counts", "violations", "pairs", "k", "c_corrected", "rho_bar", "mc_probability"):
+        assert metrics[key] == alone.metrics[key], key
+    a, b = _npz(alone.run_dir), _npz(run_dir)
+    for k in ("status", "family", "exit_step", "nonfinite_step", "exceeds_paper", "exceeds_corrected"):
+        assert np.array_equal(a[k], b[k]), k
+    ca, cb = a["closeness"], b["closeness"]
+    assert np.array_equal(np.isnan(ca), np.isnan(cb))
+    scale = np.nanmax(np.abs(ca))
+    assert np.nanmax(np.abs(ca - cb)) <= 1e-7 * scale  # round-off of the GP means, amplified by the loop
+
+
+def test_killed_shard_fails_the_run(tmp_path, monkeypatch):
+    monkeypatch.setenv(shards.SHARD_FAULT_ENV, "1:kill")
+    with pytest.raises(shards.ShardError, match=r"shard 1 .*SIGKILL"):
+        _run(tmp_path / "k", "sim.workers=2")
+    (run_dir,) = [p for p in (tmp_path / "k").iterdir() if p.is_dir()]
+    info = inspect_run(run_dir)
+    assert not info.complete and info.state == "failed" and "shard 1" in info.error
