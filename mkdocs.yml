@@ -6,6 +6,12 @@ repo_name: isps_torch
 docs_dir: docs
 site_dir: site
 strict: true
+# every broken link or anchor is a warning, so --strict fails on it
+validation:
+  omitted_files: warn
+  absolute_links: warn
+  unrecognized_links: warn
+  anchors: warn
 # the build's own code, not pages
 exclude_docs: |
   hooks/

@@ -19,8 +19,12 @@ before anything is measured. Three designs of ``count`` inputs in a box:
   pointwise, so driving its maximum down drives the reported ``||rho_bar_i||`` down.
 
 The greedy maximization runs over a candidate set (scrambled Sobol points of the box, points on its faces and
-edges, its corners — the variance is often largest on the boundary, far from the data), then refines the best
-few candidates by projected gradient ascent (Adam in box-scaled coordinates, as :func:`max_posterior_std`).
+edges, its corners — the variance is often largest on the boundary, far from the data), then, when
+``ascent_steps > 0``, refines the best few candidates by projected gradient ascent (Adam in box-scaled
+coordinates, as :func:`max_posterior_std`, with the gradient from a bordered inverse). The ascent is off by
+default: on both case studies it moved ``||rho_bar||`` by less than the seed-to-seed spread (manipulator
+0.033-0.036, maglev ``f_3`` 0.00454-0.00458 with and without) and made the design cost 2.5-3.5x more, above one
+GP fit at ``N = 400``.
 The Cholesky factor ``L`` of ``K + rho_f^2 I`` is never refactorized: adding the point ``x*`` appends the row
 
 .. math::
@@ -70,7 +74,9 @@ class DesignSettings:
             a refit (:func:`~isps_torch.gp.fit_gp`) before each.
         candidates: interior Sobol candidates of the greedy design (default ``max(4096, 8 N)``).
         face_points, edge_points: candidates per face and per edge of the box.
-        ascent_steps, top_k, lr: projected ascent from the ``top_k`` best candidates per point.
+        ascent_steps, top_k, lr: projected ascent from the ``top_k`` best candidates per point (off by
+            default: measured on both case studies, it moved ``||rho_bar||`` by less than the seed-to-seed
+            spread at 2.5-3.5x the design's time).
         restarts, max_iter, learn_noise: the refits' :func:`~isps_torch.gp.fit_gp` options (a run takes them
             from its ``gp`` section).
     """
@@ -80,7 +86,7 @@ class DesignSettings:
     candidates: int | None = None
     face_points: int = 256
     edge_points: int = 8
-    ascent_steps: int = 5
+    ascent_steps: int = 0
     top_k: int = 2
     lr: float = 0.05
     restarts: int = 3
@@ -386,7 +392,7 @@ def greedy_variance_design(
     candidates: int | None = None,
     face_points: int = 256,
     edge_points: int = 8,
-    ascent_steps: int = 5,
+    ascent_steps: int = 0,
     top_k: int = 2,
     lr: float = 0.05,
     seed: int = 0,
@@ -412,8 +418,9 @@ def greedy_variance_design(
             (appended after an ``ExactPosterior``'s own inputs).
         candidates: interior Sobol candidates; default ``max(4096, 8 count)``.
         face_points, edge_points: candidates per face and per edge (:func:`design_candidates`).
-        ascent_steps: projected Adam steps per point (0: candidates only; then each chosen point is exactly the
-            candidate maximum).
+        ascent_steps: projected Adam steps per point (0, the default: candidates only; then each chosen point
+            is exactly the candidate maximum). On the case studies the ascent did not lower ``||rho_bar||``
+            beyond the seed-to-seed spread and tripled the design's time.
         top_k: candidates refined per point.
         lr: Adam step in box-scaled coordinates, cosine-decayed to ``lr / 100``.
         seed: Sobol scrambling seed of the candidates.

@@ -54,6 +54,9 @@ SMALL = [
     "controller.lipschitz.ascent_steps=1",
     "sim.pairs=3",
     "sim.save_every=5",
+    # at these sizes no certified region exists, so no region pairs can be drawn (region families are in
+    # maglev_auto's config): sample the three basic families; the region itself is still computed and printed
+    "sim.families=[uniform,near,input]",
     "region.face_points=64",
     "region.descent_steps=2",
     "region.grid_evaluations=4096",
@@ -76,6 +79,7 @@ SMALL_SIM = ["sim.pairs=3", "sim.t_final=0.2", "output.figures=false", "output.t
 
 RUNNABLE = {"python", "py", "bash", "sh", "shell"}
 SKIP_RE = re.compile(r"<!--\s*docs-test:\s*skip\s*\((.+?)\)\s*-->", re.S)
+OUTPUT_RE = re.compile(r"<!--\s*docs-test:\s*output\s*\((.+?)\)\s*-->", re.S)
 
 
 # ---------------------------------------------------------------------------------------------- parsing
@@ -86,6 +90,7 @@ class Block:
     lang: str
     code: str
     skip: str | None  # the reason, when marked not runnable
+    output: bool = False  # a ``text`` block marked as the output of the last command run before it
 
 
 def extract_blocks(path: Path) -> list[Block]:
@@ -109,12 +114,15 @@ def extract_blocks(path: Path) -> list[Block]:
         prev = start - 1
         while prev >= 0 and not lines[prev].strip():
             prev -= 1
-        skip = None
+        skip, output = None, False
         if prev >= 0:
             sm = SKIP_RE.search(lines[prev])
             if sm:
                 skip = sm.group(1).strip()
-        out.append(Block(path.relative_to(ROOT).as_posix(), start + 1, lang, "\n".join(body) + "\n", skip))
+            output = OUTPUT_RE.search(lines[prev]) is not None
+        out.append(
+            Block(path.relative_to(ROOT).as_posix(), start + 1, lang, "\n".join(body) + "\n", skip, output)
+        )
     return out
 
 
@@ -154,7 +162,7 @@ def _with_sets(overrides: list[str]) -> list[str]:
     return [x for o in overrides for x in ("--set", o)]
 
 
-_DONE: set[tuple[str, ...]] = set()
+_DONE: dict[tuple[str, ...], str] = {}  # run argv -> what it printed
 
 
 def run_isps_torch(argv: list[str], log: list[str]) -> None:
@@ -164,7 +172,9 @@ def run_isps_torch(argv: list[str], log: list[str]) -> None:
     if command in ("run", "sweep", "simulate"):
         argv = argv + _with_sets(small_overrides(command, argv))
     if command == "run" and tuple(argv) in _DONE:
-        return  # the same run, in the same shared folder, already ran on an earlier page: its folder is there
+        # the same run, in the same shared folder, already ran on an earlier page: its folder is there
+        log.append(_DONE[tuple(argv)])
+        return
     out, err = io.StringIO(), io.StringIO()
     with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
         try:
@@ -173,7 +183,7 @@ def run_isps_torch(argv: list[str], log: list[str]) -> None:
             rc = exc.code
     log.append(f"$ isps-torch {shlex.join(argv)}\n{out.getvalue()}")
     if rc == 0 and command == "run":
-        _DONE.add(tuple(argv))
+        _DONE[tuple(argv)] = log[-1]
     assert rc == 0, f"isps-torch {shlex.join(argv)} exited {rc}:\n{out.getvalue()}\n{err.getvalue()[-3000:]}"
 
 
@@ -254,7 +264,7 @@ def _page_id(p: Path) -> str:
 
 @pytest.mark.parametrize("page", [p for p in PAGES if extract_blocks(p)], ids=_page_id)
 def test_page_code_blocks_run(page: Path, docs_workdir: Path):
-    blocks = [b for b in extract_blocks(page) if b.lang in RUNNABLE]
+    blocks = [b for b in extract_blocks(page) if b.lang in RUNNABLE or b.output]
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")]))
     env["PATH"] = os.pathsep.join([str(Path(sys.executable).parent), env.get("PATH", "")])
     scope: dict = {"__name__": "__docs__"}
@@ -265,6 +275,9 @@ def test_page_code_blocks_run(page: Path, docs_workdir: Path):
             skipped.append(f"{b.page}:{b.line}: {b.skip}")
             continue
         where = f"{b.page}:{b.line}"
+        if b.output:
+            check_output(b, log)
+            continue
         try:
             if b.lang in ("python", "py"):
                 exec(compile(b.code, where, "exec"), scope)  # noqa: S102 - our own documentation
@@ -276,11 +289,29 @@ def test_page_code_blocks_run(page: Path, docs_workdir: Path):
         print("not run (marked in the page):\n  " + "\n  ".join(skipped))
 
 
+def check_output(block: Block, log: list[str]) -> None:
+    """A ``docs-test: output`` block: each of its lines starts (up to its first ``:``, ``…`` matching anything)
+    a line of the output of the last command run before it."""
+    assert log, f"{block.page}:{block.line}: an output block with no command run before it"
+    printed = [line.strip() for line in log[-1].splitlines()]
+    for line in block.code.splitlines():
+        if not line.strip():
+            continue
+        head = line.split(":", 1)[0].strip()
+        pattern = re.compile(re.escape(head).replace(re.escape("…"), ".*?") + ":")
+        assert any(pattern.match(p) for p in printed), (
+            f"{block.page}:{block.line}: the page shows a line {line!r}, but the command printed no line "
+            f"starting {head!r}:\n{log[-1]}"
+        )
+
+
 def test_skip_markers_give_a_reason_and_mark_a_runnable_block():
     for page in PAGES:
         text = page.read_text()
         for m in re.finditer(r"<!--\s*docs-test:(.*?)-->", text, re.S):
-            assert SKIP_RE.fullmatch(m.group(0)), f"{page}: malformed marker {m.group(0)!r} (skip (REASON))"
+            assert SKIP_RE.fullmatch(m.group(0)) or OUTPUT_RE.fullmatch(m.group(0)), (
+                f"{page}: malformed marker {m.group(0)!r} (skip (REASON) or output (WHAT))"
+            )
         marked = [b for b in extract_blocks(page) if b.skip is not None]
         assert len(marked) == len(SKIP_RE.findall(text)), f"{page}: a skip marker is not right above a block"
         for b in marked:
@@ -342,6 +373,9 @@ def test_api_reference_lists_every_public_name():
 def test_mkdocs_build_strict(tmp_path):
     """``mkdocs build --strict`` (in this process: the package is imported once for the figure scripts)."""
     import logging
+
+    for module in ("mkdocs", "material", "mkdocstrings", "mkdocstrings_handlers.python"):
+        pytest.importorskip(module, reason='the site needs the docs extra: pip install -e ".[docs]"')
 
     from mkdocs.commands.build import build
     from mkdocs.config import load_config

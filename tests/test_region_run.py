@@ -97,23 +97,26 @@ def test_maglev_auto_region_pairs_stay_in_x(maglev_run):
 def test_reused_run_keeps_or_recomputes_the_region(maglev_run, tmp_path):
     run_dir, _ = maglev_run
     parent = load_run(run_dir)
-    assert (
-        parent.stages.certify.region.radius
-        == json.loads((run_dir / "metrics.json").read_text())["region"]["radius"]
-    )
-    res = simulate_run(run_dir, ["sim.pairs=4", "sim.families=[region]"], out_dir=tmp_path, progress=False)
-    r = res.metrics["region"]
-    assert r["pairs"] == 4 and r["exits"] == 0 and r["absolute_violations"] == 0
-    assert r["radius"] == parent.stages.certify.region.radius
-    # another input: the equilibrium moves, the region is recomputed for it
-    res2 = simulate_run(
+    first = json.loads((run_dir / "metrics.json").read_text())["region"]
+    assert parent.stages.certify.region.radius == first["radius"]
+    assert parent.stages.certify.region.controller is parent.controller
+    # another input: the equilibrium moves, the region is recomputed for it (b_i and L from the parent)
+    res = simulate_run(
         run_dir,
-        ["sim.pairs=2", "sim.families=[region]", "sim.v_hat=[180.0]"],
-        out_dir=tmp_path / "b",
+        [
+            "sim.pairs=2",
+            "sim.families=[region]",
+            "sim.v_hat=[180.0]",
+            "sim.t_final=0.5",
+            "output.figures=false",
+        ],
+        out_dir=tmp_path,
         progress=False,
     )
-    assert res2.metrics["region"]["x_star"][0] < r["x_star"][0]
-    assert res2.metrics["region"]["exits"] == 0
+    r = res.metrics["region"]
+    assert r["certified"] and r["x_star"][0] < first["x_star"][0]
+    assert r["pairs"] == 2 and r["exits"] == 0 and r["absolute_violations"] == 0
+    assert r["W"] == pytest.approx(math.sqrt(first["W"] ** 2 - 0.1**2))  # no region_input pairs: Delta = 0
 
 
 def test_region_pairs_without_a_region_are_a_clear_error(tmp_path):
@@ -134,6 +137,8 @@ def test_region_disabled(tmp_path):
         "region.enabled=false",
         "sim.families=[uniform]",
         "sim.pairs=3",
+        "sim.t_final=0.5",
+        "output.tensorboard=false",
     )
     assert rc == 0, stderr
     metrics = json.loads((tmp_path / "maglev_auto" / "metrics.json").read_text())

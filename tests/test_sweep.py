@@ -19,6 +19,7 @@ import pytest
 from sweep_helpers import AXES, CONFIG, TINY, assert_sweep_equals_one_by_one, one_by_one
 
 from isps_torch import cli
+from isps_torch.experiment import _workers
 from isps_torch.experiment import sweep as sw
 from isps_torch.experiment.run_folder import inspect_run
 
@@ -115,7 +116,7 @@ def test_bad_axes_exit_2_before_anything_runs(tmp_path, capsys, axis, words):
 
 
 def test_workers_times_threads_above_cores_refused(tmp_path, capsys):
-    cores = sw._cores()
+    cores = _workers.cores()
     rc = cli.main(
         [
             "sweep",

@@ -99,7 +99,7 @@ class DesignConfig(_Strict):
     candidates: Int | None = Field(None, ge=1)  # default: max(4096, 8 N)
     face_points: Int = Field(256, ge=0)
     edge_points: Int = Field(8, ge=0)
-    ascent_steps: Int = Field(5, ge=0)
+    ascent_steps: Int = Field(0, ge=0)  # projected ascent per point: off by default (README, Data design)
     top_k: Int = Field(2, ge=1)
     lr: float = Field(0.05, gt=0)
 

@@ -129,7 +129,7 @@ def region_figures(ctx: StageContext, stages: StageResults) -> list[Path]:
     """``figures/region_slices.png`` and ``figures/region_distance.png`` (SPEC §13) when a region exists."""
     from ..viz.region import plot_region_distance, plot_region_slices
 
-    region = stages.certify.region
+    region = region_of(stages)
     if region is None or not region.certified:
         return []
     sim = stages.simulation
@@ -166,6 +166,15 @@ def region_figures(ctx: StageContext, stages: StageResults) -> list[Path]:
     return figures
 
 
+def region_of(stages: StageResults):
+    """The region the run's pairs were drawn and checked against (SPEC §13): the certify stage's, or the one
+    the simulate stage recomputed for a reused run's new input."""
+    sim = stages.simulation
+    if sim is not None and getattr(sim, "region", None) is not None:
+        return sim.region
+    return stages.certify.region
+
+
 #: ``metrics.json["region"]``: exactly these keys (issue 11).
 REGION_KEYS = (
     "certified", "why_none", "zeta_star", "x_star", "k_a", "W", "r_inf", "r_X_bound", "r_X_sampled", "radius",
@@ -178,7 +187,7 @@ def region_metrics(stages: StageResults) -> dict | None:
     """``metrics.json["region"]`` (exactly :data:`REGION_KEYS`; ``None`` when ``region.enabled`` is false):
     the region (strict JSON) and, over its pairs, the falsification counts (``0`` pairs when none were
     sampled)."""
-    region = stages.certify.region
+    region = region_of(stages)
     if region is None:
         return None
     d = region.to_dict()
@@ -191,7 +200,7 @@ def region_metrics(stages: StageResults) -> dict | None:
 def region_detail(stages: StageResults) -> dict | None:
     """``metrics.json["region_detail"]``: everything the region holds (``radius_basis``, ``L_phi``, ``W_i``,
     the input deviation, ...) and the largest ``||zeta - zeta*|| / bound`` over its pairs."""
-    region = stages.certify.region
+    region = region_of(stages)
     if region is None:
         return None
     f = stages.simulation.falsification if stages.simulation is not None else None
@@ -223,7 +232,7 @@ def log_tensorboard(ctx: StageContext, stages: StageResults, figures: list[Path]
     fin = f.final[f.ok & torch.isfinite(f.final) & (f.final > 0)]
     if fin.numel():
         tb.log_histogram("final_closeness/log10", torch.log10(fin))
-    region = stages.certify.region
+    region = region_of(stages)
     if region is not None:
         from ..viz.region import log_region_tensorboard
 

@@ -30,6 +30,12 @@ fast path and the closed-form jets (``mean_jet``, ``mean_jet_partial``) of the c
 the multitask mean unchanged, at the cost of the independent model. Everything is an exact float64 Cholesky
 of ``A`` (jitter only where it fails, recorded), never CG/Lanczos.
 
+What it can gain: with every output observed at every input (isotopic data, as the data sources of SPEC §4
+produce) and the same noise for all outputs, ``B = Q Lambda Q^T`` decouples the posterior into independent GPs of
+the rotated outputs ``Q^T y`` with the shared kernel (tested), and the transfer between outputs vanishes with the
+noise (Bonilla, Chai & Williams, *Multi-task Gaussian process prediction*, NIPS 2007); the gain is then through
+the shared hyperparameters only (README, "Correlated outputs").
+
 For ``n = 1`` both kinds are the same model: :func:`fit_multitask_gp` says so (:class:`MultitaskWarning`)
 and returns the independent :class:`~isps_torch.gp.DriftGP`.
 

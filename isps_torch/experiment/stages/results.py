@@ -210,11 +210,16 @@ class Falsification:
 
 @dataclass(frozen=True)
 class SimulationResult:
-    """Simulate pairs: steps (a), (b), (c). Files: ``closeness.npz``."""
+    """Simulate pairs: steps (a), (b), (c). Files: ``closeness.npz``.
+
+    ``region``: the certified region the pairs were drawn and checked against (SPEC §13), when it differs from
+    ``CertifyResult.region`` (recomputed for a reused run's new ``sim.v_hat``), else ``None``.
+    """
 
     drawn: DrawnPairs
     outcomes: PairOutcomes
     falsification: Falsification
+    region: object | None = None
 
 
 @dataclass(frozen=True)

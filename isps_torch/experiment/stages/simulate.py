@@ -33,7 +33,8 @@ from .results import CertifyResult, ControlResult, DrawnPairs, Falsification, Pa
 def simulate(ctx: StageContext, control: ControlResult, certified: CertifyResult) -> SimulationResult:
     """Steps (a), (b), (c) on the run's device; writes ``closeness.npz``."""
     region = current_region(ctx, control, certified.region)  # recomputed if sim.v_hat changed (a reused run)
-    if region is not certified.region:
+    recomputed = region is not certified.region
+    if recomputed:
         certified = dataclasses.replace(certified, region=region)
     with ctx.timed("pairs"):
         drawn = draw_pairs(ctx, certified)
@@ -61,7 +62,9 @@ def simulate(ctx: StageContext, control: ControlResult, certified: CertifyResult
     with ctx.timed("falsify"):
         fals = falsify(ctx.cfg.sim, certified.certificate, drawn, outcomes, region=region)
         write_closeness(ctx, drawn, outcomes, fals)
-    return SimulationResult(drawn=drawn, outcomes=outcomes, falsification=fals)
+    return SimulationResult(
+        drawn=drawn, outcomes=outcomes, falsification=fals, region=region if recomputed else None
+    )
 
 
 # ------------------------------------------------------------------------------------------ (a) draw
