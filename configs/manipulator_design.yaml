@@ -34,8 +34,8 @@ sim:
   initial_states:
     - [[3.0, -2.65, 0.1, 0.1], [-3.0, 1.65, -0.1, -0.1]]
   pairs: 200
-  # the region families start pairs inside the certified region (SPEC §13): none may leave X
-  families: [uniform, near, input, region, region_near]
+  # add the region families to start pairs inside the certified region (SPEC §13; none may leave X):
+  # --set "sim.families=[uniform,near,input,region,region_near]" (an error when the data give no region)
   save_every: 10
 output:
   dir: runs

@@ -388,3 +388,36 @@ def test_region_round_trip_and_contains():
     assert not bool(back.contains(outside).any())
     with pytest.raises(RegionError, match="with_controller"):
         CertifiedRegion.from_dict(data).contains(inside)
+
+
+def test_estimate_without_a_grid_and_h_1(gen):
+    # d = 8 > 5: no face grid, the radius rests on the sampled r_X ("estimate")
+    plant = nonlinear_chain()
+    gains = [1.5, 2.0, 2.5, 3.0]
+    ctrl = ip.BacksteppingController(plant, list(plant.drifts), gains)
+    lip = ip.estimate_psi_lipschitz(ctrl, samples=64, ascent_steps=0)
+    reg = certified_region(
+        ctrl, gains, [None] * 4, lip, v_hat=[0.3, -0.2], face_points=64, volume_samples=500
+    )
+    assert reg.certified, reg.why_none
+    assert reg.r_X_bound is None and reg.radius_basis == "estimate"
+    assert reg.radius == pytest.approx(0.95 * reg.r_X_sampled)
+    assert "estimate" in reg.summary()
+    x = reg.sample(20, generator=gen)
+    assert bool(reg.contains(x).all())
+    # h = 1: phi is the identity, x* = zeta* = v_hat / lambda
+    one = ip.StrictFeedbackSystem(
+        n=2,
+        couplings=[],
+        input_gain=2.0,
+        drifts=[lambda nu: -0.5 * nu],
+        unknown=[True],
+        lower=[-1, -1],
+        upper=[1, 1],
+    )
+    c1 = ip.BacksteppingController(one, list(one.drifts), [2.0])
+    r1 = certified_region(c1, [2.0], [0.1], [], v_hat=[0.4, 0.2], volume_samples=2000)
+    assert r1.certified, r1.why_none
+    assert r1.x_star == pytest.approx((0.2, 0.1))
+    assert r1.r_X_sampled == pytest.approx(0.8, rel=1e-9) and r1.r_X_bound == pytest.approx(0.8, rel=0.021)
+    assert r1.k_a == pytest.approx(3.0) and r1.r_inf == pytest.approx(0.1 / math.sqrt(3))

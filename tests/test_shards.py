@@ -94,3 +94,16 @@ def test_killed_shard_fails_the_run(tmp_path, monkeypatch):
     (run_dir,) = [p for p in (tmp_path / "k").iterdir() if p.is_dir()]
     info = inspect_run(run_dir)
     assert not info.complete and info.state == "failed" and "shard 1" in info.error
+
+
+@pytest.mark.parametrize("name", ["manipulator_paper", "maglev_paper", "user_system_example"])
+def test_saved_config_loads_back_for_the_shard_workers(name):
+    """A shard worker reads the run's config.yaml (written in JSON mode: subsystem keys as strings, e.g.
+    ``gp.hyperparameters: {"2": ...}``); it must load back to the same config."""
+    import yaml
+
+    from isps_torch.experiment.config import config_from_dict, config_to_dict
+
+    cfg = load_config(CONFIG.parent / f"{name}.yaml")
+    saved = yaml.safe_load(yaml.safe_dump(config_to_dict(cfg)))
+    assert config_from_dict(saved) == cfg

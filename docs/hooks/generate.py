@@ -183,11 +183,14 @@ def _default(field: Any) -> str:
     return f"`{value!r}`".replace("'", '"')
 
 
+_ROLE = re.compile(r":(?:py:)?(?:class|func|meth|mod|attr|data|exc|obj):`~?([^`]+)`")
+
+
 def _doc(model: type) -> str:
     doc = (model.__doc__ or "").strip()
     if not doc or doc.startswith(("Usage docs:", "!!! abstract")):
         return ""
-    return " ".join(doc.split())
+    return _ROLE.sub(lambda m: f"`{m.group(1)}`", " ".join(doc.split()))
 
 
 def config_reference() -> str:
@@ -228,9 +231,8 @@ def config_reference() -> str:
                         else ""
                     )
                     nested.append((sub_key, sub, how))
-                    if notes:
-                        notes += " "
-                notes += "see " + ", ".join(f"[`{key + s}`](#{_anchor(key + s)})" for s, _ in subs)
+                links = ", ".join(f"[`{key + s}`](#{_anchor(key + s)})" for s, _ in subs)
+                notes = f"{notes} (see {links})" if notes else f"see {links}"
             lines.append(
                 f"| `{key}` | {_type_name(tp)} | {_default(field)} | {_constraints(field)} | {notes} |"
             )

@@ -59,6 +59,14 @@ def _whole_number(v: Any) -> Any:
 Int = Annotated[int, BeforeValidator(_whole_number)]
 
 
+def _int_keys(v: Any) -> Any:
+    # maps keyed by subsystem (1-based): a saved config.yaml (config_to_dict, JSON mode) writes the keys as
+    # strings, which must load back (load_run, shard workers)
+    if isinstance(v, dict):
+        return {int(k) if isinstance(k, str) and k.strip().isdigit() else k: x for k, x in v.items()}
+    return v
+
+
 class _Strict(BaseModel):
     model_config = ConfigDict(extra="forbid", strict=True, allow_inf_nan=False)
 
@@ -137,7 +145,7 @@ class GPHyperConfig(_Strict):
 
 class GPConfig(_Strict):
     #: fixed hyperparameters per subsystem ``i`` (1-based; no fit for those): the paper's values, for example
-    hyperparameters: dict[int, GPHyperConfig] = Field(default_factory=dict)
+    hyperparameters: Annotated[dict[int, GPHyperConfig], BeforeValidator(_int_keys)] = Field(default_factory=dict)
     #: L-BFGS-B runs per output (the first from a data-driven point); the best marginal likelihood wins
     restarts: Int = Field(3, ge=1)
     #: L-BFGS-B iterations per run
@@ -181,14 +189,14 @@ class RhoBarConfig(_Strict):
 class DeterministicConfig(_Strict):
     """Lemmas 3.4–3.5: ``holder_constant`` per subsystem (estimated from samples of ``f`` when omitted)."""
 
-    holder_constant: dict[int, float] | None = None
+    holder_constant: Annotated[dict[int, float] | None, BeforeValidator(_int_keys)] = None
     samples: Int = Field(2000, ge=2)
 
 
 class RKHSConfig(_Strict):
     """Lemma 3.2: ``B`` (RKHS-norm bound per subsystem), the failure probability ``epsilon``."""
 
-    rkhs_norm: dict[int, float]
+    rkhs_norm: Annotated[dict[int, float], BeforeValidator(_int_keys)]
     epsilon: float = Field(0.01, gt=0, lt=1)
     candidates: Int = Field(1000, ge=1)
     budget: Int | None = Field(None, ge=1)  # default: N, the number of observations (Lemma 3.2)
@@ -202,7 +210,7 @@ class BoundsConfig(_Strict):
     #: Monte Carlo on a regular grid of about ``samples`` points instead of uniform samples
     grid: bool = False
     #: a preset ``b_i = ||eta_i|| ||rho_bar_i||``: one value, a list per subsystem, or ``{i: b_i}``
-    error_bound: float | list[float | None] | dict[int, float] | None = None
+    error_bound: Annotated[float | list[float | None] | dict[int, float] | None, BeforeValidator(_int_keys)] = None
     #: instead of error_bound: the smallest bounds whose Monte Carlo lower limit reaches this probability
     target_probability: float | None = Field(None, gt=0, lt=1)
     rho_bar: RhoBarConfig = Field(default_factory=RhoBarConfig)
@@ -224,9 +232,13 @@ class BoundsConfig(_Strict):
 class VHatConfig(_Strict):
     """A time-varying input ``v_hat(t) = constant + amplitude * sin(2 pi frequency t + phase)``."""
 
+    #: the constant part (length n)
     constant: list[float]
+    #: the sine's amplitude per component (length n; none: constant input)
     amplitude: list[float] | None = None
+    #: in Hz
     frequency: float = Field(0.0, ge=0)
+    #: in radians
     phase: float = 0.0
 
 
@@ -277,16 +289,26 @@ class RegionConfig(_Strict):
     (default: 0.1 when ``sim.families`` has ``region_input``, whose ``||Delta||`` it caps, else 0).
     """
 
+    #: compute the region in the certify stage (metrics.json["region"])
     enabled: bool = True
     input_deviation: float | None = Field(None, ge=0)
+    #: ``r = max(r_inf, radius_fraction * (lower bound on r_X))``: a safety gap to the boundary of X
     radius_fraction: float = Field(0.95, gt=0, lt=1)
+    #: Sobol points per face of X for the sampled ``r_X``
     face_points: Int = Field(1024, ge=1)
+    #: projected descent iterations per face, from the best points
     descent_steps: Int = Field(30, ge=0)
+    #: the most ``phi`` evaluations of the face grid that bounds ``r_X`` from below
     grid_evaluations: Int = Field(2**18, ge=1)
+    #: stop refining the face grid when the bound is within this fraction of the best value seen
     grid_tolerance: float = Field(0.02, gt=0, lt=1)
+    #: samples of the estimate of ``L_phi`` (the Lipschitz constant of phi on X)
     lipschitz_samples: Int = Field(4096, ge=1)
+    #: relative margin on the ``L_phi`` estimate
     lipschitz_margin: float = Field(0.05, ge=0)
+    #: uniform samples of X for the volume fraction of the region
     volume_samples: Int = Field(20_000, ge=1)
+    #: confidence of the volume fraction's Clopper-Pearson interval
     volume_confidence: float = Field(0.999, gt=0, lt=1)
 
 
