@@ -32,4 +32,8 @@ def test_reproduce_writes_a_table_beside_the_paper(tmp_path, monkeypatch):
         assert f"### {system}: designed data (`configs/{system}_design.yaml`" in text
     design = text.split("### manipulator: designed data")[1]
     assert "| certified region exists (SPEC §13) |" in design
-    assert len(list((tmp_path / "runs").glob("*/metrics.json"))) == 6
+    # the certified-region rows (SPEC §13): maglev_auto and manipulator_region, with the paper's assumption
+    for system in ("maglev", "manipulator"):
+        assert f"### {system}: certified invariant region (SPEC §13)" in text
+    assert "forward invariant" in text and "| region exists |" in text
+    assert len(list((tmp_path / "runs").glob("*/metrics.json"))) == 7

@@ -84,7 +84,7 @@ def test_run_workers_flag_matches_unsharded_to_roundoff(tmp_path, capsys):
     ca, cb = a["closeness"], b["closeness"]
     assert np.array_equal(np.isnan(ca), np.isnan(cb))
     scale = np.nanmax(np.abs(ca))
-    assert np.nanmax(np.abs(ca - cb)) <= 1e-7 * scale  # round-off of the GP means, amplified by the loop
+    assert np.nanmax(np.abs(ca - cb)) <= 1e-12 * scale  # every row of the GP means is batch independent
 
 
 def test_killed_shard_fails_the_run(tmp_path, monkeypatch):

@@ -291,6 +291,9 @@ class RegionConfig(_Strict):
 
     #: compute the region in the certify stage (metrics.json["region"])
     enabled: bool = True
+    #: region pairs asked for where no region exists: "error" (the run fails, naming the reason) or "skip"
+    #: (the region families are left out of the draw, with a log line; e.g. the reproduction report)
+    missing: Literal["error", "skip"] = "error"
     input_deviation: float | None = Field(None, ge=0)
     #: ``r = max(r_inf, radius_fraction * (lower bound on r_X))``: a safety gap to the boundary of X
     radius_fraction: float = Field(0.95, gt=0, lt=1)

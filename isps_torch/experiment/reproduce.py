@@ -94,10 +94,11 @@ DESIGN_CONFIGS = {"maglev": "maglev_design", "manipulator": "manipulator_design"
 
 def _region_exists(m: dict):
     """Whether the certified region (SPEC §13) exists; ``None`` (shown as "—") when the run has no region."""
-    region = m.get("region")
-    if not isinstance(region, dict):
-        return None
-    return region.get("certified")
+    for key in ("region_detail", "region"):
+        region = m.get(key)
+        if isinstance(region, dict) and "certified" in region:
+            return region["certified"]
+    return None
 
 
 def design_rows(system: str, results: dict, paper: dict) -> list[str]:
@@ -203,6 +204,7 @@ def reproduce(
     )  # fmt: skip
     for name in names:
         overrides = list(QUICK) if quick else []
+        overrides.append("region.missing=skip")  # a region row says "no" rather than failing the report
         if output_dir is not None:
             overrides.append(f"output.dir={output_dir}")
         cfg = load_config(CONFIG_DIR / f"{name}.yaml", overrides)

@@ -330,14 +330,20 @@ class SEKernelMean(torch.nn.Module):
         """In place, block by block of rows, so that each ``(n, rows, N)`` block stays in cache."""
         L = len(rows) - 1
         n, M, _ = rows[0].shape
+        if M == 1:
+            # BLAS takes a GEMV path for a single row, which sums in another order: compute it as one row of
+            # two, so that a row's value never depends on the batch it sits in (chunked, sharded and whole
+            # simulations then agree bit for bit)
+            return [gb[:, :1] for gb in self._moments_fast([r.repeat(1, 2, 1) for r in rows], xaug_t, right)]
         N = xaug_t.shape[-1]
         budget = CPU_CHUNK_ELEMENTS if rows[0].device.type == "cpu" else DEVICE_CHUNK_ELEMENTS
         slots = 2 * L + 1  # E^(0..L) and s^(1..L)
-        chunk = max(1, min(M, budget // max(1, n * N * slots)))
+        chunk = max(2, min(M, budget // max(1, n * N * slots)))  # >= 2 rows: see the single-row note
         ws = rows[0].new_empty(slots * n * chunk * N)  # per call (as fast as reusing one; thread-safe)
         g = [rows[0].new_empty(n, M, right.shape[-1]) for _ in range(L + 1)]
         for start in range(0, M, chunk):
             stop = min(start + chunk, M)
+            start = min(start, stop - 2)  # a last block of one row is computed as two (see above; M >= 2)
             blocks = ws[: slots * n * (stop - start) * N].view(slots, n, stop - start, N)
             e = [blocks[a] for a in range(L + 1)]  # E^(a), a = 0..L
             s = [blocks[0]] + [blocks[L + a] for a in range(1, L + 1)]  # s^(a), a = 1..L (s[0] unused)

@@ -98,20 +98,34 @@ def draw_pairs(ctx: StageContext, certified: CertifyResult | None = None) -> Dra
     families = tuple(sc.families)
     region_kw = {}
     wanted = [f for f in families if f in REGION_FAMILIES]
+    region = certified.region if certified is not None else None
+    if wanted and region is not None and not region.certified and ctx.cfg.region.missing == "skip":
+        ctx.log(
+            f"region: no certified region ({region.why_none}): sim.families {wanted} left out (region.missing)"
+        )
+        families = tuple(f for f in families if f not in REGION_FAMILIES)
+        wanted = []
     if wanted:  # SPEC §13: drawn after the families listed before them, from the same stream
-        region = certified.region if certified is not None else None
         if region is None:
             raise RegionError(
                 f"sim.families {wanted} sample the certified invariant region, which was not computed "
                 "(region.enabled: true computes it in the certify stage)"
             )
         if not region.certified:
-            raise RegionError(f"sim.families {wanted}: no certified region exists: {region.why_none}")
+            raise RegionError(
+                f"sim.families {wanted}: no certified region exists: {region.why_none} "
+                "(region.missing: skip leaves them out instead)"
+            )
         _, _, pairs_dev = region_inputs(ctx.cfg)
         region_kw = {
             "region": region,
             "region_input_deviation": pairs_dev if "region_input" in wanted else None,
         }
+    if not families:
+        if explicit is None:
+            raise RegionError("no pairs left to simulate: every family of sim.families was a region family")
+        v_fn, varying = v_hat_function(sc, ctx.device)
+        return DrawnPairs(pairs=explicit, n_config=len(sc.initial_states), v_hat=v_fn, v_hat_varying=varying)
     sampled = sample_pairs(
         system,
         count=sc.pairs,
