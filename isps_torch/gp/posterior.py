@@ -70,6 +70,36 @@ CPU_CHUNK_ELEMENTS = 2**17
 DEVICE_CHUNK_ELEMENTS = 2**27
 
 
+#: Rows of one GEMM of the fast path on the CPU. BLAS (and torch's own small-product kernel, below
+#: ``rows x contraction x columns = 400``) picks its kernel, its blocking and its split over threads from the
+#: shapes, so ``(M, K) @ (K, N)`` sums a row in an order that depends on ``M`` (a ~1e-16 relative change,
+#: which an ill-conditioned ``alpha`` makes ~1e-12 absolute and a closed loop grows). Products of a fixed
+#: ``CPU_GEMM_TILE x K`` shape, at least two in a batch, make a row's value independent of the batch
+#: (``M``), of its position in it and of the thread count.
+CPU_GEMM_TILE = 8
+
+
+def _bmm(a: Tensor, b: Tensor, out: Tensor) -> None:
+    """``out = a @ b`` for ``(n, R, K) @ (n, K, C)``."""
+    if out.is_contiguous():
+        torch.bmm(a, b, out=out)
+    else:
+        out.copy_(torch.bmm(a, b))
+
+
+def _tiled_bmm(a: Tensor, b: Tensor, out: Tensor) -> None:
+    """``out = a @ b`` for ``(n, R, K) @ (n, K, C)``, ``R`` a multiple of ``CPU_GEMM_TILE`` (at least two
+    tiles), as ``n`` batches of ``R / CPU_GEMM_TILE`` products of the same fixed shape."""
+    n, R, K = a.shape
+    C, nb = b.shape[-1], R // CPU_GEMM_TILE
+    for j in range(n):
+        aj, bj, oj = a[j].reshape(nb, CPU_GEMM_TILE, K), b[j].expand(nb, K, C), out[j]
+        if oj.is_contiguous():
+            torch.bmm(aj, bj, out=oj.view(nb, CPU_GEMM_TILE, C))
+        else:
+            oj.copy_(torch.bmm(aj, bj).view(R, C))
+
+
 class _Scaled(NamedTuple):
     """Quantities of the training inputs that every mean evaluation reuses (derived from the buffers)."""
 
@@ -327,39 +357,47 @@ class SEKernelMean(torch.nn.Module):
         return [eb @ right for eb in e]
 
     def _moments_fast(self, rows: list[Tensor], xaug_t: Tensor, right: Tensor) -> list[Tensor]:
-        """In place, block by block of rows, so that each ``(n, rows, N)`` block stays in cache."""
+        """In place, block by block of rows, so that each ``(n, rows, N)`` block stays in cache.
+
+        On the CPU every GEMM is a batch of fixed ``CPU_GEMM_TILE``-row products (:func:`_tiled_bmm`), so that a
+        row's value never depends on the batch it sits in (chunked, sharded and whole simulations agree bit for
+        bit; see :data:`CPU_GEMM_TILE`).
+        """
         L = len(rows) - 1
         n, M, _ = rows[0].shape
-        if M == 1:
-            # BLAS takes a GEMV path for a single row, which sums in another order: compute it as one row of
-            # two, so that a row's value never depends on the batch it sits in (chunked, sharded and whole
-            # simulations then agree bit for bit)
-            return [gb[:, :1] for gb in self._moments_fast([r.repeat(1, 2, 1) for r in rows], xaug_t, right)]
         N = xaug_t.shape[-1]
-        budget = CPU_CHUNK_ELEMENTS if rows[0].device.type == "cpu" else DEVICE_CHUNK_ELEMENTS
+        cpu = rows[0].device.type == "cpu"
+        tile = CPU_GEMM_TILE if cpu else 1
+        if cpu:  # zero rows up to whole tiles, at least two (their kernel values are exp(0) = 1: finite)
+            padded = max(2 * tile, -(-M // tile) * tile)
+            if padded != M:
+                rows = [torch.nn.functional.pad(r, (0, 0, 0, padded - M)) for r in rows]
+        P = rows[0].shape[1]
+        budget = CPU_CHUNK_ELEMENTS if cpu else DEVICE_CHUNK_ELEMENTS
         slots = 2 * L + 1  # E^(0..L) and s^(1..L)
-        chunk = max(2, min(M, budget // max(1, n * N * slots)))  # >= 2 rows: see the single-row note
+        chunk = max(2 * tile, min(P, budget // max(1, n * N * slots)) // tile * tile)
         ws = rows[0].new_empty(slots * n * chunk * N)  # per call (as fast as reusing one; thread-safe)
-        g = [rows[0].new_empty(n, M, right.shape[-1]) for _ in range(L + 1)]
-        for start in range(0, M, chunk):
-            stop = min(start + chunk, M)
-            start = min(start, stop - 2)  # a last block of one row is computed as two (see above; M >= 2)
+        g = [rows[0].new_empty(n, P, right.shape[-1]) for _ in range(L + 1)]
+        mm = _tiled_bmm if cpu else _bmm
+        for start in range(0, P, chunk):
+            stop = min(start + chunk, P)
+            start = min(start, stop - 2 * tile)  # a last block of one tile is computed as two (see above)
             blocks = ws[: slots * n * (stop - start) * N].view(slots, n, stop - start, N)
             e = [blocks[a] for a in range(L + 1)]  # E^(a), a = 0..L
             s = [blocks[0]] + [blocks[L + a] for a in range(1, L + 1)]  # s^(a), a = 1..L (s[0] unused)
-            torch.bmm(rows[0][:, start:stop], xaug_t, out=e[0])
+            mm(rows[0][:, start:stop], xaug_t, e[0])
             # no clamp of the exponent at 0 here: it would change a kernel value by round-off only (it
             # matters for the straight-through derivatives of the differentiable path, not for values)
             e[0].exp_()
             for a in range(1, L + 1):
-                torch.bmm(rows[a][:, start:stop], xaug_t, out=s[a])
+                mm(rows[a][:, start:stop], xaug_t, s[a])
             for a in range(1, L + 1):
                 torch.mul(s[1], e[a - 1], out=e[a])
                 for j in range(2, a + 1):
                     e[a].addcmul_(s[j], e[a - j], value=math.comb(a - 1, j - 1))
             for b, eb in enumerate(e):
-                g[b][:, start:stop] = torch.bmm(eb, right)
-        return g
+                mm(eb, right, g[b][:, start:stop])
+        return g if P == M else [gb[:, :M] for gb in g]
 
     def forward(self, x: Tensor) -> Tensor:
         """Same as :meth:`mean`: the module is the drift model ``mu_i`` the controller uses."""
