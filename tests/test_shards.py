@@ -2,8 +2,9 @@
 
 The workers rebuild the controller from the run's stage records (no refit). With ``sim.chunk_size`` set the
 shards are whole chunks and the gathered results are bitwise those of the unsharded run; without it, statuses,
-exit steps and violation counts are identical and the closeness agrees to round-off (a different batch size
-changes BLAS's summation order in the GP means). A killed shard fails the run. The Ray backend is in
+exit steps and violation counts are identical and the closeness agrees to 1e-12 relative (in fact bit for bit:
+the GP means' GEMMs are fixed-shape tiles, ``isps_torch.gp.posterior.CPU_GEMM_TILE``, so a row's value does not
+depend on the batch size or the thread count). A killed shard fails the run. The Ray backend is in
 ``test_sweep_ray.py``.
 """
 

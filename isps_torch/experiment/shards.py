@@ -16,8 +16,10 @@ bounds, the controller and the certificate were computed once:
    unsharded run would have made (``simulation`` is ``None``).
 
 Gathered results equal the unsharded run's: the same pairs, identical statuses, exit steps and violation
-counts, and closeness equal to round-off (the closed loop is batched, so a pair's arithmetic does not depend on
-its neighbours; a different batch size can only change the order of BLAS reductions, ~1e-16 relative).
+counts, and closeness equal bit for bit on the CPU (the closed loop is batched, so a pair's arithmetic does not
+depend on its neighbours, and the GP means' GEMMs are fixed-shape tiles,
+:data:`~isps_torch.gp.posterior.CPU_GEMM_TILE`, so a different batch size or thread count does not change the
+order of their reductions).
 
 Backends: ``sim.backend: local`` (processes of :class:`~isps_torch.experiment._workers.LocalPool`) or ``ray``
 (``sim.address``, or a local cluster). A shard whose worker fails or is killed fails the run with an error
