@@ -151,26 +151,7 @@ class DriftGP:
         """Write the model to ``path`` with ``torch.save``: a dict of plain tensors, strings and numbers only,
         so that :meth:`load` can read it with ``torch.load(weights_only=True)``. The file is written
         atomically."""
-        path = Path(path)
-        payload: dict[str, Any] = {
-            "format": FILE_FORMAT,
-            "version": FILE_VERSION,
-            "train_x": self.train_x.detach().cpu().contiguous(),
-            "train_y": self.train_y.detach().cpu().contiguous(),
-            "data_sha256": self.data_sha256,
-            "hyperparameters": self.hyperparameters.to_dict(),
-            "posterior": {
-                k: getattr(self.posterior, k).detach().cpu().contiguous() for k in _POSTERIOR_BUFFERS
-            },
-            "fit_result": self.fit_result.to_dict() if self.fit_result is not None else None,
-        }
-        payload["posterior_sha256"] = sha256_of_tensors(*payload["posterior"].values())
-        # same temporary-name convention as the run folder (".<name>.<random>.tmp"), so that a write cut
-        # short is recognised as such by `isps-torch inspect`
-        tmp = path.with_name(f".{path.name}.{secrets.token_hex(4)}.tmp")
-        torch.save(payload, tmp)
-        os.replace(tmp, path)
-        return path
+        return save_model_file(self, path, FILE_FORMAT, FILE_VERSION, _POSTERIOR_BUFFERS)
 
     @classmethod
     def load(cls, path: str | os.PathLike, *, map_location: torch.device | str = "cpu") -> DriftGP:
@@ -186,17 +167,7 @@ class DriftGP:
                 SHA-256.
         """
         path = Path(path)
-        if not path.is_file():
-            raise FileNotFoundError(f"no DriftGP file at {str(path)!r}")
-        try:
-            payload = torch.load(path, map_location="cpu", weights_only=True)
-        except pickle.UnpicklingError as exc:
-            raise GPFileError(
-                f"{str(path)!r} was refused: it is not a plain-tensor file (torch.load(weights_only=True) "
-                f"rejected it; it may contain code to run on load): {exc}"
-            ) from exc
-        except Exception as exc:  # noqa: BLE001 - any other failure to parse: a corrupt or foreign file
-            raise GPFileError(f"{str(path)!r} is not a readable DriftGP file: {exc}") from exc
+        payload = read_model_file(path, "DriftGP")
         if isinstance(payload, dict) and payload.get("format") == "isps_torch.MultitaskDriftGP":
             from .multitask import MultitaskDriftGP  # a multitask (ICM) model: same interface
 
@@ -242,3 +213,45 @@ class DriftGP:
             f"DriftGP(n={self.num_outputs}, D={self.input_dim}, N={self.num_train}, method={method!r}, "
             f"hyperparameters={self.hyperparameters})"
         )
+
+
+def save_model_file(
+    model: Any, path: str | os.PathLike, fmt: str, version: int, buffers: Sequence[str]
+) -> Path:
+    """Write ``model`` (a :class:`DriftGP` or a multitask one) to ``path`` with ``torch.save``: a dict of plain
+    tensors, strings and numbers only (readable with ``torch.load(weights_only=True)``), with the SHA-256 of the
+    posterior ``buffers``, written atomically."""
+    path = Path(path)
+    payload: dict[str, Any] = {
+        "format": fmt,
+        "version": version,
+        "train_x": model.train_x.detach().cpu().contiguous(),
+        "train_y": model.train_y.detach().cpu().contiguous(),
+        "data_sha256": model.data_sha256,
+        "hyperparameters": model.hyperparameters.to_dict(),
+        "posterior": {k: getattr(model.posterior, k).detach().cpu().contiguous() for k in buffers},
+        "fit_result": model.fit_result.to_dict() if model.fit_result is not None else None,
+    }
+    payload["posterior_sha256"] = sha256_of_tensors(*payload["posterior"].values())
+    # same temporary-name convention as the run folder (".<name>.<random>.tmp"), so that a write cut short is
+    # recognised as such by `isps-torch inspect`
+    tmp = path.with_name(f".{path.name}.{secrets.token_hex(4)}.tmp")
+    torch.save(payload, tmp)
+    os.replace(tmp, path)
+    return path
+
+
+def read_model_file(path: Path, kind: str) -> Any:
+    """``torch.load(path, weights_only=True)`` (no code runs on load), with clear errors for a missing, unsafe or
+    foreign file; ``kind`` names the model in the messages."""
+    if not path.is_file():
+        raise FileNotFoundError(f"no {kind} file at {str(path)!r}")
+    try:
+        return torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as exc:
+        raise GPFileError(
+            f"{str(path)!r} was refused: it is not a plain-tensor file (torch.load(weights_only=True) "
+            f"rejected it; it may contain code to run on load): {exc}"
+        ) from exc
+    except Exception as exc:  # noqa: BLE001 - any other failure to parse: a corrupt or foreign file
+        raise GPFileError(f"{str(path)!r} is not a readable {kind} file: {exc}") from exc

@@ -49,8 +49,6 @@ from __future__ import annotations
 
 import math
 import os
-import pickle
-import secrets
 import time
 import warnings
 from collections.abc import Mapping, Sequence
@@ -75,7 +73,7 @@ from ._linalg import (
     se_kernel_train,
     sha256_of_tensors,
 )
-from .drift import DriftGP, GPFileError
+from .drift import DriftGP, GPFileError, read_model_file, save_model_file
 from .fit import _box, _lbfgsb_with_continuation, fit_gp
 from .model import (
     LENGTHSCALE_FLOOR,
@@ -747,24 +745,7 @@ class MultitaskDriftGP:
     def save(self, path: str | os.PathLike) -> Path:
         """``torch.save`` of plain tensors, strings and numbers (readable with ``weights_only=True``), written
         atomically; SHA-256 of the data and of the posterior buffers."""
-        path = Path(path)
-        payload: dict[str, Any] = {
-            "format": MULTITASK_FILE_FORMAT,
-            "version": MULTITASK_FILE_VERSION,
-            "train_x": self.train_x.detach().cpu().contiguous(),
-            "train_y": self.train_y.detach().cpu().contiguous(),
-            "data_sha256": self.data_sha256,
-            "hyperparameters": self.hyperparameters.to_dict(),
-            "posterior": {
-                k: getattr(self.posterior, k).detach().cpu().contiguous() for k in _POSTERIOR_BUFFERS
-            },
-            "fit_result": self.fit_result.to_dict() if self.fit_result is not None else None,
-        }
-        payload["posterior_sha256"] = sha256_of_tensors(*payload["posterior"].values())
-        tmp = path.with_name(f".{path.name}.{secrets.token_hex(4)}.tmp")
-        torch.save(payload, tmp)
-        os.replace(tmp, path)
-        return path
+        return save_model_file(self, path, MULTITASK_FILE_FORMAT, MULTITASK_FILE_VERSION, _POSTERIOR_BUFFERS)
 
     @classmethod
     def load(cls, path: str | os.PathLike, *, map_location: torch.device | str = "cpu") -> MultitaskDriftGP:
@@ -775,17 +756,7 @@ class MultitaskDriftGP:
             GPFileError: not a multitask GP file, unsafe or corrupt, or a SHA-256 mismatch.
         """
         path = Path(path)
-        if not path.is_file():
-            raise FileNotFoundError(f"no MultitaskDriftGP file at {str(path)!r}")
-        try:
-            payload = torch.load(path, map_location="cpu", weights_only=True)
-        except pickle.UnpicklingError as exc:
-            raise GPFileError(
-                f"{str(path)!r} was refused: it is not a plain-tensor file (torch.load(weights_only=True) "
-                f"rejected it): {exc}"
-            ) from exc
-        except Exception as exc:  # noqa: BLE001 - a corrupt or foreign file
-            raise GPFileError(f"{str(path)!r} is not a readable MultitaskDriftGP file: {exc}") from exc
+        payload = read_model_file(path, "MultitaskDriftGP")
         return cls._from_payload(path, payload, map_location)
 
     @classmethod
