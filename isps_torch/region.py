@@ -901,6 +901,15 @@ def certified_region(
             return none("phi is not finite on part of the boundary of X: r_X is undefined", **known)
         r_b = max(r_b, 0.0)
         known["r_X_bound"] = r_b
+        if r_b > r_s * (1 + 1e-9):
+            # a boundary point at distance r_s was found, so a true lower bound cannot exceed it: L_phi (an
+            # estimate by sampling and ascent) is too small, and the "bound" proves nothing
+            return none(
+                f"the grid lower bound r_X >= {r_b:.6g} exceeds the distance {r_s:.6g} of a boundary point "
+                f"found: L_phi = {l_phi:.4g} is underestimated; raise region.lipschitz_samples or "
+                "region.lipschitz_margin",
+                **known,
+            )
     r_ref, basis = (r_b, "lower bound") if r_b is not None else (r_s, "estimate")
     if not k_a > 0:
         return none(

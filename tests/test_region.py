@@ -421,3 +421,18 @@ def test_estimate_without_a_grid_and_h_1(gen):
     assert r1.x_star == pytest.approx((0.2, 0.1))
     assert r1.r_X_sampled == pytest.approx(0.8, rel=1e-9) and r1.r_X_bound == pytest.approx(0.8, rel=0.021)
     assert r1.k_a == pytest.approx(3.0) and r1.r_inf == pytest.approx(0.1 / math.sqrt(3))
+
+
+def test_underestimated_lipschitz_phi_is_not_passed_off_as_a_bound(monkeypatch):
+    """A true lower bound on r_X never exceeds the distance of a boundary point found; with L_phi grossly
+    underestimated the grid 'bound' would, and the region must then not be certified on it."""
+    import isps_torch.region as region_mod
+
+    gains = [2.0, 2.5]
+    _, _, ctrl, _, table = _linear_setup(2, 1, gains)
+    honest = certified_region(ctrl, gains, [None, 0.01], table, v_hat=[1.0])
+    assert honest.certified and honest.r_X_bound <= honest.r_X_sampled
+    monkeypatch.setattr(region_mod, "_lipschitz_phi", lambda *a, **k: 1e-6)
+    reg = certified_region(ctrl, gains, [None, 0.01], table, v_hat=[1.0], grid_cells=2)
+    _no_nan(reg)
+    assert not reg.certified and "underestimated" in reg.why_none

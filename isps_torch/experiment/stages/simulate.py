@@ -303,7 +303,8 @@ def region_counts(families: Sequence[str], status: Tensor, out: PairOutcomes, vi
     """Falsification of the region over its pairs (SPEC §13; each must be 0 when the claims hold):
     ``exits`` (a trajectory was outside ``X`` at some step, non-finite states included), ``nonfinite``,
     ``absolute_violations`` (``||phi - zeta*||`` above the absolute bound at some step, either trajectory;
-    ``None`` when it was not tracked, e.g. gathered from shards), ``corrected_violations`` (closeness above the
+    ``None`` when it was not tracked, e.g. by `gather_outcomes` of untracked parts; sharded runs track it),
+    ``corrected_violations`` (closeness above the
     certificate's corrected bound, over the finite region pairs)."""
     m = region_mask(families)
     finite = status != int(TrajectoryStatus.NON_FINITE)
