@@ -349,6 +349,8 @@ def test_time_varying_v_hat(tmp_path):
         *SMALL,
         "sim.t_final=1.0",
         "sim.v_hat={constant: [200.0], amplitude: [5.0], frequency: 0.5}",
+        # an input deviation of 5 widens r_inf past r_X (SPEC §13): no region, so no region pairs to ask for
+        "sim.families=[uniform,near,input]",
     )
     assert rc == 0, stderr
     run_dir = printed_run_dir(stdout)
@@ -396,6 +398,7 @@ def test_model_zero(tmp_path):
         *SMALL,
         "sim.t_final=1.0",
         "model=zero",
+        "sim.families=[uniform,near,input]",  # mu = 0: error bounds far too large for a region
     )
     assert rc == 0, stderr
     m = check_run_folder(printed_run_dir(stdout), model="zero")
