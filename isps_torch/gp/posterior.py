@@ -76,7 +76,7 @@ DEVICE_CHUNK_ELEMENTS = 2**27
 #: which an ill-conditioned ``alpha`` makes ~1e-12 absolute and a closed loop grows). Products of a fixed
 #: ``CPU_GEMM_TILE x K`` shape, at least two in a batch, make a row's value independent of the batch
 #: (``M``), of its position in it and of the thread count.
-CPU_GEMM_TILE = 16
+CPU_GEMM_TILE = 256
 
 
 def _bmm(a: Tensor, b: Tensor, out: Tensor) -> None:
