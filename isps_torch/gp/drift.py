@@ -3,6 +3,8 @@
 A :class:`DriftGP` holds the training data, the hyperparameters, the GPyTorch model
 (:class:`~isps_torch.gp.model.BatchedExactGP`), the :class:`~isps_torch.gp.results.FitResult` and the exported
 :class:`~isps_torch.gp.posterior.ExactPosterior` (``.posterior``) that the controller and the bounds use.
+What it shares with the multitask (ICM) model :class:`~isps_torch.gp.multitask.MultitaskDriftGP` (the data,
+the prediction methods, save/load) is in their common base :class:`_DriftGPBase`.
 """
 
 from __future__ import annotations
@@ -12,7 +14,7 @@ import pickle
 import secrets
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 import torch
 from torch import Tensor
@@ -34,6 +36,8 @@ _POSTERIOR_BUFFERS = (
     "noise_variance",
     "jitter",
 )
+#: ``format`` tag of a saved multitask model (``DriftGP.load`` dispatches on it; the class is in ``multitask``).
+_MULTITASK_FILE_FORMAT = "isps_torch.MultitaskDriftGP"
 
 
 class GPFileError(ValueError):
@@ -41,35 +45,35 @@ class GPFileError(ValueError):
     corrupt, or whose training data do not match the stored SHA-256."""
 
 
-class DriftGP:
-    """The GP model of one unknown drift ``f_i``: ``n`` independent exact SE-kernel GPs on ``nu_i``.
+class _DriftGPBase:
+    """What :class:`DriftGP` and :class:`~isps_torch.gp.multitask.MultitaskDriftGP` share: the training data,
+    the exported posterior (``.posterior``, which does the work), the GPyTorch model (``.model``), the
+    prediction methods and the file format (:meth:`save`, :meth:`load`).
 
-    Usually made by :func:`~isps_torch.gp.fit.fit_gp`. Calling it evaluates the posterior mean ``mu_i``.
-
-    Args:
-        train_x: ``(N, D)`` inputs ``nu_i`` (converted to float64, with a warning if lower precision).
-        train_y: ``(N, n)`` targets ``y_i``.
-        hyperparameters: used exactly as given.
-        fit_result: how they were obtained (``None``: a ``"fixed"`` result is not computed).
-        relative_jitters: allowed Cholesky jitters, relative to the mean diagonal (``()`` forbids any).
-
-    Attributes:
-        train_x, train_y, hyperparameters, fit_result: as given.
-        posterior: the :class:`ExactPosterior` (mean, variance, std; differentiable to any order).
-        model: the GPyTorch :class:`BatchedExactGP` with the same hyperparameters (its noise includes the
-            jitter, so that both are the same GP); kept for checks and GPyTorch tooling.
-        data_sha256: SHA-256 of the training data.
+    Not a public class: ``isinstance(gp, DriftGP)`` stays the test for the independent model with a scalar
+    kernel per output (the RKHS and deterministic bounds need it). A subclass sets the class attributes below
+    and implements :meth:`_make_model`, :meth:`_hyperparameter_buffers` and ``jitter``.
     """
+
+    #: The exported posterior: ``posterior_class.from_data(train_x, train_y, hyperparameters,
+    #: relative_jitters=...)`` builds it and ``posterior_class(*buffers)`` (in the order of
+    #: :attr:`posterior_buffers`) restores it from a file.
+    posterior_class: ClassVar[type]
+    hyperparameters_class: ClassVar[type]
+    fit_result_class: ClassVar[type]
+    file_format: ClassVar[str]
+    file_version: ClassVar[int]
+    posterior_buffers: ClassVar[tuple[str, ...]]
 
     def __init__(
         self,
         train_x: Tensor,
         train_y: Tensor,
-        hyperparameters: GPHyperparameters,
+        hyperparameters: Any,
         *,
         fit_result: FitResult | None = None,
         relative_jitters: Sequence[float] = RELATIVE_JITTERS,
-        _posterior: ExactPosterior | None = None,
+        _posterior: torch.nn.Module | None = None,
     ) -> None:
         train_x, train_y = prepare_training_data(train_x, train_y)
         self.train_x = train_x.detach()
@@ -79,16 +83,23 @@ class DriftGP:
         self.posterior = (
             _posterior
             if _posterior is not None
-            else ExactPosterior.from_data(
+            else self.posterior_class.from_data(
                 self.train_x, self.train_y, hyperparameters, relative_jitters=relative_jitters
             )
         )
-        self.model = BatchedExactGP(
-            self.train_x, self.train_y, make_likelihood(self.num_outputs, dtype=train_x.dtype)
-        )
-        self.model.set_hyperparameters(hyperparameters, extra_noise=self.posterior.jitter)
+        self.model = self._make_model()
         self.model.eval()
         self.data_sha256 = sha256_of_tensors(self.train_x, self.train_y)
+
+    def _make_model(self) -> torch.nn.Module:
+        """The GPyTorch model with :attr:`hyperparameters` (its noise includes the posterior's jitter)."""
+        raise NotImplementedError
+
+    @staticmethod
+    def _hyperparameter_buffers(posterior: Any, hp: Any) -> tuple[tuple[Tensor, ...], tuple[Tensor, ...]]:
+        """``(stored, given)``: the posterior's hyperparameter buffers and the same from ``hp`` (a loaded file
+        is refused when they differ)."""
+        raise NotImplementedError
 
     # ------------------------------------------------------------------ sizes
     @property
@@ -105,11 +116,6 @@ class DriftGP:
     def num_train(self) -> int:
         """``N``."""
         return self.train_x.shape[0]
-
-    @property
-    def jitter(self) -> tuple[float, ...]:
-        """Per output, the diagonal jitter the Cholesky of ``K + rho_f^2 I`` needed (0: none)."""
-        return tuple(self.posterior.jitter.tolist())
 
     # ------------------------------------------------------------------ prediction
     def mean(self, x: Tensor) -> Tensor:
@@ -136,11 +142,7 @@ class DriftGP:
         """See :meth:`ExactPosterior.mean_jet_partial`."""
         return self.posterior.mean_jet_partial(derivatives)
 
-    def predict_gpytorch(self, x: Tensor) -> tuple[Tensor, Tensor]:
-        """GPyTorch's own latent predictive ``(mean, variance)``, ``(M, n)`` each, exact Cholesky path."""
-        return self.model.predict(x)
-
-    def to(self, device: torch.device | str) -> DriftGP:
+    def to(self, device: torch.device | str):
         """Move the posterior (and the GPyTorch model) to ``device``; returns ``self``."""
         self.posterior.to(device)
         self.model.to(device)
@@ -150,8 +152,129 @@ class DriftGP:
     def save(self, path: str | os.PathLike) -> Path:
         """Write the model to ``path`` with ``torch.save``: a dict of plain tensors, strings and numbers only,
         so that :meth:`load` can read it with ``torch.load(weights_only=True)``. The file is written
-        atomically."""
-        return save_model_file(self, path, FILE_FORMAT, FILE_VERSION, _POSTERIOR_BUFFERS)
+        atomically, with the SHA-256 of the training data and of the posterior buffers."""
+        return save_model_file(self, path, self.file_format, self.file_version, self.posterior_buffers)
+
+    @classmethod
+    def _kind_name(cls) -> str:
+        """The model's name in the file errors (``"DriftGP"``, ``"MultitaskDriftGP"``)."""
+        return cls.file_format.rsplit(".", 1)[-1]
+
+    @classmethod
+    def load(cls, path: str | os.PathLike, *, map_location: torch.device | str = "cpu"):
+        """Read a file written by :meth:`save` (``torch.load(weights_only=True)``: no code runs on load).
+
+        Raises:
+            FileNotFoundError: no such file.
+            GPFileError: not a file of this kind, an unsafe or corrupt pickle, or a SHA-256 mismatch.
+        """
+        path = Path(path)
+        return cls._from_payload(path, read_model_file(path, cls._kind_name()), map_location)
+
+    @classmethod
+    def _from_payload(cls, path: Path, payload: Any, map_location):
+        """The model from a file's ``payload`` (as read by :func:`read_model_file`), every SHA-256 and the
+        hyperparameters checked against the posterior buffers, on ``map_location``."""
+        kind = cls._kind_name()
+        if not isinstance(payload, dict) or payload.get("format") != cls.file_format:
+            raise GPFileError(f"{str(path)!r} is not a {kind} file (no format tag {cls.file_format!r})")
+        if payload.get("version") != cls.file_version:
+            raise GPFileError(f"{str(path)!r}: unsupported {kind} file version {payload.get('version')!r}")
+        try:
+            train_x, train_y = payload["train_x"], payload["train_y"]
+            post_buffers = payload["posterior"]
+            digest = sha256_of_tensors(train_x, train_y)
+            if digest != payload["data_sha256"]:
+                raise GPFileError(
+                    f"{str(path)!r}: the training data do not match their stored SHA-256 "
+                    "(file altered or corrupt)"
+                )
+            tensors = [post_buffers[k] for k in cls.posterior_buffers]
+            if sha256_of_tensors(*tensors) != payload["posterior_sha256"]:
+                raise GPFileError(f"{str(path)!r}: the posterior buffers do not match their stored SHA-256")
+            if not torch.equal(post_buffers["train_x"], train_x):
+                raise GPFileError(f"{str(path)!r}: the posterior's inputs differ from the training data")
+            hp = cls.hyperparameters_class.from_dict(payload["hyperparameters"])
+            fit = (
+                cls.fit_result_class.from_dict(payload["fit_result"])
+                if payload["fit_result"] is not None
+                else None
+            )
+            posterior = cls.posterior_class(*tensors)
+            stored, given = cls._hyperparameter_buffers(posterior, hp)
+            if not all(
+                a.shape == b.shape and torch.allclose(a, b, rtol=1e-12, atol=0.0)
+                for a, b in zip(stored, given, strict=True)
+            ):
+                raise GPFileError(f"{str(path)!r}: the hyperparameters do not match the posterior's buffers")
+        except GPFileError:
+            raise
+        except (KeyError, TypeError, ValueError, AttributeError) as exc:
+            raise GPFileError(f"{str(path)!r}: malformed {kind} file: {exc!r}") from exc
+        model = cls(train_x, train_y, hp, fit_result=fit, _posterior=posterior)
+        return model.to(map_location)
+
+    def __repr__(self) -> str:
+        method = self.fit_result.method if self.fit_result is not None else "fixed"
+        return (
+            f"{self._kind_name()}(n={self.num_outputs}, D={self.input_dim}, N={self.num_train}, "
+            f"method={method!r}, hyperparameters={self.hyperparameters})"
+        )
+
+
+class DriftGP(_DriftGPBase):
+    """The GP model of one unknown drift ``f_i``: ``n`` independent exact SE-kernel GPs on ``nu_i``.
+
+    Usually made by :func:`~isps_torch.gp.fit.fit_gp`. Calling it evaluates the posterior mean ``mu_i``.
+
+    Args:
+        train_x: ``(N, D)`` inputs ``nu_i`` (converted to float64, with a warning if lower precision).
+        train_y: ``(N, n)`` targets ``y_i``.
+        hyperparameters: used exactly as given.
+        fit_result: how they were obtained (``None``: a ``"fixed"`` result is not computed).
+        relative_jitters: allowed Cholesky jitters, relative to the mean diagonal (``()`` forbids any).
+
+    Attributes:
+        train_x, train_y, hyperparameters, fit_result: as given.
+        posterior: the :class:`ExactPosterior` (mean, variance, std; differentiable to any order).
+        model: the GPyTorch :class:`BatchedExactGP` with the same hyperparameters (its noise includes the
+            jitter, so that both are the same GP); kept for checks and GPyTorch tooling.
+        data_sha256: SHA-256 of the training data.
+    """
+
+    posterior_class = ExactPosterior
+    hyperparameters_class = GPHyperparameters
+    fit_result_class = FitResult
+    file_format = FILE_FORMAT
+    file_version = FILE_VERSION
+    posterior_buffers = _POSTERIOR_BUFFERS
+
+    hyperparameters: GPHyperparameters
+    posterior: ExactPosterior
+    model: BatchedExactGP
+
+    def _make_model(self) -> BatchedExactGP:
+        model = BatchedExactGP(
+            self.train_x, self.train_y, make_likelihood(self.num_outputs, dtype=self.train_x.dtype)
+        )
+        model.set_hyperparameters(self.hyperparameters, extra_noise=self.posterior.jitter)
+        return model
+
+    @staticmethod
+    def _hyperparameter_buffers(posterior: ExactPosterior, hp: GPHyperparameters):
+        return (
+            (posterior.signal_variance, posterior.lengthscales, posterior.noise_variance),
+            (hp.signal_variance(), hp.lengthscale_tensor(), hp.noise_variance()),
+        )
+
+    @property
+    def jitter(self) -> tuple[float, ...]:
+        """Per output, the diagonal jitter the Cholesky of ``K + rho_f^2 I`` needed (0: none)."""
+        return tuple(self.posterior.jitter.tolist())
+
+    def predict_gpytorch(self, x: Tensor) -> tuple[Tensor, Tensor]:
+        """GPyTorch's own latent predictive ``(mean, variance)``, ``(M, n)`` each, exact Cholesky path."""
+        return self.model.predict(x)
 
     @classmethod
     def load(cls, path: str | os.PathLike, *, map_location: torch.device | str = "cpu") -> DriftGP:
@@ -168,51 +291,11 @@ class DriftGP:
         """
         path = Path(path)
         payload = read_model_file(path, "DriftGP")
-        if isinstance(payload, dict) and payload.get("format") == "isps_torch.MultitaskDriftGP":
+        if isinstance(payload, dict) and payload.get("format") == _MULTITASK_FILE_FORMAT:
             from .multitask import MultitaskDriftGP  # a multitask (ICM) model: same interface
 
             return MultitaskDriftGP._from_payload(path, payload, map_location)
-        if not isinstance(payload, dict) or payload.get("format") != FILE_FORMAT:
-            raise GPFileError(f"{str(path)!r} is not a DriftGP file (no format tag {FILE_FORMAT!r})")
-        if payload.get("version") != FILE_VERSION:
-            raise GPFileError(f"{str(path)!r}: unsupported DriftGP file version {payload.get('version')!r}")
-        try:
-            train_x, train_y = payload["train_x"], payload["train_y"]
-            post_buffers = payload["posterior"]
-            digest = sha256_of_tensors(train_x, train_y)
-            if digest != payload["data_sha256"]:
-                raise GPFileError(
-                    f"{str(path)!r}: the training data do not match their stored SHA-256 "
-                    "(file altered or corrupt)"
-                )
-            tensors = [post_buffers[k] for k in _POSTERIOR_BUFFERS]
-            if sha256_of_tensors(*tensors) != payload["posterior_sha256"]:
-                raise GPFileError(f"{str(path)!r}: the posterior buffers do not match their stored SHA-256")
-            if not torch.equal(post_buffers["train_x"], train_x):
-                raise GPFileError(f"{str(path)!r}: the posterior's inputs differ from the training data")
-            hp = GPHyperparameters.from_dict(payload["hyperparameters"])
-            fit = FitResult.from_dict(payload["fit_result"]) if payload["fit_result"] is not None else None
-            posterior = ExactPosterior(*tensors)
-            stored = (posterior.signal_variance, posterior.lengthscales, posterior.noise_variance)
-            given = (hp.signal_variance(), hp.lengthscale_tensor(), hp.noise_variance())
-            if not all(
-                a.shape == b.shape and torch.allclose(a, b, rtol=1e-12, atol=0.0)
-                for a, b in zip(stored, given, strict=True)
-            ):
-                raise GPFileError(f"{str(path)!r}: the hyperparameters do not match the posterior's buffers")
-        except GPFileError:
-            raise
-        except (KeyError, TypeError, ValueError, AttributeError) as exc:
-            raise GPFileError(f"{str(path)!r}: malformed DriftGP file: {exc!r}") from exc
-        model = cls(train_x, train_y, hp, fit_result=fit, _posterior=posterior)
-        return model.to(map_location)
-
-    def __repr__(self) -> str:
-        method = self.fit_result.method if self.fit_result is not None else "fixed"
-        return (
-            f"DriftGP(n={self.num_outputs}, D={self.input_dim}, N={self.num_train}, method={method!r}, "
-            f"hyperparameters={self.hyperparameters})"
-        )
+        return cls._from_payload(path, payload, map_location)
 
 
 def save_model_file(

@@ -17,6 +17,7 @@ import math
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from functools import partial
 from typing import Any
 
 import numpy as np
@@ -263,21 +264,68 @@ def _lbfgsb_with_continuation(
 
 
 def _run_restart(
-    train_x: Tensor, y: Tensor, box: _Box, theta0: np.ndarray, noise_std: float | None, max_iter: int, jitter
-) -> tuple[np.ndarray, float, RestartStatus, str, int, int, float]:
-    """One restart for one output (:func:`_lbfgsb_with_continuation` with the objective of one output).
+    make_objective: Callable[[float | None], Any],
+    theta0: np.ndarray,
+    kernel_bounds: list[tuple[float, float]],
+    noise_bounds: list[tuple[float, float]],
+    noise_std: float | None,
+    max_iter: int,
+    *,
+    index: int,
+    output: int,
+    init: str,
+) -> tuple[RestartRecord, np.ndarray | None]:
+    """One restart (:func:`_lbfgsb_with_continuation`, same arguments) as a :class:`RestartRecord`: shared by
+    :func:`fit_gp` (one output at a time, ``make_objective`` an :class:`_Objective`) and the multitask fit
+    (the joint objective, ``output = -1``).
 
-    Returns ``(theta, mll, status, message, iterations, evaluations, max_jitter)``; ``theta`` excludes the
-    noise when it is fixed.
+    A restart that raises (a Cholesky with no allowed jitter, a non-finite point, ...) is recorded as
+    :attr:`RestartStatus.FAILED` with the reason, not raised.
+
+    Returns:
+        ``(record, theta)``: ``theta`` is the end point (without the noise when it is fixed), ``None`` when the
+        restart failed; the record's ``mll`` is its log marginal likelihood.
     """
-    return _lbfgsb_with_continuation(
-        lambda noise_var: _Objective(train_x, y, noise_var, jitter),
-        theta0,
-        [box.log_signal, *box.log_lengthscales],
-        [box.log_noise],
-        noise_std,
-        max_iter,
+    t0 = time.perf_counter()
+    try:
+        theta, mll, status, message, nit, nfev, max_jit = _lbfgsb_with_continuation(
+            make_objective, theta0, kernel_bounds, noise_bounds, noise_std, max_iter
+        )
+    except (CholeskyError, FloatingPointError, ValueError, RuntimeError, ArithmeticError) as exc:
+        record = RestartRecord(
+            index=index,
+            output=output,
+            init=init,
+            status=RestartStatus.FAILED.value,
+            message=f"{type(exc).__name__}: {exc}",
+            mll=None,
+            duration_s=time.perf_counter() - t0,
+        )
+        return record, None
+    record = RestartRecord(
+        index=index,
+        output=output,
+        init=init,
+        status=status.value,
+        message=message,
+        mll=mll,
+        iterations=nit,
+        evaluations=nfev,
+        max_jitter=max_jit,
+        duration_s=time.perf_counter() - t0,
     )
+    return record, theta
+
+
+def _check_fit_options(restarts: Any, noise_std: float, learn_noise: bool) -> None:
+    """The options of an L-BFGS-B fit (:func:`fit_gp`, the multitask fit): ``restarts >= 1``, a positive
+    finite ``noise_std``, at or above the noise floor when fixed."""
+    if not isinstance(restarts, int) or restarts < 1:
+        raise ValueError(f"restarts must be a positive integer, got {restarts!r}")
+    if not (math.isfinite(noise_std) and noise_std > 0):
+        raise ValueError(f"noise_std must be positive and finite, got {noise_std}")
+    if not learn_noise and noise_std**2 < NOISE_VARIANCE_FLOOR:
+        raise ValueError(f"noise_std={noise_std:g} is below the noise floor sqrt({NOISE_VARIANCE_FLOOR:g})")
 
 
 def fit_gp(
@@ -353,14 +401,7 @@ def fit_gp(
             )
             return model
 
-        if not isinstance(restarts, int) or restarts < 1:
-            raise ValueError(f"restarts must be a positive integer, got {restarts!r}")
-        if not (math.isfinite(noise_std) and noise_std > 0):
-            raise ValueError(f"noise_std must be positive and finite, got {noise_std}")
-        if not learn_noise and noise_std**2 < NOISE_VARIANCE_FLOOR:
-            raise ValueError(
-                f"noise_std={noise_std:g} is below the noise floor sqrt({NOISE_VARIANCE_FLOOR:g})"
-            )
+        _check_fit_options(restarts, noise_std, learn_noise)
         rng = np.random.default_rng(seed)
         y_np = train_y.cpu().numpy()
         boxes = [_box(train_x, y_np[:, j]) for j in range(n)]
@@ -372,48 +413,23 @@ def fit_gp(
         for r in range(restarts):
             init = "data-driven" if r == 0 else "sampled"
             for j in range(n):
-                t0 = time.perf_counter()
                 theta0 = _initial_point(r, boxes[j], rng)
-                try:
-                    theta, mll, status, message, nit, nfev, max_jit = _run_restart(
-                        train_x,
-                        train_y[:, j],
-                        boxes[j],
-                        theta0,
-                        None if learn_noise else noise_std,
-                        max_iter,
-                        jitter,
-                    )
-                except (CholeskyError, FloatingPointError, ValueError, RuntimeError, ArithmeticError) as exc:
-                    records.append(
-                        RestartRecord(
-                            index=r,
-                            output=j,
-                            init=init,
-                            status=RestartStatus.FAILED.value,
-                            message=f"{type(exc).__name__}: {exc}",
-                            mll=None,
-                            duration_s=time.perf_counter() - t0,
-                        )
-                    )
-                else:
-                    records.append(
-                        RestartRecord(
-                            index=r,
-                            output=j,
-                            init=init,
-                            status=status.value,
-                            message=message,
-                            mll=mll,
-                            iterations=nit,
-                            evaluations=nfev,
-                            max_jitter=max_jit,
-                            duration_s=time.perf_counter() - t0,
-                        )
-                    )
-                    if best[j] is None or mll > best[j][0]:
-                        best[j] = (mll, r, theta)
-                    bar.set_postfix(output=j, mll=f"{mll:.5g}")
+                record, theta = _run_restart(
+                    partial(_Objective, train_x, train_y[:, j], relative_jitters=jitter),
+                    theta0,
+                    [boxes[j].log_signal, *boxes[j].log_lengthscales],
+                    [boxes[j].log_noise],
+                    None if learn_noise else noise_std,
+                    max_iter,
+                    index=r,
+                    output=j,
+                    init=init,
+                )
+                records.append(record)
+                if theta is not None:
+                    if best[j] is None or record.mll > best[j][0]:
+                        best[j] = (record.mll, r, theta)
+                    bar.set_postfix(output=j, mll=f"{record.mll:.5g}")
                 bar.update(1)
         bar.close()
         missing = [j for j in range(n) if best[j] is None]

@@ -53,8 +53,8 @@ import time
 import warnings
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from pathlib import Path
-from typing import Any
+from functools import partial
+from typing import Any, ClassVar
 
 import gpytorch
 import numpy as np
@@ -71,10 +71,9 @@ from ._linalg import (
     robust_cholesky,
     se_kernel,
     se_kernel_train,
-    sha256_of_tensors,
 )
-from .drift import DriftGP, GPFileError, read_model_file, save_model_file
-from .fit import _box, _lbfgsb_with_continuation, fit_gp
+from .drift import _MULTITASK_FILE_FORMAT, DriftGP, _DriftGPBase
+from .fit import _box, _check_fit_options, _run_restart, fit_gp
 from .model import (
     LENGTHSCALE_FLOOR,
     NOISE_VARIANCE_FLOOR,
@@ -82,12 +81,12 @@ from .model import (
     exact_gpytorch_settings,
 )
 from .posterior import SEKernelMean, _is_wrapped
-from .results import FitResult, ModelFittingError, RestartRecord, RestartStatus
+from .results import FitResult, ModelFittingError, RestartRecord
 
 #: The values of ``gp.kind``.
 GP_KINDS = ("independent", "multitask")
 #: ``format`` tag of a saved :class:`MultitaskDriftGP` (``DriftGP.load`` dispatches on it).
-MULTITASK_FILE_FORMAT = "isps_torch.MultitaskDriftGP"
+MULTITASK_FILE_FORMAT = _MULTITASK_FILE_FORMAT
 MULTITASK_FILE_VERSION = 1
 #: Bound of each entry of the correlation factor parameters ``a`` (``||u_j|| <= 100/sqrt(1 + 100^2)``: the
 #: fitted correlation matrix keeps at least ``1e-4`` of each output's variance on its own).
@@ -613,26 +612,16 @@ class MultitaskFitResult(FitResult):
     task_rank: int = 0
     kind: str = "multitask"
 
+    hyperparameters_class: ClassVar[type] = MultitaskHyperparameters
+
     def to_dict(self) -> dict[str, Any]:
         d = super().to_dict()
         d["task_rank"], d["kind"] = int(self.task_rank), self.kind
         return d
 
     @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> MultitaskFitResult:
-        return cls(
-            method=str(d["method"]),
-            hyperparameters=MultitaskHyperparameters.from_dict(d["hyperparameters"]),
-            mll=float(d["mll"]),
-            mll_per_output=tuple(float(v) for v in d["mll_per_output"]),
-            jitter=tuple(float(v) for v in d["jitter"]),
-            learn_noise=bool(d["learn_noise"]),
-            num_train=int(d["num_train"]),
-            duration_s=float(d["duration_s"]),
-            best_restart=tuple(int(v) for v in d.get("best_restart", ())),
-            restarts=tuple(RestartRecord(**r) for r in d.get("restarts", ())),
-            task_rank=int(d.get("task_rank", 0)),
-        )
+    def _fields_from_dict(cls, d: dict[str, Any]) -> dict[str, Any]:
+        return {**super()._fields_from_dict(d), "task_rank": int(d.get("task_rank", 0))}
 
 
 # ====================================================================== the drift model
@@ -647,11 +636,14 @@ _POSTERIOR_BUFFERS = (
 )
 
 
-class MultitaskDriftGP:
+class MultitaskDriftGP(_DriftGPBase):
     """The multitask (ICM) GP model of one unknown drift ``f_i``, with the interface of
     :class:`~isps_torch.gp.DriftGP` (``.posterior``, ``.fit_result``, ``.train_x``, ``.train_y``, ``.save``,
     ``.load``, ``.mean``/``.variance``/``.std``, ``mean_jet``, ``predict_gpytorch``), so that the pipeline
-    takes either.
+    takes either: both derive from the same base (:class:`~isps_torch.gp.drift._DriftGPBase`), which builds
+    the posterior from ``posterior_class`` and reads and writes the file. It is not a ``DriftGP``
+    (``isinstance`` says which models have the scalar kernel per output that the RKHS and deterministic
+    bounds need).
 
     Args:
         train_x: ``(N, D)`` inputs ``nu_i``.
@@ -668,154 +660,38 @@ class MultitaskDriftGP:
     """
 
     kind = "multitask"
+    posterior_class = MultitaskPosterior
+    hyperparameters_class = MultitaskHyperparameters
+    fit_result_class = MultitaskFitResult
+    file_format = MULTITASK_FILE_FORMAT
+    file_version = MULTITASK_FILE_VERSION
+    posterior_buffers = _POSTERIOR_BUFFERS
 
-    def __init__(
-        self,
-        train_x: Tensor,
-        train_y: Tensor,
-        hyperparameters: MultitaskHyperparameters,
-        *,
-        fit_result: MultitaskFitResult | None = None,
-        relative_jitters: Sequence[float] = RELATIVE_JITTERS,
-        _posterior: MultitaskPosterior | None = None,
-    ) -> None:
-        train_x, train_y = prepare_training_data(train_x, train_y)
-        self.train_x = train_x.detach()
-        self.train_y = train_y.detach()
-        self.hyperparameters = hyperparameters
-        self.fit_result = fit_result
-        self.posterior = (
-            _posterior
-            if _posterior is not None
-            else MultitaskPosterior.from_data(
-                self.train_x, self.train_y, hyperparameters, relative_jitters=relative_jitters
-            )
+    hyperparameters: MultitaskHyperparameters
+    posterior: MultitaskPosterior
+    model: MultitaskExactGP
+
+    def _make_model(self) -> MultitaskExactGP:
+        model = MultitaskExactGP(self.train_x, self.train_y)
+        model.set_hyperparameters(self.hyperparameters, extra_noise=float(self.posterior.jitter))
+        return model
+
+    @staticmethod
+    def _hyperparameter_buffers(posterior: MultitaskPosterior, hp: MultitaskHyperparameters):
+        return (
+            (posterior.task_covariance, posterior.lengthscales, posterior.noise_variance),
+            (hp.task_covariance_tensor(), hp.lengthscale_tensor(), hp.noise_variance()),
         )
-        self.model = MultitaskExactGP(self.train_x, self.train_y)
-        self.model.set_hyperparameters(hyperparameters, extra_noise=float(self.posterior.jitter))
-        self.model.eval()
-        self.data_sha256 = sha256_of_tensors(self.train_x, self.train_y)
-
-    @property
-    def num_outputs(self) -> int:
-        return self.train_y.shape[-1]
-
-    @property
-    def input_dim(self) -> int:
-        return self.train_x.shape[-1]
-
-    @property
-    def num_train(self) -> int:
-        return self.train_x.shape[0]
 
     @property
     def jitter(self) -> tuple[float, ...]:
         """The joint Cholesky's jitter, repeated per output (0: none)."""
         return (float(self.posterior.jitter),) * self.num_outputs
 
-    def mean(self, x: Tensor) -> Tensor:
-        return self.posterior.mean(x)
-
-    def variance(self, x: Tensor) -> Tensor:
-        return self.posterior.variance(x)
-
-    def std(self, x: Tensor) -> Tensor:
-        return self.posterior.std(x)
-
-    def __call__(self, x: Tensor) -> Tensor:
-        return self.posterior.mean(x)
-
-    def mean_jet(self, derivatives):
-        return self.posterior.mean_jet(derivatives)
-
-    def mean_jet_partial(self, derivatives):
-        return self.posterior.mean_jet_partial(derivatives)
-
     def predict_gpytorch(self, x: Tensor) -> tuple[Tensor, Tensor]:
         """GPyTorch's latent predictive ``(mean, variance)``, ``(M, n)`` each (exact Cholesky path)."""
         mean, var, _ = self.model.predict(x)
         return mean, var
-
-    def to(self, device: torch.device | str) -> MultitaskDriftGP:
-        self.posterior.to(device)
-        self.model.to(device)
-        return self
-
-    # ------------------------------------------------------------------ persistence
-    def save(self, path: str | os.PathLike) -> Path:
-        """``torch.save`` of plain tensors, strings and numbers (readable with ``weights_only=True``), written
-        atomically; SHA-256 of the data and of the posterior buffers."""
-        return save_model_file(self, path, MULTITASK_FILE_FORMAT, MULTITASK_FILE_VERSION, _POSTERIOR_BUFFERS)
-
-    @classmethod
-    def load(cls, path: str | os.PathLike, *, map_location: torch.device | str = "cpu") -> MultitaskDriftGP:
-        """Read a file written by :meth:`save` (``torch.load(weights_only=True)``: no code runs on load).
-
-        Raises:
-            FileNotFoundError: no such file.
-            GPFileError: not a multitask GP file, unsafe or corrupt, or a SHA-256 mismatch.
-        """
-        path = Path(path)
-        payload = read_model_file(path, "MultitaskDriftGP")
-        return cls._from_payload(path, payload, map_location)
-
-    @classmethod
-    def _from_payload(cls, path: Path, payload: Any, map_location) -> MultitaskDriftGP:
-        if not isinstance(payload, dict) or payload.get("format") != MULTITASK_FILE_FORMAT:
-            raise GPFileError(
-                f"{str(path)!r} is not a MultitaskDriftGP file (no format tag {MULTITASK_FILE_FORMAT!r})"
-            )
-        if payload.get("version") != MULTITASK_FILE_VERSION:
-            raise GPFileError(
-                f"{str(path)!r}: unsupported MultitaskDriftGP file version {payload.get('version')!r}"
-            )
-        try:
-            train_x, train_y = payload["train_x"], payload["train_y"]
-            if sha256_of_tensors(train_x, train_y) != payload["data_sha256"]:
-                raise GPFileError(
-                    f"{str(path)!r}: the training data do not match their stored SHA-256 (file altered or corrupt)"
-                )
-            bufs = payload["posterior"]
-            tensors = [bufs[k] for k in _POSTERIOR_BUFFERS]
-            if sha256_of_tensors(*tensors) != payload["posterior_sha256"]:
-                raise GPFileError(f"{str(path)!r}: the posterior buffers do not match their stored SHA-256")
-            if not torch.equal(bufs["train_x"], train_x):
-                raise GPFileError(f"{str(path)!r}: the posterior's inputs differ from the training data")
-            hp = MultitaskHyperparameters.from_dict(payload["hyperparameters"])
-            fit = (
-                MultitaskFitResult.from_dict(payload["fit_result"])
-                if payload["fit_result"] is not None
-                else None
-            )
-            posterior = MultitaskPosterior(
-                bufs["train_x"],
-                bufs["lengthscales"],
-                bufs["task_covariance"],
-                bufs["noise_variance"],
-                bufs["alpha"],
-                bufs["joint_cholesky"],
-                bufs["jitter"],
-            )
-            stored = (posterior.task_covariance, posterior.lengthscales, posterior.noise_variance)
-            given = (hp.task_covariance_tensor(), hp.lengthscale_tensor(), hp.noise_variance())
-            if not all(
-                a.shape == b.shape and torch.allclose(a, b, rtol=1e-12, atol=0.0)
-                for a, b in zip(stored, given, strict=True)
-            ):
-                raise GPFileError(f"{str(path)!r}: the hyperparameters do not match the posterior's buffers")
-        except GPFileError:
-            raise
-        except (KeyError, TypeError, ValueError, AttributeError) as exc:
-            raise GPFileError(f"{str(path)!r}: malformed MultitaskDriftGP file: {exc!r}") from exc
-        model = cls(train_x, train_y, hp, fit_result=fit, _posterior=posterior)
-        return model.to(map_location)
-
-    def __repr__(self) -> str:
-        method = self.fit_result.method if self.fit_result is not None else "fixed"
-        return (
-            f"MultitaskDriftGP(n={self.num_outputs}, D={self.input_dim}, N={self.num_train}, method={method!r}, "
-            f"hyperparameters={self.hyperparameters})"
-        )
 
 
 def load_drift_gp(path: str | os.PathLike, *, map_location: torch.device | str = "cpu"):
@@ -1051,14 +927,7 @@ def fit_multitask_gp(
                 task_rank=hyperparameters.task_rank or n,
             )
             return model
-        if not isinstance(restarts, int) or restarts < 1:
-            raise ValueError(f"restarts must be a positive integer, got {restarts!r}")
-        if not (math.isfinite(noise_std) and noise_std > 0):
-            raise ValueError(f"noise_std must be positive and finite, got {noise_std}")
-        if not learn_noise and noise_std**2 < NOISE_VARIANCE_FLOOR:
-            raise ValueError(
-                f"noise_std={noise_std:g} is below the noise floor sqrt({NOISE_VARIANCE_FLOOR:g})"
-            )
+        _check_fit_options(restarts, noise_std, learn_noise)
         rng = np.random.default_rng(seed)
         y_np = train_y.cpu().numpy()
         boxes = [_box(train_x, y_np[:, j]) for j in range(n)]  # per output: signal cap, noise box
@@ -1076,6 +945,7 @@ def fit_multitask_gp(
                 [b.default[-1] for b in boxes],
             ]
         )
+        objective = partial(_MultitaskObjective, train_x, train_y, rank, jitters=jitter)
         records: list[RestartRecord] = []
         best: tuple[float, int, np.ndarray] | None = None
         bar = tqdm(
@@ -1093,46 +963,22 @@ def fit_multitask_gp(
                 theta0[k_pos : k_pos + n * rank] = rng.standard_normal(n * rank)
                 theta0[k_pos + n * rank :] += rng.uniform(-1.0, 1.0, size=n) * math.log(10.0)
             theta0 = np.clip(theta0, lo, hi)
-            t0 = time.perf_counter()
-            try:
-                theta, mll, status, message, nit, nfev, max_jit = _lbfgsb_with_continuation(
-                    lambda noise_var: _MultitaskObjective(train_x, train_y, rank, noise_var, jitter),
-                    theta0,
-                    [*signal_bounds, *ls_bounds, *factor_bounds],
-                    noise_bounds,
-                    None if learn_noise else noise_std,
-                    max_iter,
-                )
-            except (CholeskyError, FloatingPointError, ValueError, RuntimeError, ArithmeticError) as exc:
-                records.append(
-                    RestartRecord(
-                        index=r,
-                        output=-1,
-                        init=init,
-                        status=RestartStatus.FAILED.value,
-                        message=f"{type(exc).__name__}: {exc}",
-                        mll=None,
-                        duration_s=time.perf_counter() - t0,
-                    )
-                )
-            else:
-                records.append(
-                    RestartRecord(
-                        index=r,
-                        output=-1,
-                        init=init,
-                        status=status.value,
-                        message=message,
-                        mll=mll,
-                        iterations=nit,
-                        evaluations=nfev,
-                        max_jitter=max_jit,
-                        duration_s=time.perf_counter() - t0,
-                    )
-                )
-                if best is None or mll > best[0]:
-                    best = (mll, r, theta)
-                bar.set_postfix(mll=f"{mll:.5g}")
+            record, theta = _run_restart(
+                objective,
+                theta0,
+                [*signal_bounds, *ls_bounds, *factor_bounds],
+                noise_bounds,
+                None if learn_noise else noise_std,
+                max_iter,
+                index=r,
+                output=-1,
+                init=init,
+            )
+            records.append(record)
+            if theta is not None:
+                if best is None or record.mll > best[0]:
+                    best = (record.mll, r, theta)
+                bar.set_postfix(mll=f"{record.mll:.5g}")
             bar.update(1)
         bar.close()
         if best is None:

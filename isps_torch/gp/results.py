@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import enum
 from dataclasses import asdict, dataclass, field
-from typing import Any
+from typing import Any, ClassVar
 
 from .model import GPHyperparameters
 
@@ -80,6 +80,9 @@ class FitResult:
     best_restart: tuple[int, ...] = ()
     restarts: tuple[RestartRecord, ...] = field(default_factory=tuple)
 
+    #: the class of :attr:`hyperparameters` (:meth:`from_dict` reads them with its ``from_dict``)
+    hyperparameters_class: ClassVar[type] = GPHyperparameters
+
     def to_dict(self) -> dict[str, Any]:
         """Plain Python types only (safe for ``torch.load(weights_only=True)`` and JSON)."""
         d = asdict(self)
@@ -91,19 +94,23 @@ class FitResult:
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> FitResult:
-        restarts = tuple(RestartRecord(**r) for r in d.get("restarts", ()))
-        return cls(
-            method=str(d["method"]),
-            hyperparameters=GPHyperparameters.from_dict(d["hyperparameters"]),
-            mll=float(d["mll"]),
-            mll_per_output=tuple(float(v) for v in d["mll_per_output"]),
-            jitter=tuple(float(v) for v in d["jitter"]),
-            learn_noise=bool(d["learn_noise"]),
-            num_train=int(d["num_train"]),
-            duration_s=float(d["duration_s"]),
-            best_restart=tuple(int(v) for v in d.get("best_restart", ())),
-            restarts=restarts,
-        )
+        return cls(**cls._fields_from_dict(d))
+
+    @classmethod
+    def _fields_from_dict(cls, d: dict[str, Any]) -> dict[str, Any]:
+        """The constructor's keyword arguments from :meth:`to_dict`'s output (a subclass adds its own)."""
+        return {
+            "method": str(d["method"]),
+            "hyperparameters": cls.hyperparameters_class.from_dict(d["hyperparameters"]),
+            "mll": float(d["mll"]),
+            "mll_per_output": tuple(float(v) for v in d["mll_per_output"]),
+            "jitter": tuple(float(v) for v in d["jitter"]),
+            "learn_noise": bool(d["learn_noise"]),
+            "num_train": int(d["num_train"]),
+            "duration_s": float(d["duration_s"]),
+            "best_restart": tuple(int(v) for v in d.get("best_restart", ())),
+            "restarts": tuple(RestartRecord(**r) for r in d.get("restarts", ())),
+        }
 
 
 class ModelFittingError(RuntimeError):
