@@ -202,34 +202,44 @@ def _disturbed(h: int, gains, disturbance):
     return plant, ctrl
 
 
-@pytest.mark.parametrize("kind", ["constant", "state"])
-def test_absolute_bound_holds_with_disturbance_at_most_w(kind, gen):
-    gains = [1.0, 1.0]
-    b = 0.2
+#: The absolute-bound cases: a chain with h = 2, lambda = (1, 1), b_1 = 1 and the error bound b_2 = B_DIST.
+ABS_GAINS, B_DIST, ABS_V_HAT = [1.0, 1.0], 0.2, 0.5
 
-    def dist(nu):
-        if kind == "constant":
-            return torch.full_like(nu[..., :1], b)
-        return b * torch.tanh(3.0 * nu[..., 1:2] - 2.0 * nu[..., :1])  # |e| <= b, state dependent
 
-    plant, ctrl = _disturbed(2, gains, dist)
-    reg = certified_region(ctrl, gains, [None, b], [[1.0]], v_hat=[0.5], volume_samples=500)
-    assert reg.W == pytest.approx(b) and reg.k_a == pytest.approx(1.0)
+def _tracked_from_zeta_star(disturbance, offsets: torch.Tensor):
+    """The disturbed chain's region (error bound ``b_2 = B_DIST``) and the pairs ``x = x' = phi^-1(zeta* +
+    offsets)`` simulated for 12 s, tracked against the region's absolute bound: ``(region, simulation)``."""
+    plant, ctrl = _disturbed(2, ABS_GAINS, disturbance)
+    reg = certified_region(ctrl, ABS_GAINS, [None, B_DIST], [[1.0]], v_hat=[ABS_V_HAT], volume_samples=500)
     zs = torch.tensor(reg.zeta_star, dtype=F64)
-    eps = torch.cat([torch.zeros(1, 2, dtype=F64), 0.3 * torch.randn(15, 2, generator=gen, dtype=F64)])
-    x = phi_inverse(ctrl, zs + eps)
+    x = phi_inverse(ctrl, zs + offsets)
     sim = ip.simulate_pairs(
         plant,
         ctrl,
         x,
         x.clone(),
-        torch.tensor([0.5], dtype=F64),
+        torch.tensor([ABS_V_HAT], dtype=F64),
         t_final=12.0,
         dt=0.05,
         progress=False,
         reference=zs,
         reference_bound=lambda t, e0: reg.bound(e0, [t])[0],
     )
+    return reg, sim
+
+
+@pytest.mark.parametrize("kind", ["constant", "state"])
+def test_absolute_bound_holds_with_disturbance_at_most_w(kind, gen):
+    b = B_DIST
+
+    def dist(nu):
+        if kind == "constant":
+            return torch.full_like(nu[..., :1], b)
+        return b * torch.tanh(3.0 * nu[..., 1:2] - 2.0 * nu[..., :1])  # |e| <= b, state dependent
+
+    eps = torch.cat([torch.zeros(1, 2, dtype=F64), 0.3 * torch.randn(15, 2, generator=gen, dtype=F64)])
+    reg, sim = _tracked_from_zeta_star(dist, eps)
+    assert reg.W == pytest.approx(b) and reg.k_a == pytest.approx(1.0)
     assert int((sim.reference_exceed_step >= 0).sum()) == 0
     if kind == "constant":
         # the bound is not vacuous: from zeta* the distance approaches its limit within a factor
@@ -239,23 +249,9 @@ def test_absolute_bound_holds_with_disturbance_at_most_w(kind, gen):
 
 
 def test_absolute_bound_is_exceeded_with_a_larger_disturbance():
-    gains = [1.0, 1.0]
-    b = 0.2
-    plant, ctrl = _disturbed(2, gains, lambda nu: torch.full_like(nu[..., :1], 2.0 * b))  # sqrt(2) needed
-    reg = certified_region(ctrl, gains, [None, b], [[1.0]], v_hat=[0.5], volume_samples=500)
-    zs = torch.tensor(reg.zeta_star, dtype=F64)
-    x = phi_inverse(ctrl, zs.unsqueeze(0))
-    sim = ip.simulate_pairs(
-        plant,
-        ctrl,
-        x,
-        x.clone(),
-        torch.tensor([0.5], dtype=F64),
-        t_final=12.0,
-        dt=0.05,
-        progress=False,
-        reference=zs,
-        reference_bound=lambda t, e0: reg.bound(e0, [t])[0],
+    # the error is 2 b_2 while the region assumes b_2: the bound needs sqrt(2) more
+    _, sim = _tracked_from_zeta_star(
+        lambda nu: torch.full_like(nu[..., :1], 2.0 * B_DIST), torch.zeros(1, 2, dtype=F64)
     )
     assert bool((sim.reference_exceed_step >= 0).all())
     assert float(sim.reference_max_ratio.max()) > 1.3

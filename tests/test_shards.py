@@ -4,12 +4,14 @@ The workers rebuild the controller from the run's stage records (no refit). With
 shards are whole chunks and the gathered results are bitwise those of the unsharded run; without it, statuses,
 exit steps and violation counts are identical and the closeness agrees to 1e-12 relative (in fact bit for bit:
 the GP means' GEMMs are fixed-shape tiles, ``isps_torch.gp.posterior.CPU_GEMM_TILE``, so a row's value does not
-depend on the batch size or the thread count). A killed shard fails the run. The Ray backend is in
-``test_sweep_ray.py``.
+depend on the batch size or the thread count). A killed shard fails the run. A worker takes the parent's
+certified region from its task and never recomputes it (a reused run with another ``sim.v_hat``). The Ray
+backend is in ``test_sweep_ray.py``.
 """
 
 from __future__ import annotations
 
+import importlib
 import json
 
 import numpy as np
@@ -19,8 +21,12 @@ from sweep_helpers import CONFIG, TINY, comparable
 from isps_torch import cli
 from isps_torch.experiment import shards
 from isps_torch.experiment.config import load_config
+from isps_torch.experiment.reuse import simulate_run
 from isps_torch.experiment.run_folder import inspect_run
 from isps_torch.experiment.runner import run_experiment
+
+#: the certify stage's module (``isps_torch.experiment.stages.certify`` is also the name of its function)
+certify_stage = importlib.import_module("isps_torch.experiment.stages.certify")
 
 SMALL = [*TINY, "sim.pairs=12", "sim.t_final=0.3"]
 
@@ -95,6 +101,52 @@ def test_killed_shard_fails_the_run(tmp_path, monkeypatch):
     (run_dir,) = [p for p in (tmp_path / "k").iterdir() if p.is_dir()]
     info = inspect_run(run_dir)
     assert not info.complete and info.state == "failed" and "shard 1" in info.error
+
+
+def test_workers_use_the_parents_region_never_recompute_it(tmp_path, monkeypatch):
+    """A reused run with another ``sim.v_hat``: the parent recomputes the region once and sends it with every
+    shard; a worker only rebuilds the controller. The shards run in this process (a stand-in pool calling
+    :func:`shards.execute_shard`) with ``certified_region`` failing there: the gathered results are exactly
+    the unsharded reused run's."""
+    parent = _run(tmp_path / "parent")
+    reuse = ["sim.v_hat=[180.0]", "sim.chunk_size=4", "output.figures=false"]
+    alone = simulate_run(parent.run_dir, reuse, out_dir=tmp_path / "one", progress=False, log=lambda m: None)
+    assert alone.metrics["region"]["x_star"] != parent.metrics["region"]["x_star"]  # recomputed for 180
+
+    def recomputed(*args, **kwargs):
+        raise AssertionError("a shard worker recomputed the certified region")
+
+    sent = []
+
+    class InProcessPool:
+        def run(self, tasks, on_start, on_done):
+            with pytest.MonkeyPatch.context() as mp:  # only while the shards run: the parent's is legitimate
+                mp.setattr(certify_stage, "certified_region", recomputed)
+                for task in tasks:
+                    on_start(task, 0)
+                    sent.append(task["region"])
+                    on_done(task, shards.execute_shard(task))
+
+    monkeypatch.setattr(shards, "MAX_SHARD_PAIRS", 4)
+    monkeypatch.setattr(shards, "_LOADED", {})
+    monkeypatch.setattr(shards, "make_pool", lambda *args, **kwargs: InProcessPool())
+    sharded = simulate_run(
+        parent.run_dir,
+        [*reuse, "sim.workers=2"],
+        out_dir=tmp_path / "two",
+        progress=False,
+        log=lambda m: None,
+    )
+    assert sharded.simulation is None and len(sent) == 4  # the pairs in 4 shards of at most 4 (4 chunks)
+    region = alone.metrics["region"]
+    assert region["certified"], region["why_none"]
+    # every shard got the parent's region for the new input (not the one in the copied stages/certify.json)
+    assert [rec["x_star"] for rec in sent] == [region["x_star"]] * len(sent)
+    assert comparable(sharded.metrics) == comparable(alone.metrics)
+    a, b = _npz(alone.run_dir), _npz(sharded.run_dir)
+    assert a.keys() == b.keys()
+    for k in a:
+        assert np.array_equal(a[k], b[k], equal_nan=a[k].dtype.kind == "f"), k
 
 
 @pytest.mark.parametrize("name", ["manipulator_paper", "maglev_paper", "user_system_example"])

@@ -296,12 +296,28 @@ def stage_names() -> list[str]:
     return names
 
 
+def _private_base(name: str) -> bool:
+    """Whether the public class ``isps_torch.NAME`` gets methods from a private base of the package (e.g. the
+    GP models from ``_DriftGPBase``): its page then lists inherited members, which mkdocstrings hides by default
+    (not for every class: an ``nn.Module`` would list all of torch's)."""
+    import isps_torch
+
+    obj = getattr(isps_torch, name, None)
+    return isinstance(obj, type) and any(
+        b.__name__.startswith("_")
+        and b.__module__.startswith("isps_torch")
+        and any(not k.startswith("_") and callable(v) for k, v in vars(b).items())  # not a settings-only base
+        for b in obj.__mro__[1:]
+    )
+
+
 def api_reference() -> str:
     out = []
     for group, names in public_names():
         out.append(f"## {group[:1].upper() + group[1:]}\n")
         for name in names:
-            out.append(f"::: isps_torch.{name}\n    options:\n      heading_level: 3\n")
+            extra = "      inherited_members: true\n" if _private_base(name) else ""
+            out.append(f"::: isps_torch.{name}\n    options:\n      heading_level: 3\n{extra}")
     names = stage_names()
     if names:
         out.append("## Pipeline stages\n")

@@ -11,10 +11,15 @@ Run alone: ``python docs/scripts/fig_counterexample.py --out DIR`` (about a seco
 
 from __future__ import annotations
 
-import argparse
+import sys
 from pathlib import Path
 
 import numpy as np
+
+_HERE = str(Path(__file__).resolve().parent)
+if _HERE not in sys.path:  # _common.py beside this file, however it is loaded (the docs hook: by path)
+    sys.path.insert(0, _HERE)
+from _common import pyplot, run_script, save_figure  # noqa: E402
 
 #: the chain: xi1' = b1 xi2 (f_1 = 0, known), xi2' = f_2(xi) + u; gains give k_1 = k_2 = 1
 LAMBDA = (1.5, 3.5)
@@ -85,11 +90,7 @@ def compute() -> dict:
 
 
 def make(out_dir: Path) -> list[Path]:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = pyplot()
     c = compute()
     fig, axes = plt.subplots(1, 3, figsize=(13, 3.6), constrained_layout=True)
     k, a = 1.0, 1.0
@@ -114,15 +115,8 @@ def make(out_dir: Path) -> list[Path]:
         "the printed bound is exceeded, the corrected one holds",
         fontsize=10,
     )
-    Path(out_dir).mkdir(parents=True, exist_ok=True)
-    path = Path(out_dir) / "counterexample.png"
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return [path]
+    return save_figure(fig, out_dir, "counterexample.png")
 
 
 if __name__ == "__main__":
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--out", default=".")
-    for p in make(Path(ap.parse_args().out)):
-        print(p)
+    run_script(make, __doc__)

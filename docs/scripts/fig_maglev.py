@@ -16,10 +16,15 @@ Run alone: ``python docs/scripts/fig_maglev.py --out DIR``.
 
 from __future__ import annotations
 
-import argparse
+import sys
 from pathlib import Path
 
 import numpy as np
+
+_HERE = str(Path(__file__).resolve().parent)
+if _HERE not in sys.path:  # _common.py beside this file, however it is loaded (the docs hook: by path)
+    sys.path.insert(0, _HERE)
+from _common import pyplot, run_script, save_figure  # noqa: E402
 
 PAPER = (6.5, 9.71)
 MARGIN, LIPSCHITZ_MARGIN = 0.5, 0.05  # the defaults of auto_gains / controller.margin, controller.lipschitz
@@ -77,11 +82,7 @@ def compute() -> dict:
 
 
 def make(out_dir: Path) -> list[Path]:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = pyplot()
     c = compute()
     fig, axes = plt.subplots(1, 4, figsize=(17, 3.8), constrained_layout=True)
     for ax, key in zip(axes[:2], ("paper", "auto"), strict=True):
@@ -122,15 +123,8 @@ def make(out_dir: Path) -> list[Path]:
             title=f"{key} gains: pair status {status}",
         )
         ax.legend(fontsize=8)
-    Path(out_dir).mkdir(parents=True, exist_ok=True)
-    path = Path(out_dir) / "maglev_psi2.png"
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return [path]
+    return save_figure(fig, out_dir, "maglev_psi2.png")
 
 
 if __name__ == "__main__":
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--out", default=".")
-    for p in make(Path(ap.parse_args().out)):
-        print(p)
+    run_script(make, __doc__)

@@ -13,10 +13,15 @@ Run alone: ``python docs/scripts/fig_region.py --out DIR``.
 
 from __future__ import annotations
 
-import argparse
+import sys
 from pathlib import Path
 
 import numpy as np
+
+_HERE = str(Path(__file__).resolve().parent)
+if _HERE not in sys.path:  # _common.py beside this file, however it is loaded (the docs hook: by path)
+    sys.path.insert(0, _HERE)
+from _common import pyplot, run_script, save_figure  # noqa: E402
 
 LAMBDA = (1.5, 3.5)
 B2 = 0.2
@@ -90,11 +95,7 @@ def compute() -> dict:
 
 
 def make(out_dir: Path) -> list[Path]:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = pyplot()
     c = compute()
     reg = c["region"]
     phi_inv = np.linalg.inv(c["phi"])
@@ -132,15 +133,8 @@ def make(out_dir: Path) -> list[Path]:
         title=f"24 trajectories from the boundary of R: statuses {sorted(set(c['status']))}",
     )
     ax.legend(fontsize=8)
-    Path(out_dir).mkdir(parents=True, exist_ok=True)
-    path = Path(out_dir) / "region.png"
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return [path]
+    return save_figure(fig, out_dir, "region.png")
 
 
 if __name__ == "__main__":
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--out", default=".")
-    for p in make(Path(ap.parse_args().out)):
-        print(p)
+    run_script(make, __doc__)

@@ -8,9 +8,11 @@ bounds, the controller and the certificate were computed once:
    then cut into consecutive shards (:func:`shard_bounds`: at least ``N``, each at most
    :data:`MAX_SHARD_PAIRS` pairs, so that a worker's memory is bounded by the shard, not by the run);
 2. each worker rebuilds the plant and the controller from the run's persisted stage state
-   (``config.yaml``, ``model/gp_f<i>.pt``, ``stages/*.json`` through
-   :func:`~isps_torch.experiment.reuse.load_stages`: nothing is refitted or re-estimated), once per worker,
-   and integrates its shards with the same ``integrate_pairs``;
+   (``config.yaml``, ``model/gp_f<i>.pt``, ``stages/models.json`` and ``control.json`` through
+   :func:`~isps_torch.experiment.reuse.load_models` and
+   :func:`~isps_torch.experiment.stages.control.control_from_record`: nothing is refitted or re-estimated),
+   once per worker, and integrates its shards with the same ``integrate_pairs``; the certified region is the
+   parent's, sent with each shard (never rebuilt or recomputed in a worker);
 3. the parent streams the shards' results into preallocated arrays as they arrive (no list of every shard's
    trajectories), in pair order, into the :class:`~isps_torch.experiment.stages.results.PairOutcomes` the
    unsharded run would have made (``simulation`` is ``None``).
@@ -53,8 +55,8 @@ __all__ = ["MAX_SHARD_PAIRS", "ShardError", "execute_shard", "integrate_sharded"
 #: The most pairs in one shard (bounds a worker's memory: its closeness is ``(T, shard)`` float64).
 MAX_SHARD_PAIRS = 10_000
 SHARD_FAULT_ENV = "ISPS_TORCH_SHARD_FAULT"
-#: The stage records a worker needs to rebuild the controller.
-_RECORDS = ("models", "bounds", "control", "certify")
+#: The stage records a worker needs to rebuild the controller (the region comes with the task).
+_RECORDS = ("models", "control")
 _PER_PAIR = ("d0", "dv_inf", "status", "status_a", "status_b", "exit_step", "nonfinite_step")
 _REF = ("ref_distance", "ref_exceed_step", "ref_max_ratio")
 
@@ -118,9 +120,8 @@ def integrate_sharded(
     """Step (b) of the simulate stage over shards on ``workers`` workers, gathered in pair order.
 
     Args:
-        ctx: the run's context; its run folder must hold the stage records (``stages/models.json``,
-            ``bounds.json``, ``control.json``, ``certify.json``) and the models, from which every worker
-            rebuilds the controller.
+        ctx: the run's context; its run folder must hold the stage records ``stages/models.json`` and
+            ``control.json`` and the models, from which every worker rebuilds the controller.
         drawn: every pair of the run (step (a)); ``drawn.n_config`` leading pairs have their states recorded.
         workers: parallel workers (``sim.workers``); each pins ``cfg.threads`` (default 1) torch threads.
         backend: ``"local"`` processes or ``"ray"``. address: the Ray cluster (``None``: a local one).
@@ -263,18 +264,26 @@ _LOADED: dict[tuple[str, str], tuple[Any, Any]] = {}
 
 
 def _load(run_dir: str, device: str):
-    """The plant and the controller of ``run_dir``, rebuilt from its stage records once per worker process."""
+    """The plant and the controller of ``run_dir``, rebuilt from its stage records once per worker process.
+
+    Only the models and the control record are read: the certified region comes with the task (the parent's,
+    ``task["region"]``), so a worker never rebuilds or recomputes it (a reused run with another ``sim.v_hat``
+    would otherwise recompute it in every worker, as :func:`~isps_torch.experiment.reuse.load_stages` does).
+    """
     key = (run_dir, device)
     if key not in _LOADED:
-        from .reuse import load_config_of, load_stages
+        from .reuse import _read_json, load_config_of, load_models
         from .stages import build_system
+        from .stages.control import control_from_record
 
         _LOADED.clear()  # one run at a time: a long-lived worker never accumulates controllers
-        cfg = load_config_of(Path(run_dir))
+        folder = Path(run_dir)
+        cfg = load_config_of(folder)
         system = build_system(cfg)
         ctx = StageContext(cfg=cfg, system=system, log=lambda msg: None, progress=False)
-        stages = load_stages(ctx, Path(run_dir))
-        _LOADED[key] = (system, stages.control.controller.to(torch.device(device)))
+        rec = {name: _read_json(folder / STAGES_DIR / f"{name}.json") for name in _RECORDS}
+        control = control_from_record(ctx, load_models(ctx, folder, rec["models"]), rec["control"])
+        _LOADED[key] = (system, control.controller.to(torch.device(device)))
     return _LOADED[key]
 
 
