@@ -75,8 +75,6 @@ plugins:
             extensions:
               - docs/hooks/griffe_sphinx.py:SphinxToMarkdown
             docstring_style: google
-            # DriftGP and MultitaskDriftGP share their methods through a private base class
-            inherited_members: true
             # The codebase documents related arguments together ("x, x_prime: ...") and leaves some untyped
             # (duck-typed controllers, models); griffe would warn on both. Everything else still warns.
             docstring_options:
