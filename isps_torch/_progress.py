@@ -14,6 +14,7 @@ from __future__ import annotations
 import math
 import sys
 import time
+from collections.abc import Callable
 from typing import IO, Any
 
 #: A non-terminal bar prints a line each time the completed fraction crosses a multiple of this.
@@ -116,8 +117,56 @@ class LineProgress:
             self._emit()
 
 
+#: Where a worker process sends its bars' progress instead of printing it (:func:`set_sink`); ``None``: print.
+_SINK: Callable[[dict], None] | None = None
+#: A worker's bar reports at most this often (seconds), and at its end.
+SINK_INTERVAL_S = 0.5
+
+
+def set_sink(sink: Callable[[dict], None] | None) -> None:
+    """Send every progress bar's state to ``sink`` (``{"n", "total", "desc"}``) instead of printing it.
+
+    A sweep or shard worker process (:mod:`isps_torch.experiment._workers`) installs one that forwards the
+    state over its socket to the parent, which shows one bar for all workers (issue 13).
+    """
+    global _SINK
+    _SINK = sink
+
+
+def has_sink() -> bool:
+    """Whether this process's bars go to a sink (:func:`set_sink`)."""
+    return _SINK is not None
+
+
+class SinkProgress(LineProgress):
+    """A bar that hands its state to a sink (at most every :data:`SINK_INTERVAL_S` seconds, and at its end)
+    instead of printing it."""
+
+    def __init__(self, *args: Any, sink: Callable[[dict], None], **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        self.sink, self._sent = sink, -math.inf
+
+    def _send(self) -> None:
+        self._sent = time.perf_counter()
+        self.sink({"n": self.n, "total": self.total, "desc": self.desc})
+
+    def update(self, n: float = 1) -> None:
+        self.n += n
+        if not self.disable and time.perf_counter() - self._sent >= SINK_INTERVAL_S:
+            self._send()
+
+    def close(self) -> None:
+        if not self._closed:
+            self._closed = True
+            if not self.disable and self.n:
+                self._send()
+
+
 def progress_bar(*args: Any, file: IO[str] | None = None, **kwargs: Any):
-    """``tqdm.auto.tqdm(*args, **kwargs)`` on a terminal; a :class:`LineProgress` elsewhere."""
+    """``tqdm.auto.tqdm(*args, **kwargs)`` on a terminal; a :class:`LineProgress` elsewhere; in a worker with a
+    sink (:func:`set_sink`), a :class:`SinkProgress`."""
+    if _SINK is not None and file is None:
+        return SinkProgress(*args, sink=_SINK, **kwargs)
     stream = file if file is not None else sys.stderr
     if _is_terminal(stream):
         from tqdm.auto import tqdm

@@ -64,3 +64,27 @@ def test_simulation_progress_to_a_log_is_a_few_lines(capsys):
     err = capsys.readouterr().err
     lines = [line for line in err.splitlines() if "simulate pairs" in line]
     assert 1 <= len(lines) <= 11 and "\r" not in err, err
+
+
+def test_a_worker_sink_gets_throttled_state_and_the_end(monkeypatch):
+    """In a worker (``set_sink``) a bar prints nothing: it hands ``{n, total, desc}`` to the sink at most every
+    ``SINK_INTERVAL_S`` and once at its end."""
+    from isps_torch import _progress
+
+    got: list[dict] = []
+    monkeypatch.setattr(_progress, "SINK_INTERVAL_S", 3600.0)
+    _progress.set_sink(got.append)
+    try:
+        assert _progress.has_sink()
+        with progress_bar(total=50, desc="simulate pairs") as bar:
+            assert isinstance(bar, _progress.SinkProgress)
+            for _ in range(50):
+                bar.update(1)
+    finally:
+        _progress.set_sink(None)
+    assert not _progress.has_sink()
+    assert got == [
+        {"n": 1, "total": 50, "desc": "simulate pairs"},
+        {"n": 50, "total": 50, "desc": "simulate pairs"},
+    ]
+    assert isinstance(progress_bar(total=3), LineProgress)  # back to printing

@@ -94,6 +94,24 @@ def test_run_workers_flag_matches_unsharded_to_roundoff(tmp_path, capsys):
     assert np.nanmax(np.abs(ca - cb)) <= 1e-12 * scale  # every row of the GP means is batch independent
 
 
+def test_sharded_progress_moves_while_the_shards_run(tmp_path, capsys):
+    """One shard per worker: the parent's bar (a log: a line per tenth) moves with the workers' steps, not only
+    when a shard ends (the workers send their bars' state, ``isps_torch._progress.set_sink``)."""
+    cfg = load_config(
+        CONFIG, [*SMALL, "sim.pairs=6", "sim.t_final=2.0", f"output.dir={tmp_path}", "sim.workers=2"]
+    )
+    run_experiment(cfg, progress=True, log=lambda m: None, config_path=str(CONFIG))
+    err = capsys.readouterr().err
+    pct = [
+        int(line.split("%")[0].split()[-1])
+        for line in err.splitlines()
+        if line.startswith("pairs (2 workers)")
+    ]
+    assert pct and pct[-1] == 100, err
+    # 2 shards ending would print 2 lines; the workers' steps print one per tenth
+    assert len({p for p in pct if 0 < p < 100}) >= 4, err
+
+
 def test_killed_shard_fails_the_run(tmp_path, monkeypatch):
     monkeypatch.setenv(shards.SHARD_FAULT_ENV, "1:kill")
     with pytest.raises(shards.ShardError, match=r"shard 1 .*SIGKILL"):

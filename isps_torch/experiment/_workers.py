@@ -86,6 +86,9 @@ def worker_entry() -> None:  # pragma: no cover - runs in a child process
     with contextlib.suppress(RuntimeError):
         torch.set_num_interop_threads(1)
     conn.send({"ready": os.getpid()})
+    from .._progress import set_sink
+
+    set_sink(lambda state: conn.send({"progress": state}))  # the parent shows one bar for all workers
     while True:
         try:
             task = conn.recv()
@@ -160,7 +163,15 @@ class LocalPool:
             "killed": True,
         }
 
-    def run(self, tasks: Sequence[dict], on_start: Callable, on_done: Callable) -> None:
+    def run(
+        self,
+        tasks: Sequence[dict],
+        on_start: Callable,
+        on_done: Callable,
+        on_progress: Callable[[dict, dict], None] | None = None,
+    ) -> None:
+        """Run ``tasks`` on the workers: ``on_start(task, pid)``, then ``on_done(task, result)`` as each ends;
+        ``on_progress(task, {"n", "total", "desc"})`` as a worker's progress bar moves (when given)."""
         pending = deque(tasks)
         try:
             while pending or any(w.task is not None for w in self._pool):
@@ -193,7 +204,10 @@ class LocalPool:
                     try:
                         while w.conn.poll():
                             msg = w.conn.recv()
-                            if "ready" not in msg:
+                            if "progress" in msg:
+                                if on_progress is not None:
+                                    on_progress(w.task, msg["progress"])
+                            elif "ready" not in msg:
                                 result = msg
                                 break
                     except (EOFError, OSError):
@@ -276,7 +290,15 @@ class RayPool:
             ) from None
         self._started_here = True
 
-    def run(self, tasks: Sequence[dict], on_start: Callable, on_done: Callable) -> None:
+    def run(
+        self,
+        tasks: Sequence[dict],
+        on_start: Callable,
+        on_done: Callable,
+        on_progress: Callable[[dict, dict], None] | None = None,
+    ) -> None:
+        """As :meth:`LocalPool.run`; progress is per finished task (``on_progress`` is not called: a Ray task
+        has no channel back before it returns)."""
         ray = self.ray
         self._init()
         remote = ray.remote(_ray_execute).options(num_cpus=self.threads, max_retries=0)

@@ -191,6 +191,18 @@ def integrate_sharded(
 
         bar = tqdm(total=P, unit="pair", desc=f"pairs ({workers} workers)", leave=False)
 
+    shown = [0.0] * len(tasks)  # pairs of each shard shown as done on the bar (fractions while it runs)
+
+    def advance(task: dict, done: float) -> None:
+        k = task["index"]
+        if bar is not None and done > shown[k]:
+            bar.update(done - shown[k])
+            shown[k] = done
+
+    def on_progress(task: dict, state: dict) -> None:  # a local worker's bar over its shard's steps
+        if task is not None and state.get("total"):
+            advance(task, (task["stop"] - task["start"]) * min(1.0, state["n"] / state["total"]))
+
     def on_done(task: dict, result: dict) -> None:
         if result.get("status") != "complete":
             raise ShardError(
@@ -198,12 +210,11 @@ def integrate_sharded(
                 f"{result.get('error') or 'no result'}"
             )
         gather.add(task, result)
-        if bar is not None:
-            bar.update(task["stop"] - task["start"])
+        advance(task, float(task["stop"] - task["start"]))
 
     pool = make_pool(backend, workers, threads, address=address, log_dir=run_dir / "logs")
     try:
-        pool.run(tasks, lambda task, pid: None, on_done)
+        pool.run(tasks, lambda task, pid: None, on_done, on_progress)
     finally:
         if bar is not None:
             bar.close()
@@ -293,6 +304,7 @@ def execute_shard(task: Mapping[str, Any]) -> dict:
     Returns ``{"status": "complete", "arrays": {"t", "closeness", "d0", ..., "states"} (numpy), "steps",
     "wall_s"}``, or ``{"status": "failed", "error", "traceback"}``.
     """
+    from .._progress import has_sink
     from ..sim.pairs import PairSet
     from .config import SimConfig
     from .stages.simulate import integrate_pairs, v_hat_function
@@ -322,7 +334,15 @@ def execute_shard(task: Mapping[str, Any]) -> dict:
 
             region = CertifiedRegion.from_dict(task["region"], controller=controller)
         out = integrate_pairs(
-            sc, system, controller, pairs, v_fn, record=list(task["record"]), device=device, region=region
+            sc,
+            system,
+            controller,
+            pairs,
+            v_fn,
+            record=list(task["record"]),
+            device=device,
+            region=region,
+            progress=has_sink(),  # in a local worker: the parent's bar (isps_torch._progress.set_sink)
         )
         arrays = {k: getattr(out, k).numpy() for k in ("t", "closeness", "state_t", "states", *_PER_PAIR)}
         arrays.update({k: getattr(out, k).numpy() for k in _REF if getattr(out, k) is not None})
