@@ -7,8 +7,10 @@ Items, each measured side by side in this one process (the ratios are what to re
    equal (``sim.chunk_size`` = half the pairs for both, so the two shards are exactly the unsharded chunks:
    metrics.json and closeness.npz bitwise equal).
 2. **Local sweep**: 12 runs (3 seeds x 4 sample sizes, ``maglev_auto``, short horizon) on 2 local workers
-   against the same 12 runs one after another in this process (target: at most 0.6x), with every run's
-   metrics equal to the serial run's.
+   against two serial baselines (target: at most 0.6x): the same 12 runs one after another in this process
+   (imports warm: the most favourable baseline) and the same sweep on 1 local worker (the same command: one
+   worker's import, the sweep's figures and hparams). Every run's metrics equal the serial run's. Each sweep
+   leg's wall time is split into its start latency, its runs and its tail (figures, TensorBoard hparams).
 3. **Ray sweep**: the same sweep on a local Ray cluster (``ray.init(num_cpus=2)``): identical ``sweep.json``
    metrics (wall times aside) and its wall time.
 4. **Overheads**: a local worker's start (spawn to ready: importing the package), and the Ray backend's
@@ -18,7 +20,8 @@ Items, each measured side by side in this one process (the ratios are what to re
 Usage::
 
     python benchmarks/bench_sweep.py --quick                  # minutes: 1,000 pairs / 2 s, a 4-run sweep
-    python benchmarks/bench_sweep.py --json runs/bench_sweep.json   # the issue's sizes (about 10-15 minutes)
+    python benchmarks/bench_sweep.py --json benchmarks/results/bench_sweep.json   # the issue's sizes (~20 min)
+    python benchmarks/bench_sweep.py --items sweep --json benchmarks/results/bench_sweep_sweeps.json
 
 Item 3 is skipped (and said so) when Ray is not installed.
 """
@@ -28,6 +31,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import re
 import sys
 import tempfile
 import time
@@ -103,7 +107,32 @@ def _sweep_axes(quick: bool) -> list[str]:
     return ["seed=0,1", "data.samples=60,120"] if quick else ["seed=0,1,2", "data.samples=50,100,150,200"]
 
 
+def _timed_sweep(config, axes, base, out: Path, **kw):
+    """``run_sweep`` timed, with its start latency (sweep start to the first run's start) and tail (the last
+    run's end to the sweep's return: figures, TensorBoard hparams), from the runs' progress lines."""
+    from isps_torch.experiment.sweep import run_sweep
+
+    done: list[tuple[float, float]] = []  # (when the line came, the run's own wall time in it)
+    t0 = time.perf_counter()
+
+    def log(msg: str) -> None:
+        m = re.search(r" complete in ([0-9.]+) s", msg)
+        if m:
+            done.append((time.perf_counter() - t0, float(m.group(1))))
+
+    result = run_sweep(config, axes, overrides=base, out=out, log=log, **kw)
+    wall = time.perf_counter() - t0
+    return result, {
+        "wall_s": round(wall, 3),
+        "runs_s": round(sum(float(r.get("wall_s") or 0.0) for r in result.runs), 3),
+        "start_latency_s": round(min((t - w for t, w in done), default=0.0), 3),
+        "tail_s": round(wall - (done[-1][0] if done else wall), 3),
+    }
+
+
 def bench_sweeps(work: Path, quick: bool) -> dict:
+    """Item 2 (and 3): the 12-run sweep serially in this process, as a sweep on 1 local worker (the same
+    command: one worker's import, the sweep's outputs), on 2 local workers, and on Ray."""
     from isps_torch.experiment.config import load_config
     from isps_torch.experiment.runner import run_experiment
     from isps_torch.experiment.sweep import plan_sweep, run_sweep
@@ -112,16 +141,16 @@ def bench_sweeps(work: Path, quick: bool) -> dict:
     base = SWEEP_BASE_QUICK if quick else SWEEP_BASE
     axes = _sweep_axes(quick)
     plan = plan_sweep(config, axes, overrides=base)
-    # serial: the runs one after another in this process (what one does without the sweep)
+    # serial: the runs one after another in this process, imports warm (what one does without the sweep)
     t0 = time.perf_counter()
     serial = {}
     for run in plan.runs:
         cfg = load_config(config, [*base, *run.sets, f"output.dir={work / 'serial'}"])
         serial[run.sets] = run_experiment(cfg, progress=False, log=lambda m: None).metrics
     t_serial = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    local = run_sweep(config, axes, overrides=base, workers=2, out=work / "local", log=lambda m: None)
-    t_local = time.perf_counter() - t0
+    one, t_one = _timed_sweep(config, axes, base, work / "local1", workers=1)
+    local, t_two = _timed_sweep(config, axes, base, work / "local2", workers=2)
+    t_local = t_two["wall_s"]
 
     def same_as_serial(result) -> bool:
         for rec in result.runs:
@@ -136,9 +165,13 @@ def bench_sweeps(work: Path, quick: bool) -> dict:
         "runs": len(plan.runs),
         "axes": axes,
         "serial_s": round(t_serial, 3),
-        "local_2_workers_s": round(t_local, 3),
+        "local_1_worker": t_one,
+        "local_2_workers": t_two,
+        "local_1_worker_s": t_one["wall_s"],
+        "local_2_workers_s": t_local,
         "ratio_local": t_local / t_serial,
-        "local_equal_serial": same_as_serial(local),
+        "ratio_local_vs_1_worker": t_local / t_one["wall_s"],
+        "local_equal_serial": same_as_serial(local) and same_as_serial(one),
     }
     try:
         import ray
@@ -204,6 +237,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--quick", action="store_true", help="small sizes (minutes)")
     ap.add_argument("--json", default=None, help="write the results here (default: print only)")
     ap.add_argument("--workdir", default=None, help="where the runs go (default: a temporary folder)")
+    ap.add_argument(
+        "--items", nargs="+", choices=["shards", "sweep"], default=["shards", "sweep"], help="default: both"
+    )
     args = ap.parse_args(argv)
     import torch
 
@@ -211,14 +247,22 @@ def main(argv: list[str] | None = None) -> int:
     with tempfile.TemporaryDirectory() as tmp:
         work = Path(args.workdir or tmp)
         res = {"quick": args.quick, "local_worker_start_s": local_worker_start()}
-        res["shards"] = bench_shards(work / "shards", args.quick)
-        res["sweep"] = bench_sweeps(work / "sweeps", args.quick)
-    s, w = res["shards"], res["sweep"]
-    rows = [
-        ("sharded pairs", f"{s['pairs']} pairs, {s['t_final']} s", f"{s['simulation_s'][1]:.1f} s", f"{s['simulation_s'][2]:.1f} s",
-         f"{s['ratio_simulation']:.2f}x (wall {s['ratio_wall']:.2f}x)", "<= 0.6x", s["equal_numbers"]),
-        ("local sweep", f"{w['runs']} runs", f"{w['serial_s']:.1f} s", f"{w['local_2_workers_s']:.1f} s",
+        if "shards" in args.items:
+            res["shards"] = bench_shards(work / "shards", args.quick)
+        if "sweep" in args.items:
+            res["sweep"] = bench_sweeps(work / "sweeps", args.quick)
+    rows = []
+    if "shards" in res:
+        s = res["shards"]
+        rows.append(("sharded pairs", f"{s['pairs']} pairs, {s['t_final']} s", f"{s['simulation_s'][1]:.1f} s",
+                     f"{s['simulation_s'][2]:.1f} s", f"{s['ratio_simulation']:.2f}x (wall {s['ratio_wall']:.2f}x)",
+                     "<= 0.6x", s["equal_numbers"]))  # fmt: skip
+    w = res.get("sweep", {})
+    rows += [] if not w else [
+        ("local sweep", f"{w['runs']} runs, vs loop", f"{w['serial_s']:.1f} s", f"{w['local_2_workers_s']:.1f} s",
          f"{w['ratio_local']:.2f}x", "<= 0.6x", w["local_equal_serial"]),
+        ("local sweep", f"{w['runs']} runs, vs sweep", f"{w['local_1_worker_s']:.1f} s",
+         f"{w['local_2_workers_s']:.1f} s", f"{w['ratio_local_vs_1_worker']:.2f}x", "<= 0.6x", w["local_equal_serial"]),
     ]  # fmt: skip
     if "ray_sweep_s" in w:
         rows.append(("Ray sweep", f"{w['runs']} runs", f"{w['serial_s']:.1f} s", f"{w['ray_sweep_s']:.1f} s",
@@ -227,12 +271,19 @@ def main(argv: list[str] | None = None) -> int:
     for r in rows:
         print(f"{r[0]:<14} {r[1]:<22} {r[2]:>10} {r[3]:>10} {r[4]:>24} {r[5]:>13} {r[6]}")
     print(f"local worker start (import): {res['local_worker_start_s']:.2f} s")
+    for n, leg in (("1 worker", w.get("local_1_worker")), ("2 workers", w.get("local_2_workers"))):
+        if leg is None:
+            continue
+        print(
+            f"sweep on {n}: wall {leg['wall_s']:.1f} s = start {leg['start_latency_s']:.1f} s + runs "
+            f"(sum of run walls {leg['runs_s']:.1f} s) + tail {leg['tail_s']:.1f} s (figures, hparams)"
+        )
     if "ray_sweep_s" in w:
         print(
             f"Ray: init {w['ray_init_s']:.1f} s, task round trip {w['ray_task_roundtrip_s'] * 1e3:.1f} ms, "
             f"sweep overhead vs local {w['ray_overhead_per_run_s']:+.2f} s per run"
         )
-    else:
+    elif w:
         print(f"Ray: {w['ray']}")
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)

@@ -191,9 +191,9 @@ def integrate_sharded(
 
         bar = tqdm(total=P, unit="pair", desc=f"pairs ({workers} workers)", leave=False)
 
-    shown = [0.0] * len(tasks)  # pairs of each shard shown as done on the bar (fractions while it runs)
+    shown = [0] * len(tasks)  # pairs of each shard shown as done on the bar (whole pairs)
 
-    def advance(task: dict, done: float) -> None:
+    def advance(task: dict, done: int) -> None:
         k = task["index"]
         if bar is not None and done > shown[k]:
             bar.update(done - shown[k])
@@ -201,7 +201,7 @@ def integrate_sharded(
 
     def on_progress(task: dict, state: dict) -> None:  # a local worker's bar over its shard's steps
         if task is not None and state.get("total"):
-            advance(task, (task["stop"] - task["start"]) * min(1.0, state["n"] / state["total"]))
+            advance(task, int((task["stop"] - task["start"]) * min(1.0, state["n"] / state["total"])))
 
     def on_done(task: dict, result: dict) -> None:
         if result.get("status") != "complete":
@@ -210,7 +210,7 @@ def integrate_sharded(
                 f"{result.get('error') or 'no result'}"
             )
         gather.add(task, result)
-        advance(task, float(task["stop"] - task["start"]))
+        advance(task, task["stop"] - task["start"])
 
     pool = make_pool(backend, workers, threads, address=address, log_dir=run_dir / "logs")
     try:
