@@ -137,7 +137,7 @@ def test_workers_use_the_parents_region_never_recompute_it(tmp_path, monkeypatch
     sent = []
 
     class InProcessPool:
-        def run(self, tasks, on_start, on_done):
+        def run(self, tasks, on_start, on_done, on_progress=None):
             with pytest.MonkeyPatch.context() as mp:  # only while the shards run: the parent's is legitimate
                 mp.setattr(certify_stage, "certified_region", recomputed)
                 for task in tasks:
