@@ -75,6 +75,25 @@ def _region_line(r: dict) -> str:
     )
 
 
+def _certified_set_line(c: dict) -> str:
+    """One line for the tube-certified set: its volume, its coverage of the stay-set, its pair counts."""
+    vf = c["volume_fraction"]
+    line = f"certified set (tube): {c['certified']} of {c['states']} states, volume fraction [{vf[0]:.3g}, {vf[1]:.3g}]"
+    if c["reference_states"]:
+        cov = c["coverage"]
+        cov_s = "n/a" if cov is None else f"[{cov[0]:.3f}, {cov[1]:.3f}]"
+        line += (
+            f"; coverage of the stay-set ({c['stayed']} of {c['reference_states']}) {cov_s}, "
+            f"{c['certified_but_left']} certified but left X"
+        )
+    if c["pairs"]:
+        line += (
+            f"; {c['pairs']} certified pairs: {c['exits']} exits, {c['nonfinite']} non-finite, "
+            f"{c['absolute_violations']} tube- and {c['corrected_violations']} corrected-bound violations"
+        )
+    return line
+
+
 def _summary(metrics: dict, run_dir: Path) -> str:
     v = metrics["violations"]
     mc = metrics["mc_probability"]
@@ -104,6 +123,8 @@ def _summary(metrics: dict, run_dir: Path) -> str:
         lines.append(f"final closeness (max over ok pairs): {metrics['final_closeness_max']:.3e}")
     if metrics.get("region") is not None:
         lines.append(_region_line(metrics["region"]))
+    if metrics.get("certified_set") is not None:
+        lines.append(_certified_set_line(metrics["certified_set"]))
     lines.append(f"run folder: {run_dir}")
     return "\n".join(lines)
 

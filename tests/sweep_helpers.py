@@ -21,6 +21,8 @@ TINY = [
     "sim.pairs=4",
     "sim.t_final=0.2",
     "sim.save_every=5",
+    "certify.states=100",
+    "certify.reference_states=10",
     "output.figures=false",
 ]
 
@@ -31,8 +33,16 @@ AXES = ["seed=0,1", "data.samples=30,40"]
 VOLATILE = {"timings_s", "config_path"}
 
 
-def comparable(metrics: dict) -> dict:
-    return {k: v for k, v in metrics.items() if k not in VOLATILE}
+#: Wall times outside ``timings_s``: the certified set's (its ``metrics.json`` block names them, issue 23).
+CERTIFIED_SET_TIMES = ("seconds", "stay_seconds")
+
+
+def comparable(metrics: dict, volatile=VOLATILE) -> dict:
+    """``metrics`` without its wall-clock parts: the ``volatile`` keys and the certified set's times."""
+    out = {k: v for k, v in metrics.items() if k not in volatile}
+    if isinstance(out.get("certified_set"), dict):
+        out["certified_set"] = {k: v for k, v in out["certified_set"].items() if k not in CERTIFIED_SET_TIMES}
+    return out
 
 
 def read_metrics(run_dir: Path) -> dict:

@@ -62,6 +62,8 @@ SMALL = [
     "region.grid_evaluations=4096",
     "region.lipschitz_samples=256",
     "region.volume_samples=1000",
+    "certify.states=200",
+    "certify.reference_states=10",
     "output.figures=false",
     "output.tensorboard=false",
 ]

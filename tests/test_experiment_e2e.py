@@ -34,6 +34,8 @@ SMALL = [
     "controller.lipschitz.ascent_steps=3",
     "sim.pairs=12",
     "sim.save_every=1",  # closeness.npz then holds the full grid, which TensorBoard also gets (T <= 500)
+    "certify.states=300",  # the certified set by tubes, small: 300 states, 30 of them simulated
+    "certify.reference_states=30",
 ]
 
 #: Per case study: the horizon (<= 400 steps of the config's dt) and what else has to shrink.

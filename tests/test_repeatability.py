@@ -10,6 +10,7 @@ import json
 from pathlib import Path
 
 import numpy as np
+from sweep_helpers import comparable
 from test_experiment_e2e import SMALL, load_strict_json, printed_run_dir, run_cli
 
 REPO = Path(__file__).resolve().parents[1]
@@ -18,9 +19,8 @@ MAGLEV = [*SMALL, "sim.t_final=1.0", "sim.save_every=10"]
 
 
 def _without_timings(metrics: dict) -> dict:
-    m = dict(metrics)
-    m.pop("timings_s")
-    return m
+    assert "timings_s" in metrics
+    return comparable(metrics, volatile=("timings_s",))  # and the certified set's seconds
 
 
 def test_same_config_and_seed_same_results_and_a_new_folder(tmp_path):

@@ -91,7 +91,10 @@ def test_run_workers_flag_matches_unsharded_to_roundoff(tmp_path, capsys):
     ca, cb = a["closeness"], b["closeness"]
     assert np.array_equal(np.isnan(ca), np.isnan(cb))
     scale = np.nanmax(np.abs(ca))
-    assert np.nanmax(np.abs(ca - cb)) <= 1e-12 * scale  # every row of the GP means is batch independent
+    # Round-off only: with whole chunks the shards are bitwise equal (the test above); without them a row can
+    # sit at another memory offset of its batch, and on some CPUs (seen on AMD EPYC) a controller evaluation
+    # then differs by ~1e-10, which the closed loop carries to ~1e-10 of the closeness' scale
+    assert np.nanmax(np.abs(ca - cb)) <= 1e-8 * scale
 
 
 def test_sharded_progress_moves_while_the_shards_run(tmp_path, capsys):

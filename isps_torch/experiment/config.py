@@ -257,10 +257,14 @@ class SimConfig(_Strict):
     initial_states: list[list[list[float]]] = Field(default_factory=list)
     #: sampled pairs, split over ``families``
     pairs: Int = Field(100, ge=1)
-    #: how pairs are sampled: independent, near (x' = x + delta), input-perturbed, and in the region
-    families: list[Literal["uniform", "near", "input", "region", "region_near", "region_input"]] = Field(
-        default_factory=lambda: ["uniform", "near", "input"]
-    )
+    #: how pairs are sampled: independent, near (x' = x + delta), input-perturbed, in the ball region and in
+    #: the tube-certified set (both states certified)
+    families: list[
+        Literal[
+            "uniform", "near", "input", "region", "region_near", "region_input",
+            "certified", "certified_near", "certified_input",
+        ]
+    ] = Field(default_factory=lambda: ["uniform", "near", "input"])  # fmt: skip
     #: ``[low, high]`` of ``||delta||`` of near pairs (log-uniform)
     near_scale: list[float] = Field(default_factory=lambda: [1e-6, 1e-1])
     #: ``[low, high]`` of ``||Delta||`` of input-perturbed pairs (log-uniform)
@@ -319,6 +323,41 @@ class RegionConfig(_Strict):
     volume_confidence: float = Field(0.999, gt=0, lt=1)
 
 
+class CertifyConfig(_Strict):
+    """``certify``: the certified set by tubes (:class:`isps_torch.CertifiedSet`; Theory, "Certified set by
+    tubes"): every run certifies ``states`` uniform states of ``X`` and simulates the first
+    ``reference_states`` of them with the true plant (the config's horizon, step and input) as the empirical
+    stay-set it is compared with (``metrics.json["certified_set"]``, ``certified_set.npz``)."""
+
+    #: compute the certified set in the certify stage
+    enabled: bool = True
+    #: uniform states of X certified (seeded: the ``certify`` stream)
+    states: Int = Field(20_000, ge=1)
+    #: the first this many of them simulated with the true plant (the empirical stay-set); 0 for none
+    reference_states: Int = Field(2_000, ge=0)
+    #: certified pairs asked for where the certified set is empty: "error" (the run fails) or "skip"
+    missing: Literal["error", "skip"] = "error"
+    #: also the per-block comparison tube (tighter where W sits in one block); false: the norm tube alone
+    block_tube: bool = True
+    #: the largest adaptive step (none: 2 / lambda_min)
+    max_step: float | None = Field(None, gt=0)
+    #: dyadic step levels below max_step
+    levels: Int = Field(24, ge=1, le=60)
+    #: the step budget per state (a state undecided after it is not certified)
+    max_steps: Int = Field(1024, ge=1)
+    #: confidence of the Clopper-Pearson intervals (volume fraction, stay fraction, coverage)
+    confidence: float = Field(0.999, gt=0, lt=1)
+
+    @model_validator(mode="after")
+    def _reference(self):
+        if self.reference_states > self.states:
+            raise ValueError(
+                f"certify.reference_states = {self.reference_states} exceeds certify.states = {self.states} "
+                "(the reference states are the first of the certified states)"
+            )
+        return self
+
+
 class OutputConfig(_Strict):
     #: the run folder is ``<dir>/<name>``
     dir: str = "runs"
@@ -346,6 +385,7 @@ class ExperimentConfig(_Strict):
     bounds: BoundsConfig = Field(default_factory=BoundsConfig)
     sim: SimConfig
     region: RegionConfig = Field(default_factory=RegionConfig)
+    certify: CertifyConfig = Field(default_factory=CertifyConfig)
     output: OutputConfig = Field(default_factory=OutputConfig)
 
     @model_validator(mode="after")
@@ -353,6 +393,9 @@ class ExperimentConfig(_Strict):
         wanted = [f for f in self.sim.families if f.startswith("region")]
         if wanted and not self.region.enabled:
             raise ValueError(f"sim.families {wanted} sample the certified region: set region.enabled: true")
+        tubes = [f for f in self.sim.families if f.startswith("certified")]
+        if tubes and not self.certify.enabled:
+            raise ValueError(f"sim.families {tubes} sample the certified set: set certify.enabled: true")
         return self
 
     @model_validator(mode="after")

@@ -18,6 +18,7 @@ from ..sim import TrajectoryStatus
 from .stages.common import StageContext, json_float
 from .stages.results import StageResults
 from .stages.simulate import recorded_extra, region_mask, status_labels
+from .stages.tube import certified_set_detail, certified_set_summary
 
 
 def report(ctx: StageContext, stages: StageResults, *, config_path: str | None = None) -> dict:
@@ -122,7 +123,42 @@ def write_figures(ctx: StageContext, stages: StageResults, pairs: list[dict]) ->
         )
     )
     figures += region_figures(ctx, stages)
+    figures += certified_set_figures(ctx, stages)
     return figures
+
+
+def certified_set_figures(ctx: StageContext, stages: StageResults) -> list[Path]:
+    """``figures/certified_set.png`` (slices of ``X`` through ``x*``: stay-set, tube-certified set, ball) and
+    ``figures/tubes.png`` (certified reference trajectories in their tubes), when the set was computed."""
+    from ..viz.tube import plot_certified_slices, plot_tubes
+
+    r = stages.certify.certified_set
+    if r is None:
+        return []
+    names = state_names(ctx.system)
+    s = certified_set_summary(r, ctx.cfg.certify.confidence)
+    figures = [
+        plot_certified_slices(
+            r, ctx.run.path("figures/certified_set.png"), state_names=names,
+            title=f"{ctx.system.name}: {_coverage_title(s)}",
+        )
+    ]  # fmt: skip
+    if r.tube_index.numel():
+        figures.append(
+            plot_tubes(
+                r, ctx.run.path("figures/tubes.png"), state_names=names,
+                title=f"{ctx.system.name}: certified reference trajectories in their tubes",
+            )
+        )  # fmt: skip
+    return figures
+
+
+def _coverage_title(s: dict) -> str:
+    vf, cov = s["volume_fraction"], s["coverage"]
+    text = f"tube-certified {100 * (vf[0] + vf[1]) / 2:.1f} % of X"
+    if cov is not None:
+        text += f", coverage of the stay-set [{cov[0]:.3f}, {cov[1]:.3f}]"
+    return text
 
 
 def region_figures(ctx: StageContext, stages: StageResults) -> list[Path]:
@@ -208,6 +244,31 @@ def region_detail(stages: StageResults) -> dict | None:
     return {**region.to_dict(), "absolute_max_ratio": json_float(ratio)}
 
 
+#: ``metrics.json["certified_set"]``: exactly these keys (issue 23), the pair counts last.
+CERTIFIED_SET_KEYS = (
+    "method", "states", "certified", "volume_fraction", "reference_states", "stayed", "stay_fraction",
+    "coverage", "certified_but_left", "ball_volume_fraction", "terminal_time_median", "seconds", "stay_seconds",
+    "pairs", "exits", "nonfinite", "absolute_violations", "corrected_violations",
+)  # fmt: skip
+
+
+def certified_set_metrics(ctx: StageContext, stages: StageResults) -> dict:
+    """``metrics.json["certified_set"]`` (exactly :data:`CERTIFIED_SET_KEYS`) and ``["certified_set_detail"]``
+    (the set's constants, the reasons, the largest tube ratio over its pairs); nothing when the set is off."""
+    r = stages.certify.certified_set
+    if r is None:
+        return {}
+    summary = certified_set_summary(r, ctx.cfg.certify.confidence)
+    f = stages.simulation.falsification if stages.simulation is not None else None
+    counts = dict(f.certified or {}) if f is not None else {}
+    ratio = counts.pop("absolute_max_ratio", None)
+    for key in ("pairs", "exits", "nonfinite", "absolute_violations", "corrected_violations"):
+        counts.setdefault(key, 0)
+    merged = {**summary, **counts}
+    detail = {**certified_set_detail(r), "absolute_max_ratio": json_float(ratio)}
+    return {"certified_set": {k: merged[k] for k in CERTIFIED_SET_KEYS}, "certified_set_detail": detail}
+
+
 def envelope_mask(stages: StageResults) -> tuple[torch.Tensor, str]:
     """The sampled pairs the envelope shows: those that stayed in ``X``, else (none did) the finite ones."""
     f, n_cfg = stages.simulation.falsification, stages.simulation.drawn.n_config
@@ -243,6 +304,17 @@ def log_tensorboard(ctx: StageContext, stages: StageResults, figures: list[Path]
         log_region_tensorboard(
             tb, region_metrics(stages), out.state_t, dist, region if dist is not None else None
         )
+    r = stages.certify.certified_set
+    if r is not None:
+        m = certified_set_metrics(ctx, stages)["certified_set"]
+        for key in ("volume_fraction", "stay_fraction", "coverage", "ball_volume_fraction"):
+            if m[key] is not None:
+                tb.writer.add_scalar(f"certified_set/{key}_lower", m[key][0], global_step=0)
+                tb.writer.add_scalar(f"certified_set/{key}_upper", m[key][1], global_step=0)
+        for key in ("certified", "stayed", "certified_but_left", "seconds", "stay_seconds", "pairs", "exits",
+                    "nonfinite", "absolute_violations", "corrected_violations", "terminal_time_median"):  # fmt: skip
+            if m[key] is not None:
+                tb.writer.add_scalar(f"certified_set/{key}", m[key], global_step=0)
     for fig in figures:
         tb.log_figure(f"figures/{Path(fig).stem}", fig)
 
@@ -290,6 +362,7 @@ def assemble_metrics(
         "gp_fit": stages.models.fit_info,
         "region": region_metrics(stages),
         "region_detail": region_detail(stages),
+        **certified_set_metrics(ctx, stages),
         **({"data_design": stages.data.design} if getattr(stages.data, "design", None) is not None else {}),
         "seed": cfg.seed,
         "device": str(ctx.device),

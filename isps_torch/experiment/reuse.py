@@ -48,9 +48,10 @@ from .stages import (
     simulate,
 )
 from .stages.bounds import bounds_from_record
-from .stages.certify import certify_from_record
+from .stages.certify import certify, certify_from_record, region_inputs
 from .stages.common import STAGES_DIR, stderr_log
 from .stages.control import control_from_record
+from .stages.tube import CERTIFIED_SET_FILE
 
 #: The config sections a reused run may change.
 MUTABLE_SECTIONS = ("sim", "output")
@@ -136,7 +137,9 @@ def load_stages(ctx: StageContext, run_dir: Path) -> StageResults:
     models = load_models(ctx, run_dir, rec["models"])
     bounds: BoundsResult = bounds_from_record(rec["bounds"])
     control: ControlResult = control_from_record(ctx, models, rec["control"])
-    certified: CertifyResult = certify_from_record(ctx, bounds, control, rec["certify"])
+    certified: CertifyResult = certify_from_record(
+        ctx, bounds, control, rec["certify"], load_certified_set(run_dir)
+    )
     return StageResults(data=data, models=models, bounds=bounds, control=control, certify=certified)
 
 
@@ -147,6 +150,15 @@ def load_data(run_dir: Path) -> DataResult:
         return DataResult(dataset=None, arrays={})
     with np.load(path) as z:
         return DataResult(dataset=None, arrays={k: z[k] for k in z.files})
+
+
+def load_certified_set(run_dir: Path) -> dict | None:
+    """``certified_set.npz`` as arrays (``None`` when the run has none)."""
+    path = run_dir / CERTIFIED_SET_FILE
+    if not path.is_file():
+        return None
+    with np.load(path) as z:
+        return {k: z[k] for k in z.files}
 
 
 def load_models(ctx: StageContext, run_dir: Path, rec: dict) -> ModelsResult:
@@ -218,17 +230,34 @@ def simulate_run(
         with stage_context(cfg, parent.system, run, progress=progress, log=log) as ctx:
             ctx.timings.update({"load_parent": load_s, "gp_fit": 0.0})
             ctx = dataclasses.replace(ctx, started=ctx.started - load_s)
-            simulation = simulate(ctx, parent.stages.control, parent.stages.certify)
-            stages = dataclasses.replace(parent.stages, simulation=simulation)
+            certified = parent.stages.certify
+            why = certify_again(parent, cfg)
+            if why:  # the region and the certified set are those of the input asked for
+                log(f"certify: the stage runs again ({why})")
+                certified = certify(ctx, parent.stages.bounds, parent.stages.control)
+            simulation = simulate(ctx, parent.stages.control, certified)
+            stages = dataclasses.replace(parent.stages, certify=certified, simulation=simulation)
             metrics = report(ctx, stages, config_path=parent.metrics.get("config_path"))
         metrics["parent"] = link
         run.finalize(metrics)
     return result_of(run, metrics, stages)
 
 
+def certify_again(parent: LoadedRun, cfg: ExperimentConfig) -> str | None:
+    """Why a reused run must run the certify stage again (``None``: the parent's serves): its region and
+    certified set were computed for another input (``sim.v_hat``, the input deviation of its families), or
+    the new families need a certified set the parent did not build."""
+    if region_inputs(parent.config) != region_inputs(cfg):
+        return "sim.v_hat or the input deviation of the pairs changed"
+    cs = parent.stages.certify.certified_set
+    if cfg.certify.enabled and "certified_input" in cfg.sim.families and (cs is None or cs.input_set is None):
+        return "certified_input pairs need the certified set of their input deviation"
+    return None
+
+
 def _copy_parent_files(run: RunFolder, parent_dir: Path) -> None:
     """The parent's data, models and stage records, byte for byte: the new folder is a complete run too."""
-    names = ["dataset.npz", *(f"{STAGES_DIR}/{r}.json" for r in RECORDS)]
+    names = ["dataset.npz", CERTIFIED_SET_FILE, *(f"{STAGES_DIR}/{r}.json" for r in RECORDS)]
     names += [p.relative_to(parent_dir).as_posix() for p in sorted((parent_dir / "model").glob("*.pt"))]
     for rel in names:
         src = parent_dir / rel

@@ -58,7 +58,9 @@ SHARD_FAULT_ENV = "ISPS_TORCH_SHARD_FAULT"
 #: The stage records a worker needs to rebuild the controller (the region comes with the task).
 _RECORDS = ("models", "control")
 _PER_PAIR = ("d0", "dv_inf", "status", "status_a", "status_b", "exit_step", "nonfinite_step")
-_REF = ("ref_distance", "ref_exceed_step", "ref_max_ratio")
+_REF = (
+    "ref_distance", "ref_exceed_step", "ref_max_ratio", "tube_distance", "tube_exceed_step", "tube_max_ratio",
+)  # fmt: skip
 
 
 class ShardError(RuntimeError):
@@ -116,6 +118,8 @@ def integrate_sharded(
     backend: str = "local",
     address: str | None = None,
     region=None,
+    certified_set=None,
+    tube_key=None,
 ) -> PairOutcomes:
     """Step (b) of the simulate stage over shards on ``workers`` workers, gathered in pair order.
 
@@ -127,6 +131,8 @@ def integrate_sharded(
         backend: ``"local"`` processes or ``"ray"``. address: the Ray cluster (``None``: a local one).
         region: the certified region whose absolute bound the trajectories are tracked against (SPEC §13),
             sent to the workers as its record; ``None``: not tracked.
+        certified_set, tube_key: the tube-certified set whose tubes are tracked (sent as its record, rebuilt
+            cheaply by the workers) and the ``(P, 2)`` input deviation of each trajectory's tube.
 
     Returns:
         The :class:`PairOutcomes` of all pairs (``simulation`` is ``None``).
@@ -160,6 +166,7 @@ def integrate_sharded(
     extra_region, extra_other = recorded_extra(drawn)
     record = [*range(drawn.n_config), *extra_region, *extra_other]
     region_rec = region_record(region) if region is not None and region.certified else None
+    tube_rec = certified_set.to_dict() if certified_set is not None else None
     tasks = []
     for k, (a, b) in enumerate(bounds):
         sub = pairs.subset(slice(a, b))
@@ -178,6 +185,8 @@ def integrate_sharded(
                 "record": [local for _, local in mine],
                 "record_pos": [j for j, _ in mine],
                 "region": region_rec,
+                "certified_set": tube_rec,
+                "tube_key": None if tube_key is None else tube_key[a:b].numpy(),
                 "sim": sim_section,
                 "device": str(ctx.device),
                 "threads": threads,
@@ -333,6 +342,12 @@ def execute_shard(task: Mapping[str, Any]) -> dict:
             from ..region import CertifiedRegion
 
             region = CertifiedRegion.from_dict(task["region"], controller=controller)
+        cset = key = None
+        if task.get("certified_set") is not None:
+            from ..tube import CertifiedSet
+
+            cset = CertifiedSet.from_dict(task["certified_set"], controller)
+            key = torch.tensor(np.asarray(task["tube_key"]))
         out = integrate_pairs(
             sc,
             system,
@@ -342,6 +357,8 @@ def execute_shard(task: Mapping[str, Any]) -> dict:
             record=list(task["record"]),
             device=device,
             region=region,
+            certified_set=cset,
+            tube_key=key,
             progress=has_sink(),  # in a local worker: the parent's bar (isps_torch._progress.set_sink)
         )
         arrays = {k: getattr(out, k).numpy() for k in ("t", "closeness", "state_t", "states", *_PER_PAIR)}

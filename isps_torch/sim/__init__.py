@@ -1,6 +1,6 @@
 """Simulation: the batched RK4 integrator, closed-loop pairs, trajectory statuses."""
 
-from .closed_loop import PairSimulation, simulate_pairs
+from .closed_loop import PairSimulation, TubeReference, simulate_pairs
 from .pairs import PAIR_FAMILIES, PairSet, concat_pairs, config_pairs, place_in_box, sample_pairs
 from .rk4 import RK4, RK4Solution, TimeGridError, num_steps, odeint_rk4, rk4_step, save_indices
 from .status import TrajectoryStatus, count_statuses, status_labels
@@ -14,6 +14,7 @@ __all__ = [
     "rk4_step",
     "save_indices",
     "PairSimulation",
+    "TubeReference",
     "simulate_pairs",
     "PAIR_FAMILIES",
     "PairSet",

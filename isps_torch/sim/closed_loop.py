@@ -139,6 +139,11 @@ class PairSimulation:
     reference_exceed_step: Tensor | None = None
     #: ``(P, 2)``: ``max_t ||phi - zeta*|| / reference_bound`` over the steps before each trajectory was frozen.
     reference_max_ratio: Tensor | None = None
+    #: With ``tube`` (a :class:`TubeReference`): ``(T_s, P, 2)`` ``||phi(xi(t)) - zeta_bar(t)||`` on the
+    #: recorded-state grid, ``(P, 2)`` the first step above the tube's bound, ``(P, 2)`` the largest ratio.
+    tube_distance: Tensor | None = None
+    tube_exceed_step: Tensor | None = None
+    tube_max_ratio: Tensor | None = None
 
     @property
     def num_pairs(self) -> int:
@@ -267,6 +272,108 @@ def _check_controller(controller) -> None:
 
 
 # -------------------------------------------------------------------------------------------------- one chunk
+@dataclass(frozen=True)
+class TubeReference:
+    """A linear nominal ``ζ̄(t) = ζ* + e^{At}(φ(x_0) - ζ*)`` per trajectory, tracked along the simulation
+    against a bound on ``‖φ(x(t)) - ζ̄(t)‖`` (the tube of :class:`~isps_torch.tube.CertifiedSet`).
+
+    Attributes:
+        zeta_star: ``ζ*`` ``(d,)``.
+        A: ``(d, d)`` the linear ``ζ`` dynamics.
+        bound: ``bound(t, key) -> (N,)``: the bound at time ``t`` for trajectories with keys ``key`` ``(N,)``.
+        key: ``(P, 2)`` a value per trajectory passed to ``bound`` (e.g. the input deviation of its tube);
+            ``None``: zeros.
+    """
+
+    zeta_star: Tensor
+    A: Tensor
+    bound: Callable[[float, Tensor], Tensor]
+    key: Tensor | None = None
+
+
+class _Track:
+    """A distance of each trajectory of a chunk (``rows = 2m``) tracked against a bound at every step: the
+    first step above it (beyond a relative round-off ``rtol``), the largest ratio, and the distance on the
+    recorded grid."""
+
+    def __init__(self, rows: int, n_keep: int, device, rtol: float = 1e-9) -> None:
+        self.distance = torch.full((n_keep, rows), math.nan, dtype=torch.float64, device=device)
+        self.exceed = torch.full((rows,), -1, dtype=torch.int64, device=device)
+        self.ratio = torch.zeros(rows, dtype=torch.float64, device=device)
+        self.rtol = rtol
+
+    def measure(self, k: int, t: float, z: Tensor, rows: Tensor | None) -> tuple[Tensor, Tensor]:
+        raise NotImplementedError
+
+    def advance(self) -> None:
+        """Called after each step (a moving reference moves)."""
+
+    def update(self, k: int, t: float, z: Tensor, rows: Tensor | None, j: int | None) -> None:
+        dist, bound = self.measure(k, t, z, rows)
+        bound = torch.as_tensor(bound, dtype=torch.float64, device=dist.device)
+        over = dist > bound * (1 + self.rtol) + 1e-12
+        ratio = torch.where(bound > 0, dist / bound, torch.where(dist > 0, math.inf, 0.0))
+        ratio = torch.nan_to_num(ratio, nan=math.inf)
+        if rows is None:
+            self.exceed.copy_(torch.where((self.exceed < 0) & over, k, self.exceed))
+            torch.maximum(self.ratio, ratio, out=self.ratio)
+            if j is not None:
+                self.distance[j] = dist
+        else:
+            self.exceed[rows] = torch.where((self.exceed[rows] < 0) & over, k, self.exceed[rows])
+            self.ratio[rows] = torch.maximum(self.ratio[rows], ratio)
+            if j is not None:
+                self.distance[j, rows] = dist
+
+
+def _at(v: Tensor, rows: Tensor | None) -> Tensor:
+    return v if rows is None else v[rows]
+
+
+class _RegionTrack(_Track):
+    """``‖φ(x) - ζ*‖`` against ``bound(t, ‖φ(x_0) - ζ*‖)`` (a certified region's absolute bound)."""
+
+    def __init__(self, zeta_star: Tensor, bound, rows: int, n_keep: int, device) -> None:
+        super().__init__(rows, n_keep, device)
+        self.zeta_star, self.bound = zeta_star, bound
+        self.eps0 = torch.full((rows,), math.nan, dtype=torch.float64, device=device)
+
+    def measure(self, k, t, z, rows):
+        dist = torch.linalg.vector_norm((z - self.zeta_star).detach(), dim=-1).to(torch.float64)
+        if k == 0:
+            if rows is None:
+                self.eps0.copy_(dist)
+            else:
+                self.eps0[rows] = dist
+        return dist, self.bound(t, _at(self.eps0, rows))
+
+
+class _TubeTrack(_Track):
+    """``‖φ(x) - ζ̄(t)‖`` against ``tube.bound(t, key)``; ``ζ̄ - ζ*`` advances by ``e^{A dt}`` per step."""
+
+    def __init__(self, tube: TubeReference, key: Tensor, dt: float, rows: int, n_keep: int, device) -> None:
+        super().__init__(rows, n_keep, device)
+        self.zeta_star = tube.zeta_star.to(device=device, dtype=torch.float64)
+        self.step_t = torch.linalg.matrix_exp(tube.A.to(device=device, dtype=torch.float64) * dt).T
+        self.bound, self.key = tube.bound, key
+        self.nominal = torch.full(
+            (rows, self.zeta_star.numel()), math.nan, dtype=torch.float64, device=device
+        )
+
+    def measure(self, k, t, z, rows):
+        eps = z.detach().to(torch.float64) - self.zeta_star
+        if k == 0:
+            if rows is None:
+                self.nominal.copy_(eps)
+            else:
+                self.nominal[rows] = eps
+        dist = torch.linalg.vector_norm(eps - _at(self.nominal, rows), dim=-1)
+        return dist, self.bound(t, _at(self.key, rows))
+
+    def advance(self) -> None:
+        self.nominal = self.nominal @ self.step_t
+
+
 @dataclass
 class _ChunkResult:
     closeness: Tensor  # (T, m)
@@ -275,23 +382,17 @@ class _ChunkResult:
     dv_inf: Tensor  # (m,)
     states: Tensor  # (T_s, k, 2, d)
     last_state: Tensor  # (2m, d)
-    ref_states: Tensor | None = None  # (T_s, 2m)
-    ref_exceed: Tensor | None = None  # (2m,)
-    ref_ratio: Tensor | None = None  # (2m,)
+    tracks: dict[str, _Track]
 
 
-def _phi_distance(controller, x: Tensor, m: int, reference: Tensor | None = None):
-    """``||phi(x[p]) - phi(x[m + p])||`` for ``x`` ``(2m, d)`` (``a`` rows, then ``b`` rows); with a
-    ``reference`` ``zeta*`` also ``||phi(x) - zeta*||`` ``(2m,)`` (else ``None``)."""
+def _transform(controller, x: Tensor, m: int) -> tuple[Tensor, Tensor]:
+    """``(||phi(x[p]) - phi(x[m + p])||, phi(x))`` for ``x`` ``(2m, d)`` (``a`` rows, then ``b`` rows)."""
     z = controller.transform(x)
     if z.dim() != 2 or z.shape[0] != 2 * m:
         raise ValueError(
             f"controller.transform must map (N, d) to (N, d'); got {tuple(z.shape)} for N = {2 * m}"
         )
-    dist = torch.linalg.vector_norm((z[:m] - z[m:]).detach(), dim=-1).to(torch.float64)
-    if reference is None:
-        return dist, None
-    return dist, torch.linalg.vector_norm((z - reference).detach(), dim=-1).to(torch.float64)
+    return torch.linalg.vector_norm((z[:m] - z[m:]).detach(), dim=-1).to(torch.float64), z
 
 
 def _simulate_chunk(
@@ -309,9 +410,7 @@ def _simulate_chunk(
     stop_on_exit: bool,
     pbar,
     closeness: Tensor,
-    reference: Tensor | None = None,
-    reference_bound=None,
-    reference_rtol: float = 1e-9,
+    tracks: dict[str, _Track] | None = None,
 ) -> _ChunkResult:
     """``closeness``: the ``(steps + 1, m)`` view of the result it fills in place (NaN where never written);
     written directly so that ``P`` pairs never hold two ``(T, P)`` closeness arrays at once."""
@@ -344,48 +443,19 @@ def _simulate_chunk(
         exit_step[rows] = torch.where(exit_step[rows] < 0, step, exit_step[rows])
         frozen[rows] = True
 
-    if reference is not None:
-        ref_states = torch.full((len(keep), 2 * m), math.nan, dtype=torch.float64, device=device)
-        ref_exceed = torch.full((2 * m,), -1, dtype=torch.int64, device=device)
-        ref_ratio = torch.zeros(2 * m, dtype=torch.float64, device=device)
-        ref_eps0 = torch.full((2 * m,), math.nan, dtype=torch.float64, device=device)
-
-    def track(k: int, rows: Tensor | None, dist: Tensor) -> None:
-        """The reference distance of ``rows`` (``None``: all) at step ``k`` against ``reference_bound``."""
-        if k == 0:
-            if rows is None:
-                ref_eps0.copy_(dist)
-            else:
-                ref_eps0[rows] = dist
-        e0 = ref_eps0 if rows is None else ref_eps0[rows]
-        bound = torch.as_tensor(reference_bound(k * dt, e0), dtype=torch.float64, device=device)
-        over = dist > bound * (1 + reference_rtol) + 1e-12
-        ratio = torch.where(bound > 0, dist / bound, torch.where(dist > 0, math.inf, 0.0))
-        ratio = torch.nan_to_num(ratio, nan=math.inf)
-        if rows is None:
-            ref_exceed.copy_(torch.where((ref_exceed < 0) & over, k, ref_exceed))
-            torch.maximum(ref_ratio, ratio, out=ref_ratio)
-        else:
-            ref_exceed[rows] = torch.where((ref_exceed[rows] < 0) & over, k, ref_exceed[rows])
-            ref_ratio[rows] = torch.maximum(ref_ratio[rows], ratio)
-        j = keep.get(k)
-        if j is not None:
-            if rows is None:
-                ref_states[j] = dist
-            else:
-                ref_states[j, rows] = dist
+    tracks = tracks or {}
 
     def observe(k: int) -> None:
+        j = keep.get(k)
         if full:
-            closeness[k], ref = _phi_distance(controller, x, m, reference)
-            if ref is not None:
-                track(k, None, ref)
+            closeness[k], z = _transform(controller, x, m)
+            for tr in tracks.values():
+                tr.update(k, k * dt, z, None, j)
         elif pair_alive.numel():
             both = torch.cat([pair_alive, m + pair_alive])
-            closeness[k, pair_alive], ref = _phi_distance(controller, x[both], pair_alive.shape[0], reference)
-            if ref is not None:
-                track(k, both, ref)
-        j = keep.get(k)
+            closeness[k, pair_alive], z = _transform(controller, x[both], pair_alive.shape[0])
+            for tr in tracks.values():
+                tr.update(k, k * dt, z, both, j)
         if j is not None and rec_rows.numel():
             rec = x[rec_rows]
             states[j] = torch.where(frozen[rec_rows].unsqueeze(-1), torch.full_like(rec, math.nan), rec)
@@ -446,6 +516,8 @@ def _simulate_chunk(
                 # first exits of the rows still integrated, recorded on the device (no sync); frozen rows are
                 # non-finite and have their exit step already
                 exit_step.masked_fill_((exit_step < 0) & ~system.contains(x, atol=box_atol), k + 1)
+        for tr in tracks.values():
+            tr.advance()
         observe(k + 1)
         if pbar is not None:
             pbar.update(1)
@@ -459,10 +531,19 @@ def _simulate_chunk(
         dv_inf=inputs.dv_inf,
         states=states,
         last_state=x,
-        ref_states=ref_states if reference is not None else None,
-        ref_exceed=ref_exceed if reference is not None else None,
-        ref_ratio=ref_ratio if reference is not None else None,
+        tracks=tracks,
     )
+
+
+def _tracks(ref_vec, reference_bound, tube, tube_key, s: int, e: int, dt: float, n_keep: int, device):
+    """The trackers of chunk ``[s, e)`` (rows ``a`` then ``b``): the region's reference and the tube."""
+    m, out = e - s, {}
+    if ref_vec is not None:
+        out["reference"] = _RegionTrack(ref_vec, reference_bound, 2 * m, n_keep, device)
+    if tube is not None:
+        key = torch.cat([tube_key[s:e, 0], tube_key[s:e, 1]])
+        out["tube"] = _TubeTrack(tube, key, dt, 2 * m, n_keep, device)
+    return out
 
 
 # ---------------------------------------------------------------------------------------------------- public
@@ -491,6 +572,7 @@ def simulate_pairs(
     progress: bool = True,
     reference: Tensor | None = None,
     reference_bound: Callable[[float, Tensor], Tensor] | None = None,
+    tube: TubeReference | None = None,
 ) -> PairSimulation:
     """Simulate ``P`` trajectory pairs of the closed loop and their closeness (SPEC §9, the check of Thm 4.1).
 
@@ -533,6 +615,9 @@ def simulate_pairs(
             time ``t`` for trajectories whose initial ``||phi - zeta*||`` is ``eps0`` ``(N,)`` (e.g.
             :meth:`isps_torch.region.CertifiedRegion.bound`); its first exceedance (beyond a relative
             round-off of ``1e-9``) is :attr:`PairSimulation.reference_exceed_step`.
+        tube: optional :class:`TubeReference`: also track ``||phi(xi(t)) - zeta_bar(t)||`` of every trajectory
+            against its tube's bound (:attr:`PairSimulation.tube_exceed_step`; the tube certificate of
+            :mod:`isps_torch.tube`).
 
     Returns:
         A :class:`PairSimulation`.
@@ -588,16 +673,31 @@ def simulate_pairs(
     states = torch.full((len(save), K, 2, d), math.nan, dtype=x.dtype, device=device)
     last_state = torch.empty(P, 2, d, dtype=x.dtype, device=device)
 
-    ref_vec = ref_dist = ref_exceed = ref_ratio = None
+    ref_vec = None
     if reference is not None:
         if reference_bound is None or not callable(reference_bound):
             raise ValueError("reference needs reference_bound(t, eps0), the bound on ||phi - zeta*||")
         ref_vec = torch.as_tensor(reference, dtype=x.dtype, device=device).reshape(-1)
         if ref_vec.numel() != d:
             raise ValueError(f"reference (zeta*) must have d = {d} entries, got {ref_vec.numel()}")
-        ref_dist = torch.full((len(save), P, 2), math.nan, dtype=torch.float64, device=device)
-        ref_exceed = torch.full((P, 2), -1, dtype=torch.int64, device=device)
-        ref_ratio = torch.zeros(P, 2, dtype=torch.float64, device=device)
+    tube_key = None
+    if tube is not None:
+        if not isinstance(tube, TubeReference):
+            raise TypeError(f"tube must be a TubeReference, got {type(tube).__name__}")
+        if tuple(tube.zeta_star.shape) != (d,) or tuple(tube.A.shape) != (d, d):
+            raise ValueError(f"tube.zeta_star must be (d,) and tube.A (d, d) with d = {d}")
+        tube_key = torch.zeros(P, 2, dtype=torch.float64, device=device) if tube.key is None else tube.key
+        tube_key = torch.as_tensor(tube_key, dtype=torch.float64).to(device)
+        if tuple(tube_key.shape) != (P, 2):
+            raise ValueError(f"tube.key must have shape (P, 2) = ({P}, 2), got {tuple(tube_key.shape)}")
+    gathered: dict[str, dict[str, Tensor]] = {}
+    for name, wanted in (("reference", ref_vec is not None), ("tube", tube is not None)):
+        if wanted:
+            gathered[name] = {
+                "distance": torch.full((len(save), P, 2), math.nan, dtype=torch.float64, device=device),
+                "exceed": torch.full((P, 2), -1, dtype=torch.int64, device=device),
+                "ratio": torch.zeros(P, 2, dtype=torch.float64, device=device),
+            }
     starts = list(range(0, P, chunk_size))
     with tqdm(total=steps * len(starts), disable=not progress, desc="simulate pairs", leave=False) as pbar:
         for s in starts:
@@ -618,18 +718,18 @@ def simulate_pairs(
                 stop_on_exit=stop_on_exit,
                 pbar=pbar,
                 closeness=closeness[:, s:e],
-                reference=ref_vec,
-                reference_bound=reference_bound,
+                tracks=_tracks(ref_vec, reference_bound, tube, tube_key, s, e, dt, len(save), device),
             )
             m = e - s
             exit_step[:, s:e] = res.exit_step.reshape(2, m)
             nonfinite_step[:, s:e] = res.nonfinite_step.reshape(2, m)
             dv_inf[s:e] = res.dv_inf
             last_state[s:e] = res.last_state.reshape(2, m, d).transpose(0, 1)
-            if ref_vec is not None:
-                ref_dist[:, s:e] = res.ref_states.reshape(len(save), 2, m).transpose(1, 2)
-                ref_exceed[s:e] = res.ref_exceed.reshape(2, m).T
-                ref_ratio[s:e] = res.ref_ratio.reshape(2, m).T
+            for name, tr in res.tracks.items():
+                g = gathered[name]
+                g["distance"][:, s:e] = tr.distance.reshape(len(save), 2, m).transpose(1, 2)
+                g["exceed"][s:e] = tr.exceed.reshape(2, m).T
+                g["ratio"][s:e] = tr.ratio.reshape(2, m).T
             if local.numel():
                 states[:, torch.nonzero(in_chunk).flatten().to(device)] = res.states
 
@@ -674,10 +774,12 @@ def simulate_pairs(
         dt=float(dt),
         steps=steps,
         stop_on_exit=stop_on_exit,
-        reference_distance=ref_dist,
-        reference_exceed_step=ref_exceed,
-        reference_max_ratio=ref_ratio,
+        **{
+            f"{name}_{field}": gathered[name][key] if name in gathered else None
+            for name in ("reference", "tube")
+            for field, key in (("distance", "distance"), ("exceed_step", "exceed"), ("max_ratio", "ratio"))
+        },
     )
 
 
-__all__ = ["PairSimulation", "VHatLike", "simulate_pairs"]
+__all__ = ["PairSimulation", "TubeReference", "VHatLike", "simulate_pairs"]

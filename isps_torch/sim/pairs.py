@@ -28,6 +28,18 @@ Three more families sample the certified invariant region ``R = {x : ||phi(x) - 
 They are drawn after the families listed before them, from the same generator: adding a region family after
 the others never changes the others' draws. Asking for them without a certified region raises
 :class:`~isps_torch.region.RegionError` with the reason.
+
+Three more sample the tube-certified set (:class:`~isps_torch.tube.CertifiedSet`, given as
+``certified_set=``): states uniform in ``X`` kept when certified (rejection), so both states of every pair are
+certified, each with its own input:
+
+* ``"certified"``: ``x`` and ``x'`` independent in the certified set; ``v_hat' = v_hat``.
+* ``"certified_near"``: ``x' = x + delta`` as for ``"near"``; a pair whose ``x'`` is not certified is drawn
+  again (``x`` and ``delta``).
+* ``"certified_input"``: ``x' = x`` (or a certified near pair, ``input_state="near"``) certified for every
+  input within ``certified_input_set.input_deviation`` of ``v_hat`` (its own set), and
+  ``v_hat' = v_hat + Delta`` with ``||Delta||`` log-uniform over ``input_scale`` capped at
+  ``certified_input_deviation``.
 """
 
 from __future__ import annotations
@@ -52,11 +64,16 @@ PAIR_FAMILIES: tuple[str, ...] = (
     "region",
     "region_near",
     "region_input",
+    "certified",
+    "certified_near",
+    "certified_input",
 )
 #: The default sampled families (all of ``X``).
 SAMPLED_FAMILIES: tuple[str, ...] = ("uniform", "near", "input")
 #: The families sampled in the certified invariant region (SPEC §13); they need ``region=``.
 REGION_FAMILIES: tuple[str, ...] = ("region", "region_near", "region_input")
+#: The families sampled in the tube-certified set; they need ``certified_set=`` (and ``certified_input_set=``).
+CERTIFIED_FAMILIES: tuple[str, ...] = ("certified", "certified_near", "certified_input")
 
 
 @dataclass(frozen=True, eq=False)
@@ -263,6 +280,9 @@ def sample_pairs(
     device: torch.device | str | None = None,
     region=None,
     region_input_deviation: float | None = None,
+    certified_set=None,
+    certified_input_set=None,
+    certified_input_deviation: float | None = None,
 ) -> PairSet:
     """Sample ``count`` pairs in ``X``, split as evenly as possible across ``families`` (SPEC §9).
 
@@ -284,6 +304,12 @@ def sample_pairs(
             the region families, which map points of the ``zeta``-ball by ``phi^{-1}``).
         region_input_deviation: the largest ``||Delta||`` of ``"region_input"`` pairs (default and cap: the
             region's ``input_deviation``).
+        certified_set: a :class:`~isps_torch.tube.CertifiedSet` (for ``v_hat``): the ``"certified"`` and
+            ``"certified_near"`` families draw from it.
+        certified_input_set: the certified set of ``"certified_input"`` pairs: computed for an input deviation
+            at least ``certified_input_deviation``.
+        certified_input_deviation: the largest ``||Delta||`` of ``"certified_input"`` pairs (default and cap:
+            ``certified_input_set.input_deviation``).
 
     Returns:
         A :class:`PairSet` in float64 (the system's dtype).
@@ -292,11 +318,10 @@ def sample_pairs(
     families = tuple(families)
     if not families:
         raise ValueError(f"families must name at least one of {SAMPLED_FAMILIES}")
-    bad = [f for f in families if f not in SAMPLED_FAMILIES + REGION_FAMILIES]
+    known = SAMPLED_FAMILIES + REGION_FAMILIES + CERTIFIED_FAMILIES
+    bad = [f for f in families if f not in known]
     if bad:
-        raise ValueError(
-            f"unknown pair families {bad}; expected a subset of {SAMPLED_FAMILIES + REGION_FAMILIES}"
-        )
+        raise ValueError(f"unknown pair families {bad}; expected a subset of {known}")
     if len(set(families)) != len(families):
         raise ValueError(f"families must not repeat a name, got {families}")
     near_scale = _check_scale(near_scale, "near_scale")
@@ -314,10 +339,27 @@ def sample_pairs(
     wanted = [f for f in families if f in REGION_FAMILIES]
     if wanted:
         _check_region(region, wanted, system, region_input_deviation)
+    tubes = [f for f in families if f in CERTIFIED_FAMILIES]
+    if tubes:
+        certified_input_deviation = _check_certified(
+            tubes, system, certified_set, certified_input_set, certified_input_deviation
+        )
 
     xs, xps, vs, vps, codes = [], [], [], [], []
     for name, m in zip(families, split_evenly(count, len(families)), strict=True):
         if m == 0:
+            continue
+        if name in CERTIFIED_FAMILIES:
+            cset = certified_input_set if name == "certified_input" else certified_set
+            x, xp, vm, vpm = _certified_block(
+                cset, name, m, v, generator, system, near_scale, input_scale, input_state,
+                certified_input_deviation,
+            )  # fmt: skip
+            xs.append(x)
+            xps.append(xp)
+            vs.append(vm)
+            vps.append(vpm)
+            codes.append(torch.full((m,), PAIR_FAMILIES.index(name), dtype=torch.int64))
             continue
         if name in REGION_FAMILIES:
             x, xp, vm, vpm = _region_block(
@@ -382,6 +424,77 @@ def _check_region(region, wanted, system: StrictFeedbackSystem, deviation: float
                 f"{region.input_deviation:.4g} (compute the region with input_deviation > 0, "
                 f"config region.input_deviation); asked for {dev:.4g}"
             )
+
+
+def _check_certified(tubes, system, cset, cset_input, deviation: float | None) -> float | None:
+    """Check the certified sets the ``tubes`` families need; returns the cap on ``||Delta||`` of
+    ``certified_input`` pairs."""
+    from ..tube import CertifiedSet
+
+    need = {"certified_set": cset} if set(tubes) & {"certified", "certified_near"} else {}
+    if "certified_input" in tubes:
+        need["certified_input_set"] = cset_input
+    for name, value in need.items():
+        if value is None:
+            raise ValueError(
+                f"pair families {tubes} sample the tube-certified set: pass {name}= (isps_torch.CertifiedSet)"
+            )
+        if not isinstance(value, CertifiedSet):
+            raise TypeError(f"{name} must be a CertifiedSet, got {type(value).__name__}")
+        if value.d != system.d:
+            raise ValueError(f"{name} has d = {value.d}, the system d = {system.d}")
+    if "certified_input" not in tubes:
+        return None
+    cap = cset_input.input_deviation
+    dev = cap if deviation is None else float(deviation)
+    if not (math.isfinite(dev) and 0 < dev <= cap * (1 + 1e-12)):
+        raise ValueError(
+            f"certified_input pairs need 0 < ||Delta|| <= the input deviation {cap:.4g} their certified set "
+            f"was computed for; asked for {dev:.4g}"
+        )
+    return dev
+
+
+def _certified_block(cset, name, m, v, generator, system, near_scale, input_scale, input_state, deviation):
+    """One block of ``m`` pairs of the tube-certified set: both states certified (rejection from ``X``)."""
+    dtype = v.dtype
+    vm = v.expand(m, -1).clone()
+    vpm = vm.clone()
+    near = name == "certified_near" or (name == "certified_input" and input_state == "near")
+    if name == "certified":
+        both = cset.sample(2 * m, generator).cpu().to(dtype)
+        x, xp = both[:m], both[m:]
+    elif near:
+        x, xp = _certified_near(cset, m, generator, system, near_scale)
+    else:
+        x = cset.sample(m, generator).cpu().to(dtype)
+        xp = x.clone()
+    if name == "certified_input":
+        lo, hi = min(input_scale[0], deviation), min(input_scale[1], deviation)
+        size = _log_uniform(m, (lo, hi), generator, dtype)
+        vpm = vm + size.unsqueeze(-1) * _directions(m, v.shape[0], generator, dtype)
+    return x, xp, vm, vpm
+
+
+def _certified_near(cset, m: int, generator, system, near_scale, rounds: int = 64) -> tuple[Tensor, Tensor]:
+    """``m`` near pairs with both states certified: ``x`` from the set, ``x' = x + delta`` as for ``"near"``,
+    the pairs whose ``x'`` is not certified drawn again (both states), at most ``rounds`` times."""
+    from ..tube import CertifiedSetError
+
+    xs, xps, got = [], [], 0
+    for _ in range(rounds):
+        k = m - got
+        x = cset.sample(k, generator).cpu().to(system.dtype)
+        xp = _near(system, x, near_scale, generator)
+        keep = cset.contains(xp).cpu()
+        xs.append(x[keep])
+        xps.append(xp[keep])
+        got += int(keep.sum())
+        if got == m:
+            return torch.cat(xs), torch.cat(xps)
+    raise CertifiedSetError(
+        f"certified_near: only {got} of {m} near pairs with both states certified after {rounds} rounds"
+    )
 
 
 def _in_ball(eps: Tensor, delta: Tensor, radius: float) -> Tensor:
@@ -532,6 +645,7 @@ def concat_pairs(pair_sets: Sequence[PairSet]) -> PairSet:
 
 
 __all__ = [
+    "CERTIFIED_FAMILIES",
     "PAIR_FAMILIES",
     "REGION_FAMILIES",
     "SAMPLED_FAMILIES",

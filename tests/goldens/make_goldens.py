@@ -39,6 +39,7 @@ COMMON = [
     "sim.pairs=16",
     "sim.families=[uniform,near,input]",
     "region.enabled=false",  # the region adds keys only; off here for time
+    "certify.enabled=false",  # so does the certified set
     "sim.save_every=4",
     "output.figures=false",
     "output.tensorboard=false",

@@ -18,6 +18,7 @@ from ...control.gains import GainCheck
 from ...region import CertifiedRegion, certified_region
 from .common import StageContext
 from .results import BoundsResult, CertifyResult, ControlResult
+from .tube import certified_set_from_record, certified_set_record, compute_certified_set
 
 
 def certify(ctx: StageContext, bounds: BoundsResult, control: ControlResult) -> CertifyResult:
@@ -26,7 +27,8 @@ def certify(ctx: StageContext, bounds: BoundsResult, control: ControlResult) -> 
         cert = certificate_of(bounds, control)
         ctx.log(certificate_line(cert, control.check))
         region = compute_region(ctx, bounds, control, cert)
-    result = CertifyResult(certificate=cert, region=region)
+    certified = compute_certified_set(ctx, bounds, control, region)
+    result = CertifyResult(certificate=cert, region=region, certified_set=certified)
     ctx.write_record("certify", certify_record(result))
     return result
 
@@ -47,8 +49,8 @@ def region_inputs(cfg) -> tuple[list[float], float, float]:
 
     ``v_hat_0`` is ``sim.v_hat`` (its ``constant``, the mean of a sinusoidal input); ``Delta`` the largest
     ``||v_hat(t) - v_hat_0||`` it must allow: ``||amplitude||`` of a time-varying input plus ``Delta_pairs``,
-    the largest ``||Delta||`` of ``region_input`` pairs (``region.input_deviation``; default 0.1 when
-    ``sim.families`` has ``region_input``, else 0).
+    the largest ``||Delta||`` of ``region_input`` and ``certified_input`` pairs (``region.input_deviation``;
+    default 0.1 when ``sim.families`` has one of them, else 0).
     """
     vc = cfg.sim.v_hat
     if isinstance(vc, list):
@@ -60,7 +62,7 @@ def region_inputs(cfg) -> tuple[list[float], float, float]:
             amp = math.sqrt(math.fsum(a * a for a in vc.amplitude))
     pairs_dev = cfg.region.input_deviation
     if pairs_dev is None:
-        pairs_dev = 0.1 if "region_input" in cfg.sim.families else 0.0
+        pairs_dev = 0.1 if {"region_input", "certified_input"} & set(cfg.sim.families) else 0.0
     return [float(v) for v in v0], float(amp + pairs_dev), float(pairs_dev)
 
 
@@ -154,14 +156,24 @@ def certificate_line(cert: Certificate, check: GainCheck) -> str:
 
 def certify_record(c: CertifyResult) -> dict:
     """``stages/certify.json``: the certificate (for a reader; ``load_run`` recomputes it) and the region."""
-    return {"certificate": c.certificate.to_dict(), "region": region_record(c.region)}
+    return {
+        "certificate": c.certificate.to_dict(),
+        "region": region_record(c.region),
+        "certified_set": certified_set_record(c.certified_set),
+    }
 
 
 def certify_from_record(
-    ctx: StageContext, bounds: BoundsResult, control: ControlResult, rec: dict
+    ctx: StageContext, bounds: BoundsResult, control: ControlResult, rec: dict, arrays=None
 ) -> CertifyResult:
-    """Rebuild the stage's result (``load_run``): the certificate recomputed, the region from its record."""
+    """Rebuild the stage's result (``load_run``): the certificate recomputed, the region from its record, the
+    certified set from its record and ``arrays`` (``certified_set.npz``)."""
     cert = certificate_of(bounds, control)
+    certified = None
+    if rec.get("certified_set") is not None and arrays is not None:
+        certified = certified_set_from_record(ctx, control, rec["certified_set"], arrays)
     return CertifyResult(
-        certificate=cert, region=region_from_record(ctx, bounds, control, cert, rec.get("region"))
+        certificate=cert,
+        region=region_from_record(ctx, bounds, control, cert, rec.get("region")),
+        certified_set=certified,
     )

@@ -25,7 +25,7 @@ from ..run_folder import RunFolder
 F64 = torch.float64
 
 #: Independent random streams, so that (e.g.) more fitting restarts never move the sampled pairs.
-STREAMS = {"data": 1, "gp": 2, "bounds": 3, "lipschitz": 4, "pairs": 5, "gains": 6}
+STREAMS = {"data": 1, "gp": 2, "bounds": 3, "lipschitz": 4, "pairs": 5, "gains": 6, "certify": 7}
 
 #: Folder of the run folder where the stages persist what later stages (and ``load_run``) need.
 STAGES_DIR = "stages"

@@ -109,19 +109,55 @@ class ControlResult:
 
 
 @dataclass(frozen=True)
+class CertifiedSetResult:
+    """The certified set by tubes of the certify stage (:mod:`isps_torch.tube`).
+
+    Attributes:
+        set: the :class:`~isps_torch.tube.CertifiedSet` of the run's input (its ``Δ``: the time variation of
+            ``sim.v_hat``); input_set: the set of ``certified_input`` pairs (``Δ`` of those pairs added), or
+            ``None`` when that family is not asked for.
+        certificate: the :class:`~isps_torch.tube.StateCertificate` of ``certify.states`` uniform states of
+            ``X`` (on the CPU).
+        stayed: ``(S,)`` bool: the reference states whose simulation with the true plant stayed in ``X``
+            (false beyond the first ``reference_states``).
+        reference_states: how many of the states were simulated; stay_seconds: the wall time of that.
+        ball: ``(S,)`` bool: the states in the ball region ``R_r``.
+        tube_t, tube_states, tube_index: ``(T_s,)``, ``(T_s, K, d)``, ``(K,)``: recorded trajectories of
+            ``K`` certified reference states (``figures/tubes.png``).
+
+    Files: ``certified_set.npz``, ``stages/certify.json["certified_set"]``. Rebuilt by ``load_run``.
+    """
+
+    set: Any
+    input_set: Any
+    certificate: Any
+    stayed: Tensor
+    reference_states: int
+    stay_seconds: float
+    ball: Tensor
+    tube_t: Tensor
+    tube_states: Tensor
+    tube_index: Tensor
+
+
+@dataclass(frozen=True)
 class CertifyResult:
-    """Certify (SPEC §8; §13 for the region).
+    """Certify (SPEC §8; §13 for the region; the certified set by tubes).
 
     Attributes:
         certificate: ``k``, ``c~``, both bounds (paper, corrected).
         region: the certified invariant region (SPEC §13), ``None`` until it is computed (slot filled in
             :func:`~isps_torch.experiment.stages.certify.certify` by ``compute_region``).
+        certified_set: the tube-certified set (:class:`CertifiedSetResult`), ``None`` when
+            ``certify.enabled`` is false.
 
-    Files: ``stages/certify.json`` (with a ``region`` entry). Rebuilt by ``load_run``.
+    Files: ``stages/certify.json`` (with ``region`` and ``certified_set`` entries), ``certified_set.npz``.
+    Rebuilt by ``load_run``.
     """
 
     certificate: Certificate
     region: object | None = None
+    certified_set: CertifiedSetResult | None = None
 
 
 @dataclass(frozen=True)
@@ -175,6 +211,10 @@ class PairOutcomes:
     ref_distance: Tensor | None = None
     ref_exceed_step: Tensor | None = None
     ref_max_ratio: Tensor | None = None
+    #: the same for the tube of the certified set: ``||phi - zeta_bar(t)||`` against its bound
+    tube_distance: Tensor | None = None
+    tube_exceed_step: Tensor | None = None
+    tube_max_ratio: Tensor | None = None
 
 
 @dataclass(frozen=True)
@@ -206,6 +246,8 @@ class Falsification:
     violations: Mapping[str, Any]
     families: tuple[str, ...]
     region: Mapping[str, Any] | None = None
+    #: the counts over the ``certified*`` pairs (:func:`~isps_torch.experiment.stages.simulate.certified_counts`)
+    certified: Mapping[str, Any] | None = None
 
 
 @dataclass(frozen=True)

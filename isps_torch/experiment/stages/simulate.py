@@ -22,8 +22,16 @@ from torch import Tensor
 from ...certificate import Certificate
 from ...region import RegionError
 from ...sim import TrajectoryStatus, simulate_pairs
-from ...sim.pairs import REGION_FAMILIES, PairSet, concat_pairs, config_pairs, sample_pairs
+from ...sim.pairs import (
+    CERTIFIED_FAMILIES,
+    REGION_FAMILIES,
+    PairSet,
+    concat_pairs,
+    config_pairs,
+    sample_pairs,
+)
 from ...sim.rk4 import save_indices
+from ...tube import CertifiedSetError
 from ..config import SimConfig
 from .certify import current_region, region_inputs
 from .common import F64, StageContext, stream_generator
@@ -41,6 +49,8 @@ def simulate(ctx: StageContext, control: ControlResult, certified: CertifyResult
     # Fitting, bounds and gains ran on the CPU; the hot loop runs on the configured device.
     controller = control.controller.to(ctx.device)
     sc = ctx.cfg.sim
+    key = tube_keys(drawn, certified)
+    cset = certified.certified_set.set if key is not None else None
     ctx.log(
         f"simulating {len(drawn.pairs)} pairs ({drawn.n_config} from the config), t_final = {sc.t_final}, "
         f"dt = {sc.dt}"
@@ -50,17 +60,21 @@ def simulate(ctx: StageContext, control: ControlResult, certified: CertifyResult
             from ..shards import integrate_sharded
 
             outcomes = integrate_sharded(
-                ctx, drawn, workers=sc.workers, backend=sc.backend, address=sc.address, region=region
-            )
+                ctx, drawn, workers=sc.workers, backend=sc.backend, address=sc.address, region=region,
+                certified_set=cset, tube_key=key,
+            )  # fmt: skip
         else:
             extra_region, extra_other = recorded_extra(drawn)
             record = [*range(drawn.n_config), *extra_region, *extra_other]
             outcomes = integrate_pairs(
                 sc, ctx.system, controller, drawn.pairs, drawn.v_hat,
                 record=record, device=ctx.device, progress=ctx.progress, region=region,
+                certified_set=cset, tube_key=key,
             )  # fmt: skip
     with ctx.timed("falsify"):
-        fals = falsify(ctx.cfg.sim, certified.certificate, drawn, outcomes, region=region)
+        fals = falsify(
+            ctx.cfg.sim, certified.certificate, drawn, outcomes, region=region, tubes=key is not None
+        )
         write_closeness(ctx, drawn, outcomes, fals)
     return SimulationResult(
         drawn=drawn, outcomes=outcomes, falsification=fals, region=region if recomputed else None
@@ -121,9 +135,13 @@ def draw_pairs(ctx: StageContext, certified: CertifyResult | None = None) -> Dra
             "region": region,
             "region_input_deviation": pairs_dev if "region_input" in wanted else None,
         }
+    families, certified_kw = _certified_families(ctx, certified, families)
     if not families:
         if explicit is None:
-            raise RegionError("no pairs left to simulate: every family of sim.families was a region family")
+            raise RegionError(
+                "no pairs left to simulate: every family of sim.families was a region or certified family "
+                "left out"
+            )
         v_fn, varying = v_hat_function(sc, ctx.device)
         return DrawnPairs(pairs=explicit, n_config=len(sc.initial_states), v_hat=v_fn, v_hat_varying=varying)
     sampled = sample_pairs(
@@ -135,10 +153,46 @@ def draw_pairs(ctx: StageContext, certified: CertifyResult | None = None) -> Dra
         near_scale=tuple(sc.near_scale),
         input_scale=tuple(sc.input_scale),
         **region_kw,
+        **certified_kw,
     )
     pairs: PairSet = concat_pairs([explicit, sampled]) if explicit is not None else sampled
     v_fn, varying = v_hat_function(sc, ctx.device)
     return DrawnPairs(pairs=pairs, n_config=len(sc.initial_states), v_hat=v_fn, v_hat_varying=varying)
+
+
+def _certified_families(ctx: StageContext, certified: CertifyResult | None, families: tuple[str, ...]):
+    """The families left to draw and ``sample_pairs``' certified-set arguments: the tube-certified set for
+    the ``certified*`` families (left out with a log line when it is empty and ``certify.missing: skip``)."""
+    wanted = [f for f in families if f in CERTIFIED_FAMILIES]
+    if not wanted:
+        return families, {}
+    cs = certified.certified_set if certified is not None else None
+    if cs is None:
+        raise CertifiedSetError(
+            f"sim.families {wanted} sample the certified set, which was not computed (certify.enabled: true)"
+        )
+    empty = not bool(cs.certificate.certified.any())
+    if empty and ctx.cfg.certify.missing == "skip":
+        why = f" ({cs.certificate.why_none})" if cs.certificate.why_none else ""
+        ctx.log(f"certified set: no certified state{why}: sim.families {wanted} left out (certify.missing)")
+        return tuple(f for f in families if f not in CERTIFIED_FAMILIES), {}
+    _, _, pairs_dev = region_inputs(ctx.cfg)
+    kw = {"certified_set": cs.set}
+    if "certified_input" in wanted:
+        kw.update(certified_input_set=cs.input_set, certified_input_deviation=pairs_dev)
+    return families, kw
+
+
+def tube_keys(drawn: DrawnPairs, certified: CertifyResult | None) -> Tensor | None:
+    """``(P, 2)``: the input deviation of each trajectory's tube (the input set's for ``certified_input``
+    pairs, the run's set's for the others); ``None`` without a certified set."""
+    cs = certified.certified_set if certified is not None else None
+    if cs is None:
+        return None
+    key = torch.full((len(drawn.pairs), 2), cs.set.input_deviation, dtype=F64)
+    if cs.input_set is not None:
+        key[drawn.pairs.family_mask("certified_input")] = cs.input_set.input_deviation
+    return key
 
 
 # ------------------------------------------------------------------------------------------ (b) integrate
@@ -153,6 +207,8 @@ def integrate_pairs(
     device: torch.device | str = "cpu",
     progress: bool = False,
     region=None,
+    certified_set=None,
+    tube_key: Tensor | None = None,
 ) -> PairOutcomes:
     """Integrate ``pairs`` in closed loop (RK4 on ``sim.dt``, ``sim.t_final``) into per-pair raw results.
 
@@ -166,6 +222,9 @@ def integrate_pairs(
         device: where to integrate. progress: a progress bar over the steps.
         region: a certified :class:`~isps_torch.region.CertifiedRegion`: also track ``||phi - zeta*||`` of every
             trajectory against its absolute bound (SPEC §13; ``PairOutcomes.ref_*``).
+        certified_set: a :class:`~isps_torch.tube.CertifiedSet`: also track ``||phi - zeta_bar(t)||`` of every
+            trajectory against its tube (``PairOutcomes.tube_*``), with ``tube_key`` ``(P, 2)`` the input
+            deviation of each trajectory's tube.
     """
     off_a, off_b = pairs.v_hat.to(device), pairs.v_hat_prime.to(device)
     rec = tuple(range(record)) if isinstance(record, int) else tuple(record)
@@ -183,15 +242,17 @@ def integrate_pairs(
         chunk_size=sc.chunk_size,
         progress=progress,
         **_reference(region, device),
+        tube=None if certified_set is None else certified_set.tube_reference(tube_key),
     )
     cpu = {k: getattr(sim, k).detach().cpu() for k in _OUTCOME_TENSORS}
     ref = {}
-    if sim.reference_distance is not None:
-        ref = {
-            "ref_distance": sim.reference_distance.detach().cpu().transpose(1, 2).contiguous(),
-            "ref_exceed_step": sim.reference_exceed_step.detach().cpu().T.contiguous(),
-            "ref_max_ratio": sim.reference_max_ratio.detach().cpu().T.contiguous(),
-        }
+    for name, prefix in (("reference", "ref"), ("tube", "tube")):
+        if getattr(sim, f"{name}_distance") is not None:
+            ref[f"{prefix}_distance"] = (
+                getattr(sim, f"{name}_distance").detach().cpu().transpose(1, 2).contiguous()
+            )
+            ref[f"{prefix}_exceed_step"] = getattr(sim, f"{name}_exceed_step").detach().cpu().T.contiguous()
+            ref[f"{prefix}_max_ratio"] = getattr(sim, f"{name}_max_ratio").detach().cpu().T.contiguous()
     return PairOutcomes(**cpu, steps=int(sim.steps), simulation=sim, **ref)
 
 
@@ -223,9 +284,10 @@ def gather_outcomes(parts: Sequence[PairOutcomes]) -> PairOutcomes:
     if any(p.steps != first.steps or not torch.equal(p.t, first.t) for p in parts):
         raise ValueError("shards must share the time grid (same sim.dt and sim.t_final)")
     cat = {k: torch.cat([getattr(p, k) for p in parts], dim=-1) for k in ("closeness", *_PER_PAIR)}
-    if all(p.ref_exceed_step is not None for p in parts):
-        for k in ("ref_distance", "ref_exceed_step", "ref_max_ratio"):
-            cat[k] = torch.cat([getattr(p, k) for p in parts], dim=-1)
+    for prefix in ("ref", "tube"):
+        if all(getattr(p, f"{prefix}_exceed_step") is not None for p in parts):
+            for k in (f"{prefix}_distance", f"{prefix}_exceed_step", f"{prefix}_max_ratio"):
+                cat[k] = torch.cat([getattr(p, k) for p in parts], dim=-1)
     states = torch.cat([p.states for p in parts], dim=1)
     return PairOutcomes(t=first.t, state_t=first.state_t, states=states, steps=first.steps, **cat)
 
@@ -241,7 +303,13 @@ def exceeds(closeness: Tensor, bound: Tensor, *, rtol: float = 1e-9, atol: float
 
 
 def falsify(
-    sc: SimConfig, cert: Certificate, drawn: DrawnPairs, out: PairOutcomes, *, region=None
+    sc: SimConfig,
+    cert: Certificate,
+    drawn: DrawnPairs,
+    out: PairOutcomes,
+    *,
+    region=None,
+    tubes: bool = False,
 ) -> Falsification:
     """Both bounds of the certificate along each pair, and the pairs whose closeness exceeds them; with a
     certified ``region``, the region pairs' counts (:func:`region_counts`)."""
@@ -275,11 +343,12 @@ def falsify(
     families = tuple(drawn.pairs.family_labels)
     violations["by_family"] = by_family(families, ok, finite, viol_paper, viol_corr)
     region_stats = region_counts(families, status, out, viol_corr) if region is not None else None
+    tube_stats = certified_counts(families, status, out, viol_corr) if tubes else None
     return Falsification(
         status=status, ok=ok, finite=finite, bound_paper=b_paper, bound_corrected=b_corr,
         exceeds_paper=viol_paper, exceeds_corrected=viol_corr, final=clos[-1],
         keep=save_indices(out.steps, sc.save_every), violations=violations, families=families,
-        region=region_stats,
+        region=region_stats, certified=tube_stats,
     )  # fmt: skip
 
 
@@ -314,6 +383,27 @@ def region_counts(families: Sequence[str], status: Tensor, out: PairOutcomes, vi
     ratio = None
     if out.ref_max_ratio is not None and bool(m.any()):
         ratio = float(out.ref_max_ratio[:, m].max())
+    return {
+        "pairs": int(m.sum()),
+        "exits": int(((out.exit_step >= 0) & m).sum()),
+        "nonfinite": int(((status == int(TrajectoryStatus.NON_FINITE)) & m).sum()),
+        "absolute_violations": absolute,
+        "corrected_violations": int((viol_corr & finite & m).sum()),
+        "absolute_max_ratio": ratio,
+    }
+
+
+def certified_counts(families: Sequence[str], status: Tensor, out: PairOutcomes, viol_corr: Tensor) -> dict:
+    """Falsification of the tube certificate over the pairs of the ``certified*`` families (each must be 0):
+    ``exits``, ``nonfinite``, ``absolute_violations`` (``||phi - zeta_bar(t)||`` above the tube's bound at
+    some step, either trajectory), ``corrected_violations``; ``absolute_max_ratio`` the largest ratio."""
+    m = torch.tensor([f in CERTIFIED_FAMILIES for f in families], dtype=torch.bool)
+    finite = status != int(TrajectoryStatus.NON_FINITE)
+    absolute = ratio = None
+    if out.tube_exceed_step is not None:
+        absolute = int(((out.tube_exceed_step >= 0).any(dim=0) & m).sum())
+        if bool(m.any()):
+            ratio = float(out.tube_max_ratio[:, m].max())
     return {
         "pairs": int(m.sum()),
         "exits": int(((out.exit_step >= 0) & m).sum()),
