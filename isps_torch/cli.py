@@ -3,8 +3,10 @@
 ``isps-torch simulate RUN_DIR [--set sim.KEY=V ...] [--out DIR]`` simulates new pairs with a finished run's
 models, controller and certificate (no refit) into a new run folder that records its parent.
 
-Exit status: 0 on success, 2 for a bad config or bad input (one clear message, no traceback), 1 when the run
-itself failed (the run folder is then marked failed and has no ``metrics.json``).
+Exit status: 0 on success, 2 for a bad config or bad input (one clear message, no traceback): a data file that
+fails its checks, or a run folder whose records are missing, damaged or edited (``simulate``, ``inspect``); 1
+when the run itself failed (the run folder is then marked failed and has no ``metrics.json``). ``inspect``
+exits 0 for a complete run, 1 for an incomplete or failed one, 2 for a damaged one.
 """
 
 from __future__ import annotations
@@ -59,39 +61,57 @@ def _build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _f(value, spec: str = ".6g") -> str:
+    """``format(value, spec)``, or ``n/a`` for a value that is missing or not a number (``null`` in
+    ``metrics.json``: an infinite or undefined value)."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        return "n/a"
+    return format(value, spec)
+
+
 def _region_line(r: dict) -> str:
     """One line for the certified invariant region (SPEC §13) and its falsification counts."""
-    if not r["certified"]:
-        return f"region: NONE ({r['why_none']})"
-    bound = "n/a" if r["r_X_bound"] is None else f"{r['r_X_bound']:.4g}"
-    vf = r["volume_fraction"]
+    if not r.get("certified"):
+        return f"region: NONE ({r.get('why_none')})"
+    vf = r.get("volume_fraction") or [None, None]
     counts = (
-        f"{r['pairs']} region pairs: {r['exits']} exits, {r['nonfinite']} non-finite, "
-        f"{r['absolute_violations']} absolute- and {r['corrected_violations']} corrected-bound violations"
+        f"{r.get('pairs')} region pairs: {r.get('exits')} exits, {r.get('nonfinite')} non-finite, "
+        f"{r.get('absolute_violations')} absolute- and {r.get('corrected_violations')} corrected-bound violations"
     )
     return (
-        f"region: radius = {r['radius']:.4g}, r_inf = {r['r_inf']:.4g}, r_X >= {bound} (sampled "
-        f"{r['r_X_sampled']:.4g}), volume fraction [{vf[0]:.3g}, {vf[1]:.3g}]; {counts}"
+        f"region: radius = {_f(r.get('radius'), '.4g')}, r_inf = {_f(r.get('r_inf'), '.4g')}, r_X >= "
+        f"{_f(r.get('r_X_bound'), '.4g')} (sampled {_f(r.get('r_X_sampled'), '.4g')}), volume fraction "
+        f"[{_f(vf[0], '.3g')}, {_f(vf[1], '.3g')}]; {counts}"
     )
 
 
-def _summary(metrics: dict, run_dir: Path) -> str:
+def _conditions(metrics: dict) -> str:
+    """``hold`` or ``FAIL``: the gain conditions of Theorem 4.1 and ``G`` invertible on ``X``."""
+    gain = metrics.get("input_gain") or {}
+    if gain and not gain.get("invertible", True):
+        return f"FAIL (G is singular in X: {gain.get('why')})"
+    return "hold" if metrics.get("gain_conditions_ok") else "FAIL"
+
+
+def _summary_lines(metrics: dict, run_dir: Path) -> list[str]:
     v = metrics["violations"]
     mc = metrics["mc_probability"]
+    gains = [round(g, 6) if isinstance(g, (int, float)) else g for g in metrics["gains"]]
     lines = [
         f"system: {metrics['system']} (h = {metrics['h']}, n = {metrics['n']}, model = {metrics['model']})",
-        f"gains: {[round(g, 6) for g in metrics['gains']]} — theorem's conditions "
-        f"{'hold' if metrics['gain_conditions_ok'] else 'FAIL'}",
+        f"gains: {gains} — theorem's conditions {_conditions(metrics)}",
     ]
     if metrics["certified"]:
+        singular = not (metrics.get("input_gain") or {}).get("invertible", True)
         lines.append(
-            f"certificate: k = {metrics['k']:.6g}, c_tilde = {metrics['c_tilde']:.6g}, "
-            f"c = {metrics['c_corrected']:.6g} (corrected), {metrics['c_paper']:.6g} (paper)"
+            f"certificate: k = {_f(metrics['k'])}, c_tilde = {_f(metrics['c_tilde'])}, "
+            f"c = {_f(metrics['c_corrected'])} (corrected), {_f(metrics['c_paper'])} (paper)"
+            + (" — it does not apply: G is singular in X" if singular else "")
         )
     else:
         lines.append("certificate: NONE (k <= 0): the bounds are infinite")
     lines.append(
-        f"probability: [{mc['lower']:.6g}, {mc['upper']:.6g}] at confidence {mc['confidence']} "
+        f"probability: [{_f(mc['lower'])}, {_f(mc['upper'])}] at confidence {mc['confidence']} "
         f"({mc['samples']} samples)"
     )
     lines.append(f"pairs: {metrics['pairs']}, status {metrics['status_counts']}")
@@ -101,11 +121,20 @@ def _summary(metrics: dict, run_dir: Path) -> str:
         f"{v['corrected_in_box']}"
     )
     if metrics.get("final_closeness_max") is not None:
-        lines.append(f"final closeness (max over ok pairs): {metrics['final_closeness_max']:.3e}")
+        lines.append(f"final closeness (max over ok pairs): {_f(metrics['final_closeness_max'], '.3e')}")
     if metrics.get("region") is not None:
         lines.append(_region_line(metrics["region"]))
-    lines.append(f"run folder: {run_dir}")
-    return "\n".join(lines)
+    return lines
+
+
+def _summary(metrics: dict, run_dir: Path) -> str:
+    """The lines printed after a finished run, ending with the run folder. It never raises: the run is
+    complete (``metrics.json`` written) before it is printed, and a value it cannot format is ``n/a``."""
+    try:
+        lines = _summary_lines(metrics, run_dir)
+    except Exception as exc:  # noqa: BLE001 - a summary must not fail a finished run
+        lines = [f"(summary not shown: {type(exc).__name__}: {exc}; metrics.json holds everything)"]
+    return "\n".join([*lines, f"run folder: {run_dir}"])
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -119,6 +148,8 @@ def main(argv: list[str] | None = None) -> int:
             print(f"isps-torch: error: {exc}", file=sys.stderr)
             return 2
         print(info.describe())
+        if info.state == "damaged":
+            return 2  # a record was edited or damaged: named above
         return 0 if info.complete else 1
     if args.command == "sweep":
         from .experiment.sweep import cli_sweep
@@ -149,7 +180,11 @@ def main(argv: list[str] | None = None) -> int:
         else:
             from .experiment._workers import shard_overrides
 
-            cfg = load_config(args.config, [*args.overrides, *shard_overrides(args)])
+            cfg = load_config(
+                args.config,
+                [*args.overrides, *shard_overrides(args)],
+                notes=lambda msg: print(f"isps-torch: note: {msg}", file=sys.stderr),
+            )
             from .experiment.runner import run_experiment
 
             result = run_experiment(cfg, progress=not args.no_progress, config_path=str(Path(args.config)))

@@ -53,6 +53,7 @@ from .bounds.monte_carlo import clopper_pearson
 from .control.backstepping import BacksteppingController
 from .control.gains import LipschitzLike, _lipschitz_table
 from .control.lipschitz import psi_jacobians
+from .systems.base import gain_min_singular
 
 F64 = torch.float64
 
@@ -715,17 +716,11 @@ def _grid_lower_bound(
 def _gain_min_singular(controller: BacksteppingController, x: Tensor) -> tuple[float, bool]:
     """``(min sigma_min(G(x)), sign change)`` over states ``x``: a sign change of ``det G`` over the connected
     set they sample proves that ``G`` is singular somewhere in it (intermediate values), which sampling
-    ``sigma_min`` alone could miss."""
-    g = controller.system.input_gain(x)
-    if g.dim() == x.dim() + 1:
-        s = torch.linalg.svdvals(g).amin(-1)
-        det = torch.linalg.det(g)
-    else:
-        s = g.abs()
-        det = g
+    ``sigma_min`` alone could miss (:func:`~isps_torch.systems.gain_min_singular`)."""
+    s, sign_change = gain_min_singular(controller.system, x)
     if not bool(torch.isfinite(s).all()):
         return math.nan, False
-    return float(s.min()), bool((det > 0).any() and (det < 0).any())
+    return float(s.min()), sign_change
 
 
 # ---------------------------------------------------------------------------------------------- main function

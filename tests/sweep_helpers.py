@@ -27,8 +27,10 @@ TINY = [
 #: Four runs: two seeds by two sample sizes.
 AXES = ["seed=0,1", "data.samples=30,40"]
 
-#: What differs between two runs of one config in different processes: wall times, and the path given.
-VOLATILE = {"timings_s", "config_path"}
+#: What differs between two runs of one config in different processes: wall times, the path given, and the
+#: SHA-256 of the records (each folder's own files: its config names its own output folder, and an npz holds
+#: write times).
+VOLATILE = {"timings_s", "config_path", "integrity"}
 
 
 def comparable(metrics: dict) -> dict:

@@ -247,8 +247,8 @@ def docs_workdir(tmp_path_factory):
 
     original = config_mod.load_config
 
-    def small_load_config(path, overrides=None):
-        return original(path, list(overrides or []) + small_overrides("run", [str(path)]))
+    def small_load_config(path, overrides=None, **kwargs):
+        return original(path, list(overrides or []) + small_overrides("run", [str(path)]), **kwargs)
 
     with pytest.MonkeyPatch.context() as mp:
         mp.chdir(tmp_path)

@@ -20,6 +20,7 @@ MAGLEV = [*SMALL, "sim.t_final=1.0", "sim.save_every=10"]
 def _without_timings(metrics: dict) -> dict:
     m = dict(metrics)
     m.pop("timings_s")
+    m.pop("integrity")  # the SHA-256 of the files: an npz holds its write time
     return m
 
 
@@ -27,7 +28,8 @@ def test_same_config_and_seed_same_results_and_a_new_folder(tmp_path):
     """Two runs of one config and seed into one output dir.
 
     ``metrics.json`` is identical except ``timings_s`` (wall-clock durations, the only part allowed to
-    differ: the dicts are compared with ``timings_s`` removed), and every array of ``closeness.npz`` and
+    differ: the dicts are compared with ``timings_s`` removed; and the SHA-256 of the files in ``integrity``,
+    since an ``.npz`` holds its write time — the arrays are compared below), and every array of ``closeness.npz`` and
     ``dataset.npz`` is identical. The second run gets a new folder (``<name>_2``) and leaves the first alone.
     """
     rc1, out1, err1 = run_cli(CONFIGS / "maglev_auto.yaml", tmp_path, *MAGLEV)

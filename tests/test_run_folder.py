@@ -176,7 +176,9 @@ def test_finalize_writes_metrics_last_and_marks_complete(tmp_path):
         assert not inspect_run(run.root).complete
         run.finalize({"k": 0.5, "c_paper": math.inf, "c_corrected": float("nan"), "pairs": np.int64(10)})
     metrics = json.loads((run.root / METRICS_FILE).read_text())
+    integrity = metrics.pop("integrity")  # the SHA-256 of the run's records, added by finalize
     assert metrics == {"k": 0.5, "c_paper": None, "c_corrected": None, "pairs": 10}
+    assert set(integrity["files"]) == {"closeness.npz"} and integrity["algorithm"] == "sha256"
     info = inspect_run(run.root)
     assert info.complete and info.state == "complete" and info.status_state == "complete"
     assert info.finished is not None and "complete" in info.describe()

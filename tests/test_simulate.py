@@ -31,8 +31,9 @@ _SPEC.loader.exec_module(goldens)
 CASE = "user_system_example"
 #: what the reusing run changes: more pairs, other families, another horizon and save grid
 NEW_SIM = ["sim.pairs=10", "sim.families=[near,input]", "sim.t_final=0.3", "sim.save_every=3"]
-#: what differs between a reused run and the full run of the same config (SPEC: timings and the parent link)
-VOLATILE = ("timings_s", "parent", "config_path")
+#: what differs between a reused run and the full run of the same config (SPEC: timings and the parent link;
+#: and the SHA-256 of each folder's own records)
+VOLATILE = ("timings_s", "parent", "config_path", "integrity")
 
 
 def _full_run(out_dir: Path, *extra: str):

@@ -15,11 +15,21 @@ from __future__ import annotations
 import copy
 import math
 import re
+import warnings
+from collections.abc import Callable
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
 import yaml
-from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, ValidationError, model_validator
+from pydantic import (
+    BaseModel,
+    BeforeValidator,
+    ConfigDict,
+    Field,
+    ValidationError,
+    field_validator,
+    model_validator,
+)
 
 
 class ConfigError(ValueError):
@@ -80,7 +90,8 @@ class SystemConfig(_Strict):
 
     #: a case study built in (SPEC §10): ``maglev`` or ``manipulator``
     kind: Literal["maglev", "manipulator"] | None = None
-    #: a user system: ``"path/to/file.py:function"`` returning a StrictFeedbackSystem (relative to the config)
+    #: a user system: ``"path/to/file.py:function"`` returning a StrictFeedbackSystem (relative to the config;
+    #: saved absolute). The file is Python code: it runs when the config is loaded, like a script
     factory: str | None = None
     #: parameters of ``kind`` (maglev: mass, gravity, resistance, alpha; manipulator: mass, length, gravity)
     params: dict[str, float] = Field(default_factory=dict)
@@ -122,7 +133,7 @@ class DataConfig(_Strict):
     samples: Int | None = Field(None, ge=1)  # default 200; for a file: every row
     #: ``rho_f``: the std of the measurement noise ``w`` (and the GP's fixed noise unless gp.learn_noise)
     noise_std: float = Field(0.01, ge=0)
-    #: the ``.npz``/``.csv`` file of ``source: file`` (relative to the config)
+    #: the ``.npz``/``.csv`` file of ``source: file`` (relative to the config; saved absolute)
     path: str | None = None
     #: the sampling time of ``source: trajectory`` (finite differences: an O(tau) bias)
     tau: float = Field(1e-3, gt=0)
@@ -176,13 +187,26 @@ class LipschitzConfig(_Strict):
 
 
 class ControllerConfig(_Strict):
-    #: ``[lambda_1..lambda_h]``, ``auto``, or a list with ``null`` where a gain is to be chosen (Theorem 4.1)
+    #: ``[lambda_1..lambda_h]`` (each > 0), ``auto``, or a list with ``null`` where a gain is to be chosen
+    #: (Theorem 4.1)
     gains: Literal["auto"] | list[float | None] = "auto"
     #: automatic gains: each ``lambda_i`` this far above its threshold (so every ``k_i`` is ``2 margin``)
     margin: float = Field(0.5, gt=0)
     lipschitz: LipschitzConfig = Field(default_factory=LipschitzConfig)
     #: how the controller differentiates psi along the nominal drift (all exact; "auto" picks the fastest)
     derivatives: Literal["auto", "taylor", "forward", "reverse"] = "auto"
+
+    @field_validator("gains")
+    @classmethod
+    def _positive_gains(cls, gains):
+        if isinstance(gains, list):
+            for i, g in enumerate(gains):
+                if g is not None and not g > 0:
+                    raise ValueError(
+                        f"gains[{i}] = {g}: every gain lambda_i must be > 0 (Theorem 4.1 needs lambda_1 > 1 and "
+                        "larger ones above; null lets the package choose it)"
+                    )
+        return gains
 
 
 class RhoBarConfig(_Strict):
@@ -479,8 +503,24 @@ def _reject_nonfinite(node: Any, path: str, source: str = "(dict)") -> None:
             _reject_nonfinite(v, f"{path}[{i}]", source)
 
 
-def load_config(path: str | Path, overrides: list[str] | None = None) -> ExperimentConfig:
-    """Read and validate a YAML config file; relative paths in it are taken relative to the file."""
+def load_config(
+    path: str | Path, overrides: list[str] | None = None, *, notes: Callable[[str], None] | None = None
+) -> ExperimentConfig:
+    """Read and validate a YAML config file; its input paths are resolved once and made absolute.
+
+    ``system.factory`` and ``data.path``, when relative, are taken relative to the config file first and to the
+    working directory second (:func:`resolve_input_path`), so that the saved config (``config.yaml`` of the run
+    folder) works from any working directory.
+
+    Args:
+        path: the YAML file.
+        overrides: ``--set`` overrides (``"key=value"``), applied before validation.
+        notes: called with a line when a relative input path names a file both beside the config and in the
+            working directory (the config's is used); default: a :class:`ConfigPathWarning`.
+
+    Returns:
+        The validated config.
+    """
     path = Path(path)
     if not path.is_file():
         raise ConfigError(f"config file {str(path)!r} does not exist")
@@ -489,21 +529,80 @@ def load_config(path: str | Path, overrides: list[str] | None = None) -> Experim
     except yaml.YAMLError as exc:
         raise ConfigError(f"config file {str(path)!r} is not valid YAML: {exc}") from None
     cfg = config_from_dict(data, source=repr(str(path)), overrides=overrides)
-    return _resolve_paths(cfg, path.parent)
+    return _resolve_paths(cfg, path.parent, notes=notes)
 
 
-def _resolve_paths(cfg: ExperimentConfig, base: Path) -> ExperimentConfig:
+class ConfigPathWarning(UserWarning):
+    """A relative input path names a file both beside the config and in the working directory."""
+
+
+def resolve_input_path(
+    raw: str, base: str | Path, key: str, *, notes: Callable[[str], None] | None = None
+) -> str:
+    """An input path of a config made absolute: relative to the config's folder ``base`` first, then to the
+    working directory (when only there); a file beside the config wins over one of the same name in the
+    working directory, and ``notes`` (or a :class:`ConfigPathWarning`) says so when both exist.
+
+    Args:
+        raw: the path as written (``~`` expanded).
+        base: the config file's folder.
+        key: the config key, for the note (``system.factory``, ``data.path``).
+        notes: where the note goes.
+
+    Returns:
+        The absolute path (symbolic links and ``..`` resolved); a path found nowhere is the config-relative
+        one, which the error that follows names.
+    """
+    p = Path(raw).expanduser()
+    if p.is_absolute():
+        return str(p.resolve())
+    beside = (Path(base) / p).resolve()
+    here = p.resolve()
+    if beside.exists():
+        if here.exists() and here != beside:
+            msg = (
+                f"{key}: {raw!r} names a file beside the config ({beside}) and one in the working directory "
+                f"({here}); using the config's"
+            )
+            if notes is not None:
+                notes(msg)
+            else:
+                warnings.warn(msg, ConfigPathWarning, stacklevel=3)
+        return str(beside)
+    if here.exists():
+        return str(here)
+    return str(beside)
+
+
+def _resolve_paths(
+    cfg: ExperimentConfig, base: Path, *, notes: Callable[[str], None] | None = None
+) -> ExperimentConfig:
     upd: dict[str, Any] = {}
     if cfg.system.factory is not None:
-        file_part, _, func = cfg.system.factory.rpartition(":")
-        p = Path(file_part).expanduser()
-        if not p.is_absolute() and not p.exists() and (base / p).exists():
-            upd["system"] = cfg.system.model_copy(update={"factory": f"{base / p}:{func}"})
+        file_part, sep, func = cfg.system.factory.rpartition(":")
+        if sep:
+            resolved = resolve_input_path(file_part, base, "system.factory", notes=notes)
+            if resolved != file_part:
+                upd["system"] = cfg.system.model_copy(update={"factory": f"{resolved}:{func}"})
     if cfg.data.path is not None:
-        p = Path(cfg.data.path).expanduser()
-        if not p.is_absolute() and not p.exists() and (base / p).exists():
-            upd["data"] = cfg.data.model_copy(update={"path": str(base / p)})
+        resolved = resolve_input_path(cfg.data.path, base, "data.path", notes=notes)
+        if resolved != cfg.data.path:
+            upd["data"] = cfg.data.model_copy(update={"path": resolved})
     return cfg.model_copy(update=upd) if upd else cfg
+
+
+def absolute_input_paths(cfg: ExperimentConfig) -> ExperimentConfig:
+    """``cfg`` with its relative input paths (``system.factory``, ``data.path``) made absolute against the
+    working directory, where a config made in Python (:func:`config_from_dict`) takes them from; what a run
+    saves in its ``config.yaml``, so that the folder works from any working directory.
+
+    Args:
+        cfg: the config.
+
+    Returns:
+        The config with absolute input paths (``cfg`` itself when they already are).
+    """
+    return _resolve_paths(cfg, Path.cwd())
 
 
 def config_to_dict(cfg: ExperimentConfig) -> dict:

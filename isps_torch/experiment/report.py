@@ -264,6 +264,8 @@ def assemble_metrics(
         "gains": list(c.gains),
         "gain_conditions_ok": bool(c.check.ok),
         "gain_conditions": c.check.to_dict()["conditions"],
+        "input_gain": c.input_gain.to_dict() if c.input_gain is not None else None,
+        "theorem_conditions_ok": bool(c.check.ok) and (c.input_gain is None or c.input_gain.invertible),
         "k": json_float(cert.k),
         "k_i": [json_float(k) for k in cert.k_i],
         "c_tilde": json_float(cert.c_tilde),

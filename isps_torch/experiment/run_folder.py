@@ -14,6 +14,12 @@ leaves only complete files under their final names, plus at most a temporary fil
 the process thought it was doing (``running``, ``complete``, ``failed``); :func:`inspect_run` combines both,
 and reports a ``running`` folder whose process is gone as ``incomplete (killed)``.
 
+Integrity (issue 20): :meth:`RunFolder.finalize` records in ``metrics.json["integrity"]`` the SHA-256 of every
+record of the run (the files :data:`INTEGRITY_FILES` names, and input files outside the folder such as the
+system's factory file); :func:`verify_integrity` and :func:`inspect_run` check them. This detects edited,
+truncated, missing or extra records — integrity, not authentication: whoever can edit a record can edit
+``metrics.json`` too.
+
 Example:
     >>> with RunFolder.create("runs", "maglev_paper") as run:  # doctest: +SKIP
     ...     run.write_yaml("config.yaml", config)
@@ -27,6 +33,9 @@ import contextlib
 import dataclasses
 import datetime as _dt
 import enum
+import fnmatch
+import glob
+import hashlib
 import io
 import json
 import math
@@ -47,9 +56,15 @@ __all__ = [
     "RunFolderError",
     "RunInfo",
     "inspect_run",
+    "running_process",
+    "integrity_record",
+    "verify_integrity",
+    "file_sha256",
     "to_strict_json",
     "METRICS_FILE",
     "STATUS_FILE",
+    "INTEGRITY_FILES",
+    "INTEGRITY_KEY",
 ]
 
 #: Name of the completion marker, written last.
@@ -57,6 +72,21 @@ METRICS_FILE = "metrics.json"
 #: Name of the process-status file, written at creation, on completion and on failure.
 STATUS_FILE = "run_status.json"
 _TMP_SUFFIX = ".tmp"
+#: The key of ``metrics.json`` that holds the SHA-256 of the run's records (:func:`integrity_record`).
+INTEGRITY_KEY = "integrity"
+#: The records of a finished run whose SHA-256 ``metrics.json`` holds: glob patterns relative to the run folder
+#: (a pattern that matches nothing records nothing). Everything a later process reads back belongs here
+#: (``load_run``, ``isps-torch simulate``, the shard workers); adding a file is one entry. Not here: the
+#: figures, the TensorBoard events and the logs (outputs for a person), and ``run_status.json`` (rewritten after
+#: ``metrics.json``).
+INTEGRITY_FILES = (
+    "config.yaml",
+    "dataset.npz",
+    "model/*.pt",
+    "stages/*.json",
+    "closeness.npz",
+    "certified_set.npz",
+)
 
 
 class RunFolderError(Exception):
@@ -219,6 +249,134 @@ def atomic_write(path: str | os.PathLike, writer: Callable[[IO[bytes]], None]) -
         raise
     _fsync_dir(path.parent)
     return path
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Integrity: SHA-256 of the records
+# ----------------------------------------------------------------------------------------------------------
+
+
+def file_sha256(path: str | os.PathLike) -> str:
+    """The SHA-256 of a file's bytes, as a hex string (read in 1 MiB blocks).
+
+    Args:
+        path: the file.
+
+    Returns:
+        64 hex digits.
+    """
+    digest = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def _integrity_files(root: Path, patterns: tuple[str, ...] = INTEGRITY_FILES) -> list[str]:
+    """The final-named files of ``root`` that ``patterns`` match, as sorted relative POSIX paths."""
+    found: set[str] = set()
+    for pattern in patterns:
+        for hit in glob.glob(pattern, root_dir=root):
+            if (root / hit).is_file() and not _is_temp_name(Path(hit).name):
+                found.add(Path(hit).as_posix())
+    return sorted(found)
+
+
+def integrity_record(
+    root: str | os.PathLike,
+    *,
+    inputs: Mapping[str, str | os.PathLike | tuple[str | os.PathLike, str]] | None = None,
+    patterns: tuple[str, ...] = INTEGRITY_FILES,
+) -> dict[str, Any]:
+    """The SHA-256 of a run's records: ``metrics.json["integrity"]`` (see :data:`INTEGRITY_FILES`).
+
+    Args:
+        root: the run folder.
+        inputs: files outside the folder that the run's records depend on, by config key (e.g.
+            ``{"system.factory": "/abs/user_system.py"}``); a value ``(path, sha256)`` gives the digest of the
+            bytes actually used (a factory's, hashed when it was imported).
+        patterns: the glob patterns of the records (default :data:`INTEGRITY_FILES`).
+
+    Returns:
+        ``{"algorithm": "sha256", "files": {relpath: hex}, "inputs": {key: {"path", "sha256"}}}``.
+    """
+    root = Path(root)
+    files = {rel: file_sha256(root / rel) for rel in _integrity_files(root, patterns)}
+    ins: dict[str, dict[str, str]] = {}
+    for key, value in (inputs or {}).items():
+        path, digest = value if isinstance(value, tuple) else (value, None)
+        path = Path(path)
+        ins[key] = {"path": os.fspath(path), "sha256": digest or file_sha256(path)}
+    return {"algorithm": "sha256", "files": files, "inputs": ins}
+
+
+def verify_integrity(
+    root: str | os.PathLike,
+    record: Mapping[str, Any] | None,
+    *,
+    files: tuple[str, ...] | None = None,
+    inputs: bool = True,
+    patterns: tuple[str, ...] = INTEGRITY_FILES,
+) -> list[str]:
+    """Check a run folder's records against their SHA-256 in ``record`` (``metrics.json["integrity"]``).
+
+    Args:
+        root: the run folder.
+        record: the integrity record (:func:`integrity_record`); ``None`` (a folder written before the hashes
+            existed) gives no problems: there is nothing to compare with.
+        files: check only these relative paths (or glob patterns), e.g. what a shard worker reads; default:
+            every recorded file, and every file :data:`INTEGRITY_FILES` matches that the record lacks.
+        inputs: also check the input files outside the folder (the factory).
+        patterns: the glob patterns of the records (default :data:`INTEGRITY_FILES`).
+
+    Returns:
+        One line per problem, each naming the file (empty: everything matches). A problem is a recorded file
+        that is missing or whose bytes differ, or a record file that the record does not list.
+    """
+    if record is None:
+        return []
+    root = Path(root)
+    recorded = record.get("files") if isinstance(record, Mapping) else None
+    if not isinstance(recorded, Mapping) or record.get("algorithm") != "sha256":
+        return [f"{METRICS_FILE}: its {INTEGRITY_KEY!r} entry is not a SHA-256 record (damaged or edited)"]
+    wanted = list(recorded)
+    if files is not None:
+        wanted = [rel for rel in recorded if any(fnmatch.fnmatch(rel, f) for f in files)]
+    problems = []
+    for rel in sorted(wanted):
+        path = root / rel
+        if Path(rel).is_absolute() or ".." in Path(rel).parts:
+            problems.append(
+                f"{METRICS_FILE}: {rel!r} in its {INTEGRITY_KEY} record is not a path in the folder"
+            )
+        elif not path.is_file():
+            problems.append(f"{rel}: missing (its SHA-256 is recorded in {METRICS_FILE})")
+        elif file_sha256(path) != recorded[rel]:
+            problems.append(
+                f"{rel}: does not match its SHA-256 in {METRICS_FILE} (edited or damaged since the run)"
+            )
+    if files is None:
+        for rel in _integrity_files(root, patterns):
+            if rel not in recorded:
+                problems.append(f"{rel}: not in the SHA-256 record of {METRICS_FILE} (added since the run)")
+    if inputs:
+        for key, entry in (record.get("inputs") or {}).items():
+            problems += _input_problems(key, entry)
+    return problems
+
+
+def _input_problems(key: str, entry: Any) -> list[str]:
+    if not isinstance(entry, Mapping) or not isinstance(entry.get("path"), str):
+        return [f"{METRICS_FILE}: the {INTEGRITY_KEY} entry of {key} is damaged"]
+    path = Path(entry["path"])
+    if not path.is_file():
+        return [f"{key} file {str(path)!r}: missing (its SHA-256 is recorded in {METRICS_FILE})"]
+    if file_sha256(path) != entry.get("sha256"):
+        return [
+            f"{key} file {str(path)!r}: does not match its SHA-256 in {METRICS_FILE} (changed since the run: "
+            "the run's models and certificate were made with the old one)"
+        ]
+    return []
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -433,11 +591,21 @@ class RunFolder:
         self._annotations.update(entries)
         self._write_status(self._state)
 
-    def finalize(self, metrics: Mapping[str, Any]) -> Path:
+    def finalize(
+        self,
+        metrics: Mapping[str, Any],
+        *,
+        inputs: Mapping[str, str | os.PathLike | tuple[str | os.PathLike, str]] | None = None,
+    ) -> Path:
         """Write ``metrics.json`` (strict JSON, atomically, **last**), then mark the run complete.
+
+        ``metrics.json`` gets the SHA-256 of the run's records (``metrics["integrity"]``:
+        :func:`integrity_record` of the folder as it is now); a ``dict`` passed in gets the same entry.
 
         Args:
             metrics: the run's metrics (SPEC §11 keys); NaN/±inf become ``null``.
+            inputs: files outside the folder the records depend on (``{"system.factory": path}`` or
+                ``(path, sha256)``), hashed into the record as well.
 
         Returns:
             The path of ``metrics.json``.
@@ -448,7 +616,10 @@ class RunFolder:
         """
         if self._state != "running":
             raise RunFolderError(f"run {self.root} is already {self._state}; finalize() must be called once")
-        out = self.write_json(METRICS_FILE, metrics)
+        record = integrity_record(self.root, inputs=inputs)
+        if isinstance(metrics, dict):
+            metrics[INTEGRITY_KEY] = record
+        out = self.write_json(METRICS_FILE, {**metrics, INTEGRITY_KEY: record})
         self._write_status("complete", finished=_now())
         return out
 
@@ -510,10 +681,12 @@ class RunInfo:
 
     Attributes:
         path: the run folder.
-        complete: ``metrics.json`` exists and parses — the only test of a complete run.
-        state: ``"complete"``, ``"failed"``, ``"running"`` (its process is alive), ``"incomplete (killed)"``
-            (``running`` but the process is gone), or ``"incomplete"`` (no or unreadable status, or a run
-            that stopped without finalizing).
+        complete: ``metrics.json`` exists and parses, and the records match their SHA-256 in it (where it
+            holds them) — the only test of a complete run.
+        state: ``"complete"``, ``"damaged"`` (``metrics.json`` is there but a record is missing, edited or
+            damaged: see ``problems``), ``"failed"``, ``"running"`` (its process is alive),
+            ``"incomplete (killed)"`` (``running`` but the process is gone), or ``"incomplete"`` (no or
+            unreadable status, or a run that stopped without finalizing).
         files: final-named files present, relative POSIX paths, sorted (temporary files excluded).
         temp_files: leftover temporary files (``.*.tmp``) from writes that never finished.
         pid: the process id recorded in ``run_status.json``, if any.
@@ -521,6 +694,9 @@ class RunInfo:
         finished: completion/failure time, if recorded.
         error: the recorded error text of a failed run (or why it is incomplete).
         status_state: the raw ``state`` field of ``run_status.json`` (``None`` if missing/unreadable).
+        problems: the integrity problems of a ``damaged`` folder, one line each naming the file.
+        verified: ``True`` when the records matched their SHA-256, ``False`` when one did not, ``None`` when
+            there was nothing to check (no ``metrics.json``, or one written before the hashes existed).
     """
 
     path: Path
@@ -533,6 +709,8 @@ class RunInfo:
     finished: str | None = None
     error: str | None = None
     status_state: str | None = None
+    problems: tuple[str, ...] = ()
+    verified: bool | None = None
 
     @property
     def incomplete(self) -> bool:
@@ -544,6 +722,16 @@ class RunInfo:
         parts = [f"{self.path}: {self.state}"]
         details = []
         if self.complete:
+            details.append(f"{len(self.files)} files")
+            if self.verified is None:
+                details.append("no SHA-256 record to check (written before isps_torch recorded them)")
+            else:
+                details.append(f"every record matches its SHA-256 in {METRICS_FILE}")
+        elif self.problems:
+            details.append(
+                f"{METRICS_FILE} is there, but {len(self.problems)} record(s) fail the integrity check: "
+                + "; ".join(self.problems)
+            )
             details.append(f"{len(self.files)} files")
         else:
             details.append("no valid metrics.json, an incomplete run")
@@ -615,11 +803,32 @@ def _read_json(path: Path) -> Any:
         return None
 
 
+def running_process(path: str | os.PathLike) -> int | None:
+    """The pid of the process still running the run in folder ``path`` (on this host), or ``None``.
+
+    Args:
+        path: the run folder.
+
+    Returns:
+        The pid from ``run_status.json`` when its state is ``running`` and a process of that pid and start
+        time is alive; ``None`` otherwise, and for a folder recorded on another host (its process cannot be
+        checked from here).
+    """
+    status = _read_json(Path(path) / STATUS_FILE)
+    if not isinstance(status, dict) or status.get("state") != "running":
+        return None
+    pid, ticks = status.get("pid"), status.get("pid_start_ticks")
+    if not isinstance(pid, int) or status.get("host") not in (None, socket.gethostname()):
+        return None
+    return pid if _pid_alive(pid, ticks if isinstance(ticks, int) else None) else None
+
+
 def inspect_run(path: str | os.PathLike) -> RunInfo:
     """Inspect a run folder: is it complete, how did its run end, what files does it hold.
 
-    A run is complete exactly when ``metrics.json`` exists and parses (it is written last and atomically).
-    Otherwise the state comes from ``run_status.json``: ``failed`` (with the error), ``running`` while the
+    A run is complete exactly when ``metrics.json`` exists and parses (it is written last and atomically) and
+    the records match the SHA-256 it holds (:func:`verify_integrity`; a folder whose records do not is
+    ``damaged``, with the problems listed). Otherwise the state comes from ``run_status.json``: ``failed`` (with the error), ``running`` while the
     recorded process is alive, ``incomplete (killed)`` once it is gone (SIGKILL, power loss, OOM killer), and
     ``incomplete`` when there is no readable status. A run recorded on another host is reported ``running``
     (its process cannot be checked from here).
@@ -651,6 +860,12 @@ def inspect_run(path: str | os.PathLike) -> RunInfo:
 
     metrics = _read_json(root / METRICS_FILE)
     complete = isinstance(metrics, dict)
+    problems: list[str] = []
+    verified = None
+    if complete and metrics.get(INTEGRITY_KEY) is not None:
+        problems = verify_integrity(root, metrics.get(INTEGRITY_KEY))
+        verified = not problems
+        complete = not problems
     status = _read_json(root / STATUS_FILE)
     status = status if isinstance(status, dict) else {}
     raw_state = status.get("state") if isinstance(status.get("state"), str) else None
@@ -659,6 +874,8 @@ def inspect_run(path: str | os.PathLike) -> RunInfo:
 
     if complete:
         state = "complete"
+    elif problems:
+        state = "damaged"
     elif raw_state == "failed":
         state = "failed"
     elif raw_state == "running":
@@ -684,4 +901,6 @@ def inspect_run(path: str | os.PathLike) -> RunInfo:
         finished=status.get("finished") if isinstance(status.get("finished"), str) else None,
         error=error,
         status_state=raw_state,
+        problems=tuple(problems),
+        verified=verified,
     )

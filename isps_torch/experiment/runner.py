@@ -18,7 +18,8 @@ import torch
 from ..certificate import Certificate
 from ..control import BacksteppingController
 from ..sim import PairSimulation
-from .config import ExperimentConfig, config_to_dict
+from ..systems import check_input_gain
+from .config import ExperimentConfig, absolute_input_paths, config_to_dict
 from .report import report
 from .run_folder import RunFolder
 from .stages import (
@@ -36,6 +37,7 @@ from .stages import (
     synthesize_controller,
 )
 from .stages.common import stderr_log
+from .stages.system import input_files
 
 __all__ = [
     "RunResult",
@@ -74,8 +76,12 @@ def run_experiment(
     # One intra-op thread by default: the closed loop is many small ops, for which torch's thread pool costs
     # more than it gains (and is ruinous on a loaded machine); set `threads` for large batches.
     torch.set_num_threads(cfg.threads or 1)
+    cfg = absolute_input_paths(cfg)  # a config made in Python names them relative to the working directory
     system = build_system(cfg)
-    check_against_system(cfg, system)
+    check_against_system(cfg, system)  # the data file too: bad input is an error before anything is written
+    gain_check = check_input_gain(system, seed=cfg.seed)
+    if not gain_check.invertible:  # not an error: the run goes on and reports that the conditions fail
+        log(f"warning: {gain_check.summary()}: the theorem's conditions fail (the controller divides by G)")
     run = RunFolder.create(cfg.output.dir, cfg.name)
     log(f"run folder: {run.root}")
     with run:
@@ -89,7 +95,7 @@ def run_experiment(
             simulation = simulate(ctx, control, certified)  # §9: draw, integrate, falsify -> closeness.npz
             stages = StageResults(data, models, bounds, control, certified, simulation)
             metrics = report(ctx, stages, config_path=config_path)  # figures, TensorBoard
-        run.finalize(metrics)  # metrics.json, last
+        run.finalize(metrics, inputs=input_files(cfg))  # metrics.json, last, with the records' SHA-256
     return result_of(run, metrics, stages)
 
 

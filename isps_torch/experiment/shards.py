@@ -11,8 +11,10 @@ bounds, the controller and the certificate were computed once:
    (``config.yaml``, ``model/gp_f<i>.pt``, ``stages/models.json`` and ``control.json`` through
    :func:`~isps_torch.experiment.reuse.load_models` and
    :func:`~isps_torch.experiment.stages.control.control_from_record`: nothing is refitted or re-estimated),
-   once per worker, and integrates its shards with the same ``integrate_pairs``; the certified region is the
-   parent's, sent with each shard (never rebuilt or recomputed in a worker);
+   once per worker, after checking those files (and the factory file) against the SHA-256 that come with its
+   task (a mismatch fails the shard, naming the file), and integrates its shards with the same
+   ``integrate_pairs``; the certified region is the parent's, sent with each shard (never rebuilt or
+   recomputed in a worker);
 3. the parent streams the shards' results into preallocated arrays as they arrive (no list of every shard's
    trajectories), in pair order, into the :class:`~isps_torch.experiment.stages.results.PairOutcomes` the
    unsharded run would have made (``simulation`` is ``None``).
@@ -45,10 +47,12 @@ import numpy as np
 import torch
 
 from ._workers import BackendError, cores, make_pool
+from .run_folder import RunFolderError, integrity_record, verify_integrity
 from .stages.certify import region_record
 from .stages.common import STAGES_DIR, StageContext
 from .stages.results import DrawnPairs, PairOutcomes
 from .stages.simulate import recorded_extra
+from .stages.system import input_files
 
 __all__ = ["MAX_SHARD_PAIRS", "ShardError", "execute_shard", "integrate_sharded", "shard_bounds"]
 
@@ -57,6 +61,8 @@ MAX_SHARD_PAIRS = 10_000
 SHARD_FAULT_ENV = "ISPS_TORCH_SHARD_FAULT"
 #: The stage records a worker needs to rebuild the controller (the region comes with the task).
 _RECORDS = ("models", "control")
+#: The files a worker reads (their SHA-256 come with each task and are checked before they are read).
+_WORKER_FILES = ("config.yaml", "model/*.pt", *(f"{STAGES_DIR}/{r}.json" for r in _RECORDS))
 _PER_PAIR = ("d0", "dv_inf", "status", "status_a", "status_b", "exit_step", "nonfinite_step")
 _REF = ("ref_distance", "ref_exceed_step", "ref_max_ratio")
 
@@ -160,6 +166,8 @@ def integrate_sharded(
     extra_region, extra_other = recorded_extra(drawn)
     record = [*range(drawn.n_config), *extra_region, *extra_other]
     region_rec = region_record(region) if region is not None and region.certified else None
+    # what the workers will read, hashed now: a file that changes before a worker reads it fails its shard
+    integrity = integrity_record(run_dir, inputs=input_files(ctx.cfg), patterns=_WORKER_FILES)
     tasks = []
     for k, (a, b) in enumerate(bounds):
         sub = pairs.subset(slice(a, b))
@@ -182,6 +190,7 @@ def integrate_sharded(
                 "device": str(ctx.device),
                 "threads": threads,
                 "fault": faults.get(k),
+                "integrity": integrity,
             }
         )
     gather = _Gather(P, len(record))
@@ -274,23 +283,35 @@ class _Gather:
 _LOADED: dict[tuple[str, str], tuple[Any, Any]] = {}
 
 
-def _load(run_dir: str, device: str):
+def _load(run_dir: str, device: str, integrity: Mapping[str, Any] | None = None):
     """The plant and the controller of ``run_dir``, rebuilt from its stage records once per worker process.
 
     Only the models and the control record are read: the certified region comes with the task (the parent's,
     ``task["region"]``), so a worker never rebuilds or recomputes it (a reused run with another ``sim.v_hat``
     would otherwise recompute it in every worker, as :func:`~isps_torch.experiment.reuse.load_stages` does).
+    With ``integrity`` (the task's SHA-256 of :data:`_WORKER_FILES` and the factory), the files are checked
+    before they are read.
+
+    Raises:
+        RunFolderError: a file differs from its SHA-256 (named). SystemFactoryError: the factory file does.
     """
     key = (run_dir, device)
     if key not in _LOADED:
-        from .reuse import _read_json, load_config_of, load_models
+        from .reuse import _read_json, factory_sha256, load_config_of, load_models
         from .stages import build_system
         from .stages.control import control_from_record
 
         _LOADED.clear()  # one run at a time: a long-lived worker never accumulates controllers
         folder = Path(run_dir)
+        if integrity is not None:
+            problems = verify_integrity(folder, integrity, files=_WORKER_FILES, inputs=False)
+            if problems:
+                raise RunFolderError(
+                    f"{folder}: the shard worker refuses files that differ from the SHA-256 its task holds:\n  "
+                    + "\n  ".join(problems)
+                )
         cfg = load_config_of(folder)
-        system = build_system(cfg)
+        system = build_system(cfg, factory_sha256=factory_sha256(cfg, integrity, folder))
         ctx = StageContext(cfg=cfg, system=system, log=lambda msg: None, progress=False)
         rec = {name: _read_json(folder / STAGES_DIR / f"{name}.json") for name in _RECORDS}
         control = control_from_record(ctx, load_models(ctx, folder, rec["models"]), rec["control"])
@@ -317,7 +338,7 @@ def execute_shard(task: Mapping[str, Any]) -> dict:
             raise RuntimeError(f"injected failure ({SHARD_FAULT_ENV})")
         torch.set_num_threads(int(task["threads"]))
         device = torch.device(task["device"])
-        system, controller = _load(task["run_dir"], task["device"])
+        system, controller = _load(task["run_dir"], task["device"], task.get("integrity"))
         sc = SimConfig.model_validate(task["sim"])
         v_fn, _ = v_hat_function(sc, device)
         x = torch.tensor(np.asarray(task["x"]))

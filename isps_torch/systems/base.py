@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 
 import torch
 from torch import Tensor
@@ -245,3 +246,142 @@ class StrictFeedbackSystem:
             f"StrictFeedbackSystem(name={self.name!r}, h={self.h}, n={self.n}, couplings={list(self.couplings)}, "
             f"unknown={list(self.unknown)})"
         )
+
+
+# ---------------------------------------------------------------------------------------------- input gain check
+def gain_min_singular(system: StrictFeedbackSystem, x: Tensor) -> tuple[Tensor, bool]:
+    """``sigma_min(G(x))`` per state ``(N,)`` and whether ``det G`` changes sign over the states ``x`` ``(N, d)``.
+
+    A sign change of ``det G`` (of ``G`` for a scalar gain) between two states of a convex set proves that ``G``
+    is singular on the segment between them (intermediate values), which sampling ``sigma_min`` alone could
+    miss.
+
+    Args:
+        system: the plant.
+        x: ``(N, d)`` states.
+
+    Returns:
+        ``(sigma_min (N,), sign_change)``; ``sigma_min`` is NaN where ``G`` is not finite.
+    """
+    g = system.input_gain(x)
+    if g.dim() == x.dim() + 1:
+        s = torch.linalg.svdvals(g).amin(-1)
+        det = torch.linalg.det(g)
+    else:
+        s = g.abs()
+        det = g
+    finite = torch.isfinite(s)
+    s = torch.where(finite, s, torch.full_like(s, math.nan))
+    return s, bool((det[finite] > 0).any() and (det[finite] < 0).any())
+
+
+@dataclass(frozen=True)
+class InputGainCheck:
+    """Whether ``G`` is invertible on ``X`` (Theorem 4.1 needs it), from states sampled inside ``X``.
+
+    Attributes:
+        invertible: no sampled state has ``sigma_min(G) <= tol`` or a non-finite ``G``, and ``det G`` keeps
+            its sign over the samples (a sign change proves a singular point inside ``X``).
+        min_singular_value: the smallest ``sigma_min(G)`` over the samples (``nan``: ``G`` not finite there).
+        argmin: the sampled state where it was found.
+        samples: how many states were sampled (uniform in the interior of ``X``; the faces are left out: a
+            gain such as the maglev's ``2 sqrt(xi_3)`` may vanish on one, which a certified region avoids).
+        sign_change: whether ``det G`` changed sign between sampled states.
+        why: the reason when not invertible, else ``None``.
+    """
+
+    invertible: bool
+    min_singular_value: float
+    argmin: tuple[float, ...]
+    samples: int
+    sign_change: bool
+    why: str | None = None
+
+    def to_dict(self) -> dict:
+        """``metrics.json["input_gain"]`` (strict JSON: a NaN minimum is ``null``)."""
+        value = self.min_singular_value
+        return {
+            "invertible": self.invertible,
+            "min_singular_value": value if math.isfinite(value) else None,
+            "argmin": list(self.argmin),
+            "samples": self.samples,
+            "sign_change": self.sign_change,
+            "why": self.why,
+        }
+
+    @classmethod
+    def from_dict(cls, d: dict) -> InputGainCheck:
+        """The inverse of :meth:`to_dict`."""
+        value = d["min_singular_value"]
+        return cls(
+            invertible=bool(d["invertible"]),
+            min_singular_value=math.nan if value is None else float(value),
+            argmin=tuple(float(v) for v in d["argmin"]),
+            samples=int(d["samples"]),
+            sign_change=bool(d["sign_change"]),
+            why=d.get("why"),
+        )
+
+    def summary(self) -> str:
+        """One line: ``G`` invertible on ``X`` (with the sampled minimum), or why not."""
+        if self.invertible:
+            return (
+                f"G invertible on X (sampled min singular value {self.min_singular_value:.4g} over "
+                f"{self.samples} states)"
+            )
+        return f"G is singular in X: {self.why}"
+
+
+def check_input_gain(
+    system: StrictFeedbackSystem, *, samples: int = 4096, seed: int = 0, tol: float = 1e-12
+) -> InputGainCheck:
+    """Check that ``G`` is invertible on ``X`` by its smallest singular value over sampled states.
+
+    The states are uniform in the interior of ``X`` (their own generator, ``seed``: no other random stream
+    moves). ``G`` counts as singular when a sample has ``sigma_min(G) <= tol * max(1, median sigma_min)``, a
+    non-finite ``G``, or when ``det G`` changes sign between samples (then it vanishes between them). A
+    sampled minimum can miss an isolated singular point where ``det G`` does not change sign: the value is
+    reported, so that a reader can judge how close to singular ``G`` comes.
+
+    Args:
+        system: the plant.
+        samples: states sampled in ``X``.
+        seed: the seed of their generator.
+        tol: the relative threshold on ``sigma_min``.
+
+    Returns:
+        An :class:`InputGainCheck`.
+    """
+    gen = torch.Generator().manual_seed(int(seed) + 104_729)
+    x = system.sample_uniform(samples, generator=gen)
+    try:
+        with torch.no_grad():
+            s, sign_change = gain_min_singular(system, x)
+    except Exception as exc:  # noqa: BLE001 - the user's G: report, the run says the conditions fail
+        why = f"G failed on states sampled in X: {type(exc).__name__}: {exc}"
+        return InputGainCheck(False, math.nan, tuple(x[0].tolist()), samples, False, why)
+    finite = torch.isfinite(s)
+    if not bool(finite.any()):
+        return InputGainCheck(False, math.nan, tuple(x[0].tolist()), samples, False, "G is not finite in X")
+    k = int(torch.where(finite, s, torch.full_like(s, math.inf)).argmin())
+    s_min = float(s[k])
+    scale = max(1.0, float(s[finite].median()))
+    why = None
+    if not bool(finite.all()):
+        k = int((~finite).nonzero()[0])
+        why = f"G is not finite at the sampled state {x[k].tolist()}"
+    elif sign_change:
+        why = (
+            f"det G changes sign between sampled states, so G is singular between them (min sigma_min(G) = "
+            f"{s_min:.4g} over {samples} states)"
+        )
+    elif s_min <= tol * scale:
+        why = f"sigma_min(G) = {s_min:.4g} at the sampled state {x[k].tolist()}"
+    return InputGainCheck(
+        invertible=why is None,
+        min_singular_value=s_min if why is None or bool(finite.all()) else math.nan,
+        argmin=tuple(float(v) for v in x[k]),
+        samples=samples,
+        sign_change=sign_change,
+        why=why,
+    )

@@ -1,5 +1,6 @@
 """Stage 4, synthesize the controller (SPEC §7, §8): gains (automatic where asked), the Lipschitz table
-``L_{psi_j xi_k}``, the theorem's gain conditions -> ``stages/control.json``."""
+``L_{psi_j xi_k}``, the theorem's gain conditions, and whether ``G`` is invertible on ``X`` (sampled minimum
+singular value) -> ``stages/control.json``."""
 
 from __future__ import annotations
 
@@ -9,6 +10,7 @@ from typing import Any
 
 from ...control import BacksteppingController, auto_gains, check_gain_conditions, estimate_psi_lipschitz
 from ...control.lipschitz import PsiLipschitz
+from ...systems import InputGainCheck, check_input_gain
 from .common import StageContext
 from .results import ControlResult, ModelsResult
 
@@ -45,7 +47,10 @@ def synthesize_controller(ctx: StageContext, models: ModelsResult) -> ControlRes
             lipschitz=lipschitz,
             check=check_gain_conditions(gains, lipschitz),
             controller=controller,
+            input_gain=check_input_gain(ctx.system, seed=ctx.cfg.seed),
         )
+    if not result.input_gain.invertible:
+        ctx.log(f"{result.input_gain.summary()}: the theorem's conditions fail")
     ctx.write_record("control", control_record(result))
     return result
 
@@ -62,11 +67,14 @@ def make_controller(
 # ------------------------------------------------------------------------------------------ persistence
 def control_record(c: ControlResult) -> dict:
     """``stages/control.json``: the gains and the Lipschitz table (``null`` for an infinite entry)."""
-    return {
+    out = {
         "gains": list(c.gains),
         "lipschitz": c.lipschitz.to_dict(),
         "gain_conditions_ok": bool(c.check.ok),
     }
+    if c.input_gain is not None:
+        out["input_gain"] = c.input_gain.to_dict()
+    return out
 
 
 def _inf_for_none(t: Any) -> Any:
@@ -78,6 +86,15 @@ def _inf_for_none(t: Any) -> Any:
 def lipschitz_from_dict(d: dict) -> PsiLipschitz:
     """The inverse of :meth:`PsiLipschitz.to_dict` (``null`` entries were non-finite: read as ``inf``)."""
     tables = {k: _inf_for_none(d[k]) for k in ("L", "raw", "sampled")}
+    for j, (row, raw) in enumerate(zip(tables["L"], tables["raw"], strict=True), start=1):
+        if len(row) != j or len(raw) != j:
+            raise ValueError(f"lipschitz.L row {j} must have {j} entries, got {len(row)}")
+        for k, (v, r) in enumerate(zip(row, raw, strict=True), start=1):
+            if not (v >= 0 and r >= 0 and v >= r):
+                raise ValueError(
+                    f"lipschitz.L[{j - 1}][{k - 1}] = {v} is not a bound with margin on its estimate "
+                    f"raw[{j - 1}][{k - 1}] = {r} (L = (1 + margin) raw >= 0)"
+                )
     argmax = tuple(tuple(tuple(float(v) for v in x) for x in row) for row in d["argmax"])
     ints = {k: int(d[k]) for k in ("h", "n", "samples", "ascent_steps", "ascent_starts", "seed", "nonfinite")}
     return PsiLipschitz(**tables, argmax=argmax, margin=float(d["margin"]), **ints)
@@ -86,10 +103,18 @@ def lipschitz_from_dict(d: dict) -> PsiLipschitz:
 def control_from_record(ctx: StageContext, models: ModelsResult, rec: dict) -> ControlResult:
     """Rebuild the stage's result without estimating anything (``load_run``)."""
     gains = [float(g) for g in rec["gains"]]
+    if len(gains) != ctx.system.h or not all(math.isfinite(g) and g > 0 for g in gains):
+        raise ValueError(f"'gains' must be h = {ctx.system.h} positive numbers, got {rec['gains']}")
     lipschitz = lipschitz_from_dict(rec["lipschitz"])
+    gain_check = rec.get("input_gain")  # absent in records written before it was checked: checked now
     return ControlResult(
         gains=tuple(gains),
         lipschitz=lipschitz,
         check=check_gain_conditions(gains, lipschitz),
         controller=make_controller(ctx, models, gains),
+        input_gain=(
+            InputGainCheck.from_dict(gain_check)
+            if gain_check is not None
+            else check_input_gain(ctx.system, seed=ctx.cfg.seed)
+        ),
     )

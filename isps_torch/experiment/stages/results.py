@@ -21,6 +21,7 @@ from ...data import DriftDataset
 from ...gp import DriftGP
 from ...sim import PairSimulation
 from ...sim.pairs import PairSet
+from ...systems import InputGainCheck
 
 
 @dataclass(frozen=True)
@@ -98,6 +99,7 @@ class ControlResult:
         lipschitz: the ``L_{psi_j xi_k}`` table.
         check: the theorem's gain conditions.
         controller: the backstepping controller (on the CPU; the simulate stage moves it).
+        input_gain: whether ``G`` is invertible on ``X`` (sampled minimum singular value; Theorem 4.1 needs it).
 
     Files: ``stages/control.json``. Rebuilt by ``load_run`` (no Lipschitz estimate, no gain search).
     """
@@ -106,6 +108,7 @@ class ControlResult:
     lipschitz: PsiLipschitz
     check: GainCheck
     controller: BacksteppingController
+    input_gain: InputGainCheck | None = None
 
 
 @dataclass(frozen=True)

@@ -4,34 +4,84 @@ from __future__ import annotations
 
 import torch
 
+from ...data import DataError, load_measurements
 from ...sim.rk4 import num_steps
-from ...systems import StrictFeedbackSystem, build_from_factory, maglev_system, manipulator_system
+from ...systems import (
+    StrictFeedbackSystem,
+    SystemFactoryError,
+    build_from_factory,
+    factory_digest,
+    factory_file,
+    maglev_system,
+    manipulator_system,
+)
 from ..config import ConfigError, ExperimentConfig
 from .common import F64
 
 
-def build_system(cfg: ExperimentConfig) -> StrictFeedbackSystem:
-    """The plant of ``cfg.system`` (a case study with its parameters, or a user factory)."""
+def build_system(
+    cfg: ExperimentConfig, *, factory_sha256: str | None = None, log=None
+) -> StrictFeedbackSystem:
+    """The plant of ``cfg.system`` (a case study with its parameters, or a user factory).
+
+    Args:
+        cfg: the config.
+        factory_sha256: the SHA-256 a factory file must have (a finished run's record, when it is reused);
+            a file that differs is refused without being imported.
+        log: where the line naming an imported factory file goes (``None``: silent).
+
+    Returns:
+        The system.
+    """
     sc = cfg.system
     box = {k: v for k, v in (("lower", sc.lower), ("upper", sc.upper)) if v is not None}
     try:
         if sc.factory is not None:
-            system = build_from_factory(sc.factory, sc.kwargs)
+            system = build_from_factory(sc.factory, sc.kwargs, sha256=factory_sha256, log=log)
             if box:
                 raise ConfigError("system.lower/upper apply to system.kind only; a factory sets its own box")
             return system
         make = {"maglev": maglev_system, "manipulator": manipulator_system}[sc.kind]
         return make(**sc.params, **box)
-    except ConfigError:
-        raise
+    except (ConfigError, SystemFactoryError):
+        raise  # a factory's error names its file already
     except TypeError as exc:
         raise ConfigError(f"system.params: {exc}") from None
     except ValueError as exc:
         raise ConfigError(f"system: {exc}") from None
 
 
-def check_against_system(cfg: ExperimentConfig, system: StrictFeedbackSystem) -> None:
-    """Checks that need the system's dimensions (before any work is done)."""
+def input_files(cfg: ExperimentConfig) -> dict:
+    """The files outside the run folder that a run's records depend on, for its integrity record
+    (:meth:`~isps_torch.experiment.run_folder.RunFolder.finalize`).
+
+    Args:
+        cfg: the run's config.
+
+    Returns:
+        ``{"system.factory": (path, sha256 of the bytes imported)}``, or ``{}`` for a case study.
+    """
+    if cfg.system.factory is None:
+        return {}
+    path = factory_file(cfg.system.factory)
+    return {"system.factory": (path, factory_digest(path))}
+
+
+def check_against_system(
+    cfg: ExperimentConfig, system: StrictFeedbackSystem, *, data_file: bool = True
+) -> None:
+    """Checks that need the system's dimensions (before any work is done), the data file included: states
+    outside ``X``, non-finite or overflowing values, a bad header (:func:`~isps_torch.data.load_measurements`)
+    are a :class:`ConfigError` naming ``data.path`` and the first bad row.
+
+    Args:
+        cfg: the config.
+        system: its plant.
+        data_file: check ``data.path`` (``False`` for a reused run, which reads its ``dataset.npz`` instead).
+
+    Raises:
+        ConfigError: every problem found, one line each, naming the key.
+    """
     h, n, d = system.h, system.n, system.d
     errors = []
     base = cfg.sim.v_hat.constant if not isinstance(cfg.sim.v_hat, list) else cfg.sim.v_hat
@@ -54,6 +104,11 @@ def check_against_system(cfg: ExperimentConfig, system: StrictFeedbackSystem) ->
                 )
             elif not bool(system.contains(torch.tensor(state, dtype=F64))):
                 errors.append(f"sim.initial_states[{p}][{q}]: {state} is outside the box X")
+    if data_file and cfg.data.source == "file" and cfg.data.path is not None:
+        try:
+            load_measurements(cfg.data.path, system)  # the whole file, before anything is written
+        except DataError as exc:
+            errors.append(str(exc))
     if cfg.controller.gains != "auto" and len(cfg.controller.gains) != h:
         errors.append(f"controller.gains: expected h = {h} values, got {len(cfg.controller.gains)}")
     eb = cfg.bounds.error_bound
