@@ -7,7 +7,9 @@ results and never holds more than it keeps.
 * :class:`LocalPool`: ``workers`` processes started with :mod:`subprocess` (never :mod:`multiprocessing`, so the
   caller's ``__main__`` is not re-imported), each importing the package once and reused for many tasks, torch
   threads pinned. Deaths are seen through the exit status and the closed socket: a worker killed by SIGKILL
-  fails its own task only (the result says which signal), and is replaced for the tasks still to run.
+  fails its own task only (the result says which signal), and is replaced for the tasks still to run. A worker
+  dies with its parent (:func:`die_with_parent`: ``prctl(PR_SET_PDEATHSIG)`` on Linux, a watch on the parent
+  elsewhere), so that a killed sweep or run leaves no worker finishing its task unseen.
 * :class:`RayPool`: one Ray task per task (``max_retries=0``: a killed task is reported, not retried) on
   ``ray.init(address=...)`` or a local cluster of ``workers x threads`` CPUs; a Ray that the caller already
   initialized is used and left running.
@@ -22,6 +24,7 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 from collections import deque
 from collections.abc import Callable, Mapping, Sequence
@@ -31,7 +34,19 @@ from typing import Any
 
 from .config import ConfigError
 
-__all__ = ["BackendError", "LocalPool", "RayPool", "cores", "dispatch", "describe_exit", "import_ray"]
+__all__ = [
+    "BackendError",
+    "LocalPool",
+    "RayPool",
+    "cores",
+    "die_with_parent",
+    "dispatch",
+    "describe_exit",
+    "import_ray",
+]
+
+#: ``prctl`` option: the signal this process gets when its parent dies (``<linux/prctl.h>``).
+_PR_SET_PDEATHSIG = 1
 
 
 class BackendError(ConfigError):
@@ -70,14 +85,57 @@ def describe_exit(code: int | None) -> str:
     return f"worker process exited with code {code} before its task finished"
 
 
+def die_with_parent(parent_pid: int, *, use_prctl: bool = True, interval: float = 1.0) -> str:
+    """Make this process end (SIGKILL, or exit status 1) when its parent ``parent_pid`` dies.
+
+    On Linux, ``prctl(PR_SET_PDEATHSIG, SIGKILL)`` through :mod:`ctypes`: the kernel kills this process the
+    moment its parent goes. Elsewhere (or with ``use_prctl=False``) a daemon thread checks ``os.getppid()``
+    every ``interval`` seconds and exits once the process has been re-parented. A parent that is already gone
+    ends this process at once.
+
+    Args:
+        parent_pid: the pid of the parent this process must not outlive.
+        use_prctl: use the parent-death signal where the platform has it.
+        interval: the watch's period in seconds.
+
+    Returns:
+        ``"prctl"`` or ``"watch"``: the mechanism in place.
+    """
+    if os.getppid() != parent_pid:
+        os._exit(1)  # orphaned before we got here
+    if use_prctl and sys.platform.startswith("linux"):
+        try:
+            import ctypes
+
+            libc = ctypes.CDLL(None, use_errno=True)
+            if libc.prctl(_PR_SET_PDEATHSIG, int(signal.SIGKILL), 0, 0, 0) == 0:
+                if os.getppid() != parent_pid:  # the parent died before the signal was armed
+                    os._exit(1)
+                return "prctl"
+        except (OSError, AttributeError):
+            pass
+
+    def watch() -> None:
+        while True:
+            time.sleep(interval)
+            if os.getppid() != parent_pid:
+                os._exit(1)
+
+    threading.Thread(target=watch, name="isps-torch-parent-watch", daemon=True).start()
+    return "watch"
+
+
 def worker_entry() -> None:  # pragma: no cover - runs in a child process
-    """A local worker (``python -c ... FD THREADS``): pin the threads, run tasks until told to stop.
+    """A local worker (``python -c ... FD THREADS PARENT_PID``): pin the threads, run tasks until told to stop.
 
     Tasks come and results go over the socket ``FD`` (pickled, :class:`multiprocessing.connection.Connection`).
     The worker is started with ``subprocess``, not ``multiprocessing``, so that the caller's ``__main__`` is
     never re-imported (a script without an ``if __name__ == "__main__"`` guard would otherwise sweep again).
+    It dies with its parent (:func:`die_with_parent`).
     """
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the sweep process handles Ctrl-C and stops its workers
+    if len(sys.argv) > 3:
+        die_with_parent(int(sys.argv[3]))
     fd, threads = int(sys.argv[1]), int(sys.argv[2])
     conn = mpc.Connection(fd)
     import torch
@@ -138,7 +196,7 @@ class LocalPool:
         code = "from isps_torch.experiment._workers import worker_entry; worker_entry()"
         with open(log_path, "ab") as log_fh:
             proc = subprocess.Popen(
-                [sys.executable, "-c", code, str(child.fileno()), str(self.threads)],
+                [sys.executable, "-c", code, str(child.fileno()), str(self.threads), str(os.getpid())],
                 pass_fds=(child.fileno(),),
                 env=env,
                 stdin=subprocess.DEVNULL,

@@ -16,7 +16,11 @@ from ..config import ConfigError, parse_overrides
 __all__ = ["Axis", "SweepError", "parse_axis"]
 
 #: Keys a sweep sets itself for every run; an axis on them is refused.
-_RESERVED = {"name": "the sweep names each run", "output.dir": "runs go into the sweep folder (--out)"}
+_RESERVED = {
+    "name": "the sweep names each run",
+    "output.dir": "runs go into the sweep folder (--out)",
+    "threads": "every run gets --threads, which sweep.json records; give --threads instead",
+}
 _RESERVED_PREFIX = ("output.dir",)
 
 

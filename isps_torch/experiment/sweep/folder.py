@@ -13,7 +13,15 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
-from ..run_folder import METRICS_FILE, STATUS_FILE, atomic_write, inspect_run, to_strict_json
+from ..run_folder import (
+    METRICS_FILE,
+    STATUS_FILE,
+    _pid_alive,
+    atomic_write,
+    inspect_run,
+    running_process,
+    to_strict_json,
+)
 from .axes import Axis, SweepError
 from .outputs import _write_csv, headline_metrics
 from .plan import SweepPlan, SweepRun
@@ -115,21 +123,26 @@ def _read_sweep_json(sweep_dir: Path) -> dict:
 
 
 def _refresh_record(sweep_dir: Path, rec: dict) -> None:
-    """Trust the run folders, not the record: a run is complete exactly when its folder has metrics.json."""
+    """Trust the run folders, not the record: a run is complete exactly when its folder has metrics.json (and
+    its records match their SHA-256 there: a damaged folder is rerun by ``--resume``)."""
     candidates = []
     if rec.get("run_dir"):
         candidates.append(sweep_dir / rec["run_dir"])
     candidates += [p for p in reversed(_find_run_dirs(sweep_dir, rec["name"])) if p not in candidates]
+    damaged = None
     for p in candidates:
-        if p.is_dir() and inspect_run(p).complete:
+        info = inspect_run(p) if p.is_dir() else None
+        if info is not None and info.complete:
             if rec["status"] != "complete" or rec.get("metrics") is None:
                 metrics = json.loads((p / METRICS_FILE).read_text())
                 rec.update(status="complete", error=None, metrics=headline_metrics(metrics))
             rec["run_dir"] = _rel(str(p), sweep_dir)
             return
+        if info is not None and info.state == "damaged" and damaged is None:
+            damaged = f"its run folder is damaged: {'; '.join(info.problems)}"
     if rec["status"] in ("complete", "running"):
         rec.update(status="failed" if rec["status"] == "running" else "pending", metrics=None)
-        rec["error"] = rec.get("error") or "no metrics.json in its run folder (an incomplete run)"
+        rec["error"] = damaged or rec.get("error") or "no metrics.json in its run folder (an incomplete run)"
 
 
 # ---------------------------------------------------------------------------------------------- opening
@@ -155,8 +168,35 @@ def _open_resumed(plan: SweepPlan, out: str | os.PathLike | None) -> tuple[Path,
         )
     fd = os.open(sweep_dir / LOCK_FILE, os.O_CREAT | os.O_RDWR, 0o644)
     _lock(fd, sweep_dir)
+    live = _live_workers(sweep_dir, state["runs"])
+    if live:
+        os.close(fd)
+        who = ", ".join(f"PID {pid} (run {name})" for pid, name in live)
+        raise SweepError(
+            f"--resume: {sweep_dir}: {len(live)} worker(s) of this sweep are still running: {who}; wait for "
+            "them to finish or stop them (kill PID), then resume (rerunning their runs now would run them twice)"
+        )
     records = {r["index"]: r for r in state["runs"]}
     return sweep_dir, fd, records, state.get("started")
+
+
+def _live_workers(sweep_dir: Path, runs: Sequence[dict]) -> list[tuple[int, str]]:
+    """``(pid, run name)`` of the processes still running runs of this sweep: a record's worker (pid and start
+    time as recorded), or a run folder whose recorded process lives on this host."""
+    live: list[tuple[int, str]] = []
+    for rec in runs:
+        pid, ticks = rec.get("pid"), rec.get("pid_start_ticks")
+        if rec.get("status") == "running" and isinstance(pid, int) and not isinstance(pid, bool):
+            if _pid_alive(pid, ticks if isinstance(ticks, int) else None):
+                live.append((pid, str(rec.get("name"))))
+    for rec in runs:
+        if not isinstance(rec.get("name"), str):
+            continue
+        for folder in _find_run_dirs(sweep_dir, rec["name"]):
+            pid = running_process(folder)
+            if pid is not None and all(pid != p for p, _ in live):
+                live.append((pid, rec["name"]))
+    return live
 
 
 def _open_new(

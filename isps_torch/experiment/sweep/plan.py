@@ -17,7 +17,7 @@ from typing import Any
 
 import yaml
 
-from ..config import ConfigError, _resolve_paths, config_from_dict, yaml_load
+from ..config import ConfigError, _resolve_paths, config_from_dict, config_to_dict, parse_overrides, yaml_load
 from .axes import Axis, SweepError, _as_axes
 
 __all__ = ["SweepPlan", "SweepRun", "plan_sweep"]
@@ -104,10 +104,19 @@ def plan_sweep(
         overrides: ``--set`` overrides for every run (applied before the axis values).
         check_systems: also build each run's system and run the checks that need its dimensions.
 
+    Two runs whose configs are equal after validation (``seed=0,0.0``; ``data.samples=100,1e2``) are one run
+    twice: a :class:`SweepError` naming the axis and both values.
+
     Raises:
-        SweepError: a bad axis, or a run whose config is invalid (the message names the axis values).
+        SweepError: a bad axis, or a run whose config is invalid (the message names the axis values), two runs
+            that are the same, a ``--set threads=...`` (every run gets the sweep's ``--threads``).
         ConfigError: the base config itself is invalid.
     """
+    for key, _ in parse_overrides(list(overrides)):
+        if key == "threads":
+            raise SweepError(
+                "--set threads: every run of a sweep gets --threads (which sweep.json records); give --threads"
+            )
     path = Path(config).expanduser()
     if not path.is_file():
         raise SweepError(f"config file {str(path)!r} does not exist")
@@ -117,6 +126,7 @@ def plan_sweep(
     base_cfg = _load_run_config(text, path, overrides)  # the base config alone must be valid
     runs = []
     built: dict[str, Any] = {}
+    seen: dict[str, SweepRun] = {}  # each run's validated config (without its name) -> the run
     for index, combo in enumerate(itertools.product(*[range(len(a.values)) for a in ax])):
         values = [a.values[j] for a, j in zip(ax, combo, strict=True)]
         sets = tuple(f"{a.key}={a.texts[j]}" for a, j in zip(ax, combo, strict=True))
@@ -130,11 +140,14 @@ def plan_sweep(
             raise SweepError(f"sweep run {index} ({where}): {_axis_hint(exc, ax)}{exc}") from None
         except Exception as exc:  # e.g. a user factory that fails: a bad config all the same
             raise SweepError(f"sweep run {index} ({where}): {type(exc).__name__}: {exc}") from None
-        runs.append(
-            SweepRun(
-                index=index, name=name, values=dict(zip([a.key for a in ax], values, strict=True)), sets=sets
-            )
+        run = SweepRun(
+            index=index, name=name, values=dict(zip([a.key for a in ax], values, strict=True)), sets=sets
         )
+        same = _identity(cfg)
+        if same in seen:
+            raise SweepError(_same_run(seen[same], run, ax))
+        seen[same] = run
+        runs.append(run)
     return SweepPlan(
         config_path=path,
         config_text=text,
@@ -143,6 +156,27 @@ def plan_sweep(
         runs=tuple(runs),
         base_name=base_cfg.name,
         output_dir=base_cfg.output.dir,
+    )
+
+
+def _identity(cfg) -> str:
+    """A run's validated config without its name: two runs with one identity are the same run."""
+    data = config_to_dict(cfg)
+    data.pop("name", None)
+    return json.dumps(data, sort_keys=True)
+
+
+def _same_run(first: SweepRun, second: SweepRun, axes: Sequence[Axis]) -> str:
+    """The message for two runs that validate to one config, naming the axes whose values differ."""
+    parts = []
+    for a, s1, s2 in zip(axes, first.sets, second.sets, strict=True):
+        if s1 != s2:
+            t1, t2 = s1.split("=", 1)[1], s2.split("=", 1)[1]
+            parts.append(f"--axis {a.key}: the values {t1} and {t2} are the same value after validation")
+    detail = "; ".join(parts) or "the axes give one config twice"
+    return (
+        f"sweep runs {first.index} ({', '.join(first.sets)}) and {second.index} ({', '.join(second.sets)}) are "
+        f"the same run: {detail}; drop one of them"
     )
 
 

@@ -11,6 +11,7 @@ from pathlib import Path
 from typing import Any
 
 from .. import _workers
+from ..run_folder import _proc_start_ticks
 from .axes import Axis, SweepError
 from .folder import _FORMAT, _find_run_dirs, _now, _open_new, _open_resumed, _Records, _rel, _sync_records
 from .outputs import _write_figures, _write_hparams
@@ -178,12 +179,16 @@ def _run_tasks(engine: Any, tasks: list[dict], book: _Records, log: Callable[[st
 
     def on_start(task: dict, pid: int | None) -> None:
         rec = records[task["index"]]
-        rec.update(status="running", error=None, pid=pid, attempts=rec.get("attempts", 0) + 1)
+        ticks = _proc_start_ticks(pid) if pid is not None else None  # so that --resume can tell a reused pid
+        rec.update(
+            status="running", error=None, pid=pid, pid_start_ticks=ticks, attempts=rec.get("attempts", 0) + 1
+        )
         book.save()
 
     def on_done(task: dict, result: dict) -> None:
         rec = records[task["index"]]
         rec.pop("pid", None)
+        rec.pop("pid_start_ticks", None)
         rec["wall_s"] = result.get("wall_s")
         rec["error"] = result.get("error")
         rec["status"] = result.get("status", "failed")
