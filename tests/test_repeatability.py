@@ -20,14 +20,16 @@ MAGLEV = [*SMALL, "sim.t_final=1.0", "sim.save_every=10"]
 
 def _without_timings(metrics: dict) -> dict:
     assert "timings_s" in metrics
-    return comparable(metrics, volatile=("timings_s",))  # and the certified set's seconds
+    # the wall times (and the certified set's seconds) and the SHA-256 of the files (an npz holds its write time)
+    return comparable(metrics, volatile=("timings_s", "integrity"))
 
 
 def test_same_config_and_seed_same_results_and_a_new_folder(tmp_path):
     """Two runs of one config and seed into one output dir.
 
     ``metrics.json`` is identical except ``timings_s`` (wall-clock durations, the only part allowed to
-    differ: the dicts are compared with ``timings_s`` removed), and every array of ``closeness.npz`` and
+    differ: the dicts are compared with ``timings_s`` removed; and the SHA-256 of the files in ``integrity``,
+    since an ``.npz`` holds its write time — the arrays are compared below), and every array of ``closeness.npz`` and
     ``dataset.npz`` is identical. The second run gets a new folder (``<name>_2``) and leaves the first alone.
     """
     rc1, out1, err1 = run_cli(CONFIGS / "maglev_auto.yaml", tmp_path, *MAGLEV)
@@ -54,14 +56,23 @@ def test_same_config_and_seed_same_results_and_a_new_folder(tmp_path):
 
 
 def test_a_different_seed_gives_different_draws(tmp_path):
-    rc, out, err = run_cli(CONFIGS / "maglev_auto.yaml", tmp_path / "a", *MAGLEV, "model=exact",
-                           "bounds.target_probability=null")
+    rc, out, err = run_cli(
+        CONFIGS / "maglev_auto.yaml", tmp_path / "a", *MAGLEV, "model=exact", "bounds.target_probability=null"
+    )
     assert rc == 0, err
-    rc, out_b, err = run_cli(CONFIGS / "maglev_auto.yaml", tmp_path / "b", *MAGLEV, "model=exact",
-                             "bounds.target_probability=null", "seed=1")
+    rc, out_b, err = run_cli(
+        CONFIGS / "maglev_auto.yaml",
+        tmp_path / "b",
+        *MAGLEV,
+        "model=exact",
+        "bounds.target_probability=null",
+        "seed=1",
+    )
     assert rc == 0, err
-    with np.load(printed_run_dir(out) / "closeness.npz") as a, \
-            np.load(printed_run_dir(out_b) / "closeness.npz") as b:
+    with (
+        np.load(printed_run_dir(out) / "closeness.npz") as a,
+        np.load(printed_run_dir(out_b) / "closeness.npz") as b,
+    ):
         assert not np.array_equal(a["d0"][1:], b["d0"][1:])  # column 0 is the config's pair in both
 
 

@@ -25,6 +25,11 @@ from .results import BoundsResult, CertifiedSetResult, ControlResult
 
 #: The run-folder file of the certified set.
 CERTIFIED_SET_FILE = "certified_set.npz"
+#: The arrays of ``certified_set.npz``.
+CERTIFIED_SET_KEYS = (
+    "states", "certified", "stayed", "margin", "terminal_time", "reason", "steps", "in_ball", "reference_states",
+    "tube_t", "tube_states", "tube_index",
+)  # fmt: skip
 #: Reference trajectories recorded for ``figures/tubes.png`` (certified states).
 TUBE_FIGURE_TRAJECTORIES = 4
 
