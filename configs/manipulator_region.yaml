@@ -32,8 +32,12 @@ sim:
   initial_states:
     - [[3.0, -2.65, 0.1, 0.1], [-3.0, 1.65, -0.1, -0.1]]
   pairs: 1000
-  # region*: pairs in the certified invariant region R, which provably stays in X
-  families: [uniform, near, input, region, region_near, region_input]
+  # region*: pairs in the certified ball region R, which provably stays in X; certified*: pairs whose two
+  # states are certified by their tubes (the certified set, certify section), which provably stay in X too
+  families: [uniform, near, input, region, region_near, region_input, certified, certified_near, certified_input]
   save_every: 10
+certify:
+  states: 20000          # uniform states of X certified by their tubes
+  reference_states: 2000 # the first of them simulated with the true plant: the empirical stay-set
 output:
   dir: runs

@@ -42,6 +42,14 @@ from .region import CertifiedRegion, RegionError, certified_region, phi_inverse
 from .sim import RK4, RK4Solution, TimeGridError, odeint_rk4, sample_pairs, simulate_pairs
 from .sim.status import TrajectoryStatus
 from .systems import StrictFeedbackSystem, build_from_factory, maglev_system, manipulator_system
+from .tube import (
+    CertifiedSet,
+    CertifiedSetError,
+    StateCertificate,
+    TubeSettings,
+    certified_set,
+    certify_states,
+)
 from .viz import TensorBoardLogger
 
 __all__ = [
@@ -92,6 +100,13 @@ __all__ = [
     "RegionError",
     "certified_region",
     "phi_inverse",
+    # certified set by tubes: each initial state certified by a tube around its linear nominal
+    "CertifiedSet",
+    "CertifiedSetError",
+    "StateCertificate",
+    "TubeSettings",
+    "certified_set",
+    "certify_states",
     # simulation
     "RK4",
     "RK4Solution",

@@ -80,6 +80,7 @@ def _row_values(m: dict) -> dict:
         "region": _region_exists(m),
         "region_detail": m.get("region_detail"),
         "region_counts": m.get("region"),
+        "certified_set": m.get("certified_set"),
         "violations": (
             m["violations"]["paper"],
             m["violations"]["corrected"],
@@ -180,6 +181,58 @@ def region_rows(system: str, results: dict) -> list[str]:
     return lines
 
 
+#: The configs whose certified set by tubes is reported, per case study (the designed-data manipulator: the
+#: paper's box, where the ball region is a sliver; see the docs' benchmark page).
+CERTIFIED_SET_CONFIGS = {
+    "maglev": ("maglev_auto",),
+    "manipulator": ("manipulator_auto", "manipulator_region", "manipulator_design"),
+}
+
+TUBES = (
+    'The certified set by tubes (Theory, "Certified set by tubes") decides each initial state: a tube around its '
+    "linear nominal zeta-trajectory that stays inside X until it reaches the ball region. Coverage is the "
+    "certified share of the reference states whose simulation with the true plant stayed in X (the empirical "
+    "stay-set); a certified state that left X would falsify the certificate, so that count must be 0."
+)
+
+
+def certified_set_rows(system: str, results: dict) -> list[str]:
+    """The certified-set rows: volume, stay-set, coverage, cost and the certified pairs' counts per config."""
+    names = [n for n in CERTIFIED_SET_CONFIGS[system] if n in results]
+    sets = [(n, results[n][1].get("certified_set") or {}) for n in names]
+
+    def row(label, fn):
+        return f"| {label} | " + " | ".join(_fmt(fn(c) if c else None) for _, c in sets) + " |"
+
+    def per_state(c, key, count):
+        return c[key] / c[count] if c.get(count) else None
+
+    lines = [
+        "",
+        f"### {system}: certified set by tubes",
+        "",
+        TUBES,
+        "",
+        "| quantity | " + " | ".join(f"`{n}`" for n in names) + " |",
+        "|---|" + "---|" * len(names),
+        row("states certified / of", lambda c: (c["certified"], c["states"])),
+        row("volume fraction of X (tube)", lambda c: c["volume_fraction"]),
+        row("volume fraction of X (ball region)", lambda c: c["ball_volume_fraction"]),
+        row("reference states stayed / of", lambda c: (c["stayed"], c["reference_states"])),
+        row("stay fraction of X", lambda c: c["stay_fraction"]),
+        row("coverage of the stay-set", lambda c: c["coverage"]),
+        row("certified but left X (must be 0)", lambda c: c["certified_but_left"]),
+        row("median terminal time T", lambda c: c["terminal_time_median"]),
+        row("seconds per state: certify / simulate", lambda c: (per_state(c, "seconds", "states"),
+                                                              per_state(c, "stay_seconds", "reference_states"))),
+        row("certified pairs", lambda c: c["pairs"]),
+        row("exits / non-finite", lambda c: (c["exits"], c["nonfinite"])),
+        row("tube / corrected bound violations", lambda c: (c["absolute_violations"], c["corrected_violations"])),
+    ]  # fmt: skip
+    lines += ["", "Run folders: " + ", ".join(f"`{results[n][0]}`" for n in names) + "."]
+    return lines
+
+
 WHY = {
     "rho_bar": "the paper's training inputs and (for maglev) the f_2 kernel are unknown; ours are seeded uniform samples",
     "mc": "different training data and Monte Carlo samples; the paper's interval is one realization too",
@@ -205,6 +258,7 @@ def reproduce(
     for name in names:
         overrides = list(QUICK) if quick else []
         overrides.append("region.missing=skip")  # a region row says "no" rather than failing the report
+        overrides.append("certify.missing=skip")  # so does an empty certified set
         if output_dir is not None:
             overrides.append(f"output.dir={output_dir}")
         cfg = load_config(CONFIG_DIR / f"{name}.yaml", overrides)
@@ -229,6 +283,7 @@ def reproduce(
         lines += ["", f"Run folders: `{results[f'{system}_paper'][0]}`, `{results[f'{system}_auto'][0]}`."]
         lines += design_rows(system, results, PAPER[system])
         lines += region_rows(system, results)
+        lines += certified_set_rows(system, results)
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text("\n".join(lines) + "\n")
