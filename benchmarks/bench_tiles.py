@@ -20,7 +20,7 @@ from pathlib import Path
 import torch
 
 import isps_torch as ip
-import isps_torch.gp.posterior as posterior
+import isps_torch.gp.kernel_mean as kernel_mean
 from isps_torch.data import collect_data
 from isps_torch.experiment.stages.system import build_system
 from isps_torch.gp import GPHyperparameters, fit_gp
@@ -49,7 +49,7 @@ def main() -> None:
         with torch.no_grad():
             return plant.vector_field(x, ctrl(x, v))
 
-    tiled = posterior._tiled_bmm
+    tiled = kernel_mean._tiled_bmm
 
     def plain(a, b, out):
         torch.bmm(a, b, out=out)
@@ -58,14 +58,14 @@ def main() -> None:
     try:
         for _ in range(args.repeats):
             for name, fn in (("tiled", tiled), ("plain", plain)):
-                posterior._tiled_bmm = fn
+                kernel_mean._tiled_bmm = fn
                 rhs()
                 t0 = time.perf_counter()
                 for _ in range(3):
                     rhs()
                 times[name].append((time.perf_counter() - t0) / 3)
     finally:
-        posterior._tiled_bmm = tiled
+        kernel_mean._tiled_bmm = tiled
     med = {k: statistics.median(v) for k, v in times.items()}
     ratio = med["tiled"] / med["plain"]
     print("| workload | tiled (batch-invariant) | plain bmm | ratio |")

@@ -49,7 +49,7 @@ import torch
 from torch import Tensor
 
 from ._progress import progress_bar as tqdm
-from .gp._linalg import RELATIVE_JITTERS, robust_cholesky, se_kernel, se_kernel_train
+from .gp.linalg import RELATIVE_JITTERS, robust_cholesky, se_kernel, se_kernel_train
 from .gp.model import GPHyperparameters
 from .gp.posterior import ExactPosterior
 

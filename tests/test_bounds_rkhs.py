@@ -10,7 +10,7 @@ import torch
 
 from isps_torch.bounds import greedy_information_gain, rkhs_eta
 from isps_torch.gp import ExactPosterior, GPHyperparameters
-from isps_torch.gp._linalg import se_kernel
+from isps_torch.gp.linalg import se_kernel
 
 DT = torch.float64
 HP = GPHyperparameters(signal_std=(1.5,), lengthscales=((0.4, 0.7),), noise_std=(0.1,))

@@ -26,7 +26,7 @@ from isps_torch.design import (
 )
 from isps_torch.experiment.config import ConfigError, config_from_dict
 from isps_torch.gp import PAPER_HYPERPARAMETERS, ExactPosterior, GPHyperparameters
-from isps_torch.gp._linalg import se_kernel
+from isps_torch.gp.linalg import se_kernel
 
 F64 = torch.float64
 REPO = Path(__file__).resolve().parents[1]

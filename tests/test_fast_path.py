@@ -31,8 +31,7 @@ from torch.func import jacrev, jvp, vmap
 from isps_torch import BacksteppingController, maglev_system, manipulator_system
 from isps_torch.control.lipschitz import psi_jacobians
 from isps_torch.data import collect_data
-from isps_torch.gp import PAPER_HYPERPARAMETERS, ExactPosterior, GPHyperparameters
-from isps_torch.gp import posterior as posterior_module
+from isps_torch.gp import PAPER_HYPERPARAMETERS, ExactPosterior, GPHyperparameters, kernel_mean
 from isps_torch.sim import simulate_pairs
 
 DT = torch.float64
@@ -137,7 +136,7 @@ def test_fast_and_differentiable_mean_equal_the_dense_formula(which, gen, monkey
     ref, scale = _dense_mean(post)(q), _scale(post, q)
     tol = RTOL * ref.abs() + STOL * scale
     # several uneven blocks: the blocking must not change the result
-    monkeypatch.setattr(posterior_module, "CPU_CHUNK_ELEMENTS", 7 * post.num_outputs * post.num_train)
+    monkeypatch.setattr(kernel_mean, "CPU_CHUNK_ELEMENTS", 7 * post.num_outputs * post.num_train)
     fast = post.mean(q)
     assert not fast.requires_grad
     with torch.no_grad():

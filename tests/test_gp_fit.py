@@ -1,4 +1,5 @@
-"""fit_gp: L-BFGS-B on the exact marginal likelihood, restarts, failures, jitter, fixed hyperparameters."""
+"""fit_gp: L-BFGS-B on the exact marginal likelihood, restarts, jitter, fixed hyperparameters (the restart
+and rollback behaviour of both kinds: ``tests/test_gp_contract.py``)."""
 
 from __future__ import annotations
 
@@ -9,18 +10,16 @@ import numpy as np
 import pytest
 import torch
 
-import isps_torch.gp.fit as fit_module
 from isps_torch.gp import (
     CholeskyError,
-    DriftGP,
     Float32InputWarning,
     GPHyperparameters,
-    ModelFittingError,
     RestartStatus,
+    exact_gpytorch_settings,
     fit_gp,
     log_marginal_likelihood,
 )
-from isps_torch.gp._linalg import se_kernel
+from isps_torch.gp.linalg import se_kernel
 
 DT = torch.float64
 
@@ -65,7 +64,7 @@ def test_fit_recovers_known_hyperparameters(gp_data):
     # the exact MLL agrees with GPyTorch's ExactMarginalLogLikelihood (which divides by N)
     gp = model.model
     gp.train()
-    with fit_module.exact_gpytorch_settings(), torch.no_grad():
+    with exact_gpytorch_settings(), torch.no_grad():
         mll = gpytorch.mlls.ExactMarginalLogLikelihood(gp.likelihood, gp)
         value = mll(gp(*gp.train_inputs), gp.train_targets).sum() * x.shape[0]
     gp.eval()
@@ -102,46 +101,6 @@ def test_given_hyperparameters_are_used_exactly(gp_data):
     assert torch.equal(model.posterior.noise_variance, hp.noise_variance())
     with pytest.raises(ValueError, match="D=2"):
         fit_gp(x, y, hyperparameters=GPHyperparameters((1.0,), ((1.0,),), (0.1,)), progress=False)
-
-
-def test_every_restart_failing_raises_and_builds_no_model(gp_data, monkeypatch):
-    x, y = gp_data
-    calls = []
-
-    def failing_minimize(fun, x0, **kwargs):
-        calls.append(np.array(x0))
-        fun(x0)  # the objective is evaluated (as a real optimizer would) before the failure
-        raise RuntimeError("mocked optimizer failure")
-
-    monkeypatch.setattr(fit_module, "minimize", failing_minimize)
-    built = []
-    monkeypatch.setattr(fit_module, "DriftGP", lambda *a, **k: built.append(1) or DriftGP(*a, **k))
-    with pytest.raises(ModelFittingError, match="mocked optimizer failure") as info:
-        fit_gp(x, y, restarts=3, progress=False)
-    assert len(info.value.restarts) == 3
-    assert all(r.status == RestartStatus.FAILED.value and r.mll is None for r in info.value.restarts)
-    assert len(calls) == 3 and not built, "no model may be built when every restart fails"
-
-
-def test_non_finite_optimizer_output_is_a_failure_never_nan_hyperparameters(gp_data, monkeypatch):
-    x, y = gp_data
-    real = fit_module.minimize
-    count = {"n": 0}
-
-    def flaky(fun, x0, **kwargs):
-        count["n"] += 1
-        res = real(fun, x0, **kwargs)
-        if count["n"] == 1:  # the first restart's first stage ends at NaN
-            res.x = np.full_like(res.x, np.nan)
-        return res
-
-    monkeypatch.setattr(fit_module, "minimize", flaky)
-    model = fit_gp(x, y, restarts=2, progress=False)
-    records = model.fit_result.restarts
-    assert records[0].status == RestartStatus.FAILED.value and "non-finite" in records[0].message
-    assert records[1].ok and model.fit_result.best_restart == (1,)
-    values = model.hyperparameters.signal_std + model.hyperparameters.lengthscales[0]
-    assert all(math.isfinite(v) for v in values)
 
 
 def test_duplicated_inputs_with_tiny_noise_use_a_recorded_jitter_or_fail_clearly():

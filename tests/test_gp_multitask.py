@@ -3,9 +3,11 @@
 * posterior mean, marginal variance and the ``n x n`` covariance against the dense Kronecker closed form
   ``mu = (B ⊗ k(x, X)) (B ⊗ K + Sigma)^{-1} y`` and against GPyTorch's ``MultitaskMultivariateNormal``;
 * ``B`` diagonal: the independent posterior exactly;
-* the jets against nested ``torch.func.jvp`` to order 3, gradcheck through the exported mean and variance;
-* save/load (``weights_only``), tampering refused; fitting (noise setting, correlation learned, rank,
-  errors); ``n = 1`` says so; ``rho_bar`` and the controller's Taylor path take the multitask posterior.
+* files of the other kind; fitting (noise setting, correlation learned, rank, errors); ``n = 1`` says so;
+  ``rho_bar`` and the controller's Taylor path take the multitask posterior.
+
+What both kinds share (mean and variance against the closed form and GPyTorch, jets, gradcheck, batch
+invariance, save/load, fit restarts and rollback) is tested once for both in ``tests/test_gp_contract.py``.
 """
 
 from __future__ import annotations
@@ -16,7 +18,6 @@ import warnings
 import pytest
 import torch
 from conftest import assert_allclose
-from torch.func import jvp
 
 from isps_torch import BacksteppingController
 from isps_torch.bounds import max_posterior_std
@@ -77,24 +78,32 @@ def _queries(dim: int, x: torch.Tensor) -> torch.Tensor:
 
 # ---------------------------------------------------------------------------------------------- closed forms
 @pytest.mark.parametrize("n", [2, 3])
-def test_posterior_equals_the_dense_kronecker_closed_form(n):
+def test_posterior_covariance_equals_the_dense_kronecker_closed_form(n):
+    """The ``n x n`` covariance (the mean and the variance of both kinds: ``tests/test_gp_contract.py``)."""
     x, y, _ = _data()
     y = y[:, :n]
     hp = _hp(n)
     post = MultitaskPosterior.from_data(x, y, hp)
-    assert float(post.jitter) == 0.0
     q = _queries(2, x)
     mean, var, cov = _dense(x, y, hp, q)
     assert_allclose(post.mean(q), mean, atol=1e-10, msg="mean")
-    assert_allclose(post.variance(q), var.clamp_min(0), atol=1e-10, msg="variance")
     assert_allclose(post.covariance(q), cov, atol=1e-10, msg="covariance")
-    assert_allclose(post.std(q), post.variance(q).sqrt(), atol=0.0, msg="std")
-    # batched shapes, and the differentiable path gives the fast path's numbers
-    qb = q[:24].reshape(4, 6, 2)
-    assert post.mean(qb).shape == (4, 6, n) and post.variance(qb).shape == (4, 6, n)
-    assert post.covariance(qb).shape == (4, 6, n, n)
-    qg = q.clone().requires_grad_(True)
-    assert_allclose(post.mean(qg).detach(), post.mean(q), atol=1e-13, msg="fast vs differentiable")
+    assert_allclose(
+        post.covariance(q).diagonal(dim1=-2, dim2=-1), post.variance(q), atol=1e-14, msg="diagonal"
+    )
+    assert post.covariance(q[:24].reshape(4, 6, 2)).shape == (4, 6, n, n)
+
+
+def test_files_of_the_other_kind(tmp_path):
+    """``DriftGP.load`` and ``load_drift_gp`` load either kind (the file's tag decides, through ``GP_KINDS``);
+    ``MultitaskDriftGP.load`` refuses an independent model's file."""
+    x, y, _ = _data(num=20)
+    mt = MultitaskDriftGP(x, y, _hp(3)).save(tmp_path / "mt.pt")
+    ind = DriftGP(x, y, GPHyperparameters((1.0,) * 3, ((0.5, 0.5),) * 3, (0.05,) * 3)).save(tmp_path / "i.pt")
+    assert isinstance(DriftGP.load(mt), MultitaskDriftGP) and isinstance(load_drift_gp(mt), MultitaskDriftGP)
+    assert type(load_drift_gp(ind)) is DriftGP
+    with pytest.raises(GPFileError, match="not a MultitaskDriftGP"):
+        MultitaskDriftGP.load(ind)
 
 
 def test_posterior_equals_gpytorch_multitask_multivariate_normal():
@@ -162,71 +171,7 @@ def test_diagonal_task_covariance_is_the_independent_posterior():
 
 
 # ---------------------------------------------------------------------------------------------- derivatives
-def test_mean_jet_equals_nested_jvp_to_order_3():
-    x, y, _ = _data(num=40, dim=3)
-    post = MultitaskPosterior.from_data(x, y, _hp(3, 3))
-    g = torch.Generator().manual_seed(3)
-    p = torch.cat([2 * torch.rand(5, 3, generator=g, dtype=DT) - 1, x[:2]])
-    d1, d2, d3 = (torch.randn(p.shape, generator=g, dtype=DT) for _ in range(3))
-
-    def along(t):  # the curve nu(t) = p + t d1 + t^2/2 d2 + t^3/6 d3
-        return post.mean(p + t * d1 + t**2 / 2 * d2 + t**3 / 6 * d3)
-
-    t0, one = torch.zeros((), dtype=DT), torch.ones((), dtype=DT)
-
-    def der(f):
-        return lambda t: jvp(f, (t,), (one,))[1]
-
-    refs = [along(t0)]
-    f = along
-    for _ in range(3):
-        f = der(f)
-        refs.append(f(t0))
-    jets = post.mean_jet([p, d1, d2, d3])
-    scale = float(post.mean_model.alpha.abs().sum())
-    for a, (got, ref) in enumerate(zip(jets, refs, strict=True)):
-        assert_allclose(got, ref, atol=1e-12 * scale * 10**a, msg=f"order {a}")
-    partial = post.mean_jet_partial([p, d1, d2])
-    assert_allclose(partial.complete(d3), jets[3], atol=1e-12 * scale, msg="partial jet")
-
-
-def test_gradcheck_through_the_exported_mean_and_variance():
-    x, y, _ = _data(num=25)
-    post = MultitaskPosterior.from_data(x, y, _hp(3))
-    q = (0.5 * torch.randn(4, 2, dtype=DT)).requires_grad_(True)
-    assert torch.autograd.gradcheck(post.mean, (q,))
-    assert torch.autograd.gradgradcheck(post.mean, (q,))
-    assert torch.autograd.gradcheck(post.variance, (q,))
-    jac = torch.func.jacrev(post.mean)(q[0].detach())
-    assert jac.shape == (3, 2)
-
-
 # ---------------------------------------------------------------------------------------------- persistence
-def test_save_load_round_trip_weights_only(tmp_path):
-    x, y, _ = _data(num=30)
-    model = fit_multitask_gp(x, y, noise_std=0.05, restarts=1, max_iter=15, progress=False)
-    path = model.save(tmp_path / "gp.pt")
-    payload = torch.load(path, weights_only=True)  # plain tensors, strings and numbers only
-    assert payload["format"] == "isps_torch.MultitaskDriftGP"
-    q = _queries(2, x)
-    for loaded in (MultitaskDriftGP.load(path), DriftGP.load(path), load_drift_gp(path)):
-        assert isinstance(loaded, MultitaskDriftGP)
-        assert torch.equal(loaded.mean(q), model.mean(q))
-        assert torch.equal(loaded.variance(q), model.variance(q))
-        assert loaded.hyperparameters == model.hyperparameters
-        assert loaded.fit_result == model.fit_result and loaded.fit_result.task_rank == 3
-    # an independent model still loads as one
-    ind = fit_gp(x, y, noise_std=0.05, restarts=1, max_iter=5, progress=False)
-    assert isinstance(load_drift_gp(ind.save(tmp_path / "ind.pt")), DriftGP)
-    # tampering with a posterior buffer is refused
-    payload["posterior"]["alpha"] = payload["posterior"]["alpha"] + 1e-9
-    torch.save(payload, tmp_path / "bad.pt")
-    with pytest.raises(GPFileError, match="SHA-256"):
-        MultitaskDriftGP.load(tmp_path / "bad.pt")
-    with pytest.raises(GPFileError, match="not a MultitaskDriftGP"):
-        MultitaskDriftGP.load(tmp_path / "ind.pt")
-
-
 # ---------------------------------------------------------------------------------------------- fitting
 def test_fit_respects_the_noise_setting_and_learns_the_correlation():
     x, y, f = _data(num=60, noise=0.02)

@@ -1,5 +1,6 @@
-"""The exported posterior: eqs (mean_i)/(variance_i) exactly, agreement with GPyTorch, derivatives of any
-order."""
+"""The independent kind's exported posterior: eqs (mean_i)/(variance_i) beyond GPyTorch's
+``max_cholesky_size``, derivatives at training inputs, ill-conditioned kernels (what both kinds share:
+``tests/test_gp_contract.py``)."""
 
 from __future__ import annotations
 
@@ -74,20 +75,6 @@ def test_mean_and_variance_match_the_equations_and_gpytorch_beyond_max_cholesky_
     torch.testing.assert_close(var, var_g, rtol=0, atol=1e-10)
 
 
-def test_batched_shapes_and_forward_is_mean():
-    x, y = _data(50, 2, 3)
-    post = ExactPosterior.from_data(x, y, _hp(2, 3))
-    xb = torch.rand(4, 5, 2, dtype=DT)
-    assert post.mean(xb).shape == (4, 5, 3)
-    assert post.variance(xb).shape == (4, 5, 3)
-    assert post(xb).shape == (4, 5, 3)
-    torch.testing.assert_close(post.mean(xb).reshape(20, 3), post.mean(xb.reshape(20, 2)))
-    looped = torch.stack([post.mean(p) for p in xb.reshape(20, 2)])
-    torch.testing.assert_close(looped, post.mean(xb.reshape(20, 2)), rtol=0, atol=1e-13)
-    with pytest.raises(ValueError, match=r"\(\.\.\., 2\)"):
-        post.mean(torch.rand(4, 3, dtype=DT))
-
-
 def _analytic_grad_hess(x_train, alpha, hp: GPHyperparameters, x):
     """Gradient (n, D) and Hessian (n, D, D) of mu_j(x) = sum_k alpha_jk k_j(x, X_k) for the SE kernel."""
     ls, sv = hp.lengthscale_tensor(), hp.signal_variance()
@@ -123,17 +110,6 @@ def test_jacrev_and_hessian_match_the_analytic_se_formulas_at_and_near_training_
         torch.testing.assert_close(h0, h_ref[0], rtol=0, atol=1e-9 * scale_h)
 
 
-def test_gradcheck_and_gradgradcheck_including_a_training_input():
-    x, y = _data(40, 2, 2, seed=4)
-    post = ExactPosterior.from_data(x, y, _hp(2, 2))
-    pts = torch.cat([x[:2], torch.rand(3, 2, dtype=DT)]).requires_grad_(True)
-    assert torch.autograd.gradcheck(post.mean, (pts,))
-    assert torch.autograd.gradgradcheck(post.mean, (pts,))
-    # the variance is smooth away from its clamp at 0
-    far = (torch.rand(3, 2, dtype=DT) + 3.0).requires_grad_(True)
-    assert torch.autograd.gradcheck(post.variance, (far,))
-
-
 def test_torch_func_transforms_compose_to_third_order():
     x, y = _data(60, 2, 1, seed=5)
     post = ExactPosterior.from_data(x, y, _hp(2, 1))
@@ -151,27 +127,6 @@ def test_torch_func_transforms_compose_to_third_order():
     torch.testing.assert_close(third, third.permute(0, 1, 3, 2))
     # the variance transforms too
     assert vmap(jacrev(post.variance))(pts + 3.0).shape == (7, 1, 2)
-
-
-def test_negative_variance_is_clamped_and_counted():
-    x, y = _data(50, 1, 1)
-    post = ExactPosterior.from_data(x, y, GPHyperparameters((1.0,), ((0.3,),), (0.01,)))
-    assert post.negative_variance_count == 0
-    post.variance(x)
-    exact_negatives = post.negative_variance_count  # genuine round-off, if any
-    # A factor scaled by 1/2 quadruples k^T (K + s^2 I)^-1 k: near the data the formula goes negative.
-    post.cholesky.mul_(0.5)
-    post.reset_negative_variance_count()
-    var = post.variance(x)
-    assert (var >= 0).all()
-    assert post.negative_variance_count == int((var == 0).sum()) > 0
-    # not counted inside torch.func transforms (no data-dependent Python ints there), and switchable off
-    before = post.negative_variance_count
-    vmap(post.variance)(x)
-    post.count_negative = False
-    post.variance(x)
-    assert post.negative_variance_count == before
-    assert exact_negatives >= 0
 
 
 def test_from_gpytorch_exports_the_trained_model():
@@ -220,37 +175,8 @@ def test_posterior_on_cuda_matches_cpu():
     assert jacrev(post.mean)(xc[0]).is_cuda
 
 
-def test_fast_and_differentiable_mean_paths_agree():
-    x, y = _data(300, 3, 2, seed=8)
-    post = ExactPosterior.from_data(x, y, _hp(3, 2))
-    xt = torch.cat([torch.rand(500, 3, dtype=DT) * 4 - 2, x[:20]])
-    fast = post.mean(xt)  # no grad wanted: the in-cache fast path
-    slow = post.mean(xt.clone().requires_grad_(True)).detach()  # the differentiable path
-    torch.testing.assert_close(fast, slow, rtol=1e-12, atol=1e-12)
-
-
-def test_mean_jet_matches_nested_jvp():
-    x, y = _data(100, 2, 2, seed=9)
-    post = ExactPosterior.from_data(x, y, _hp(2, 2))
-    p = torch.cat([torch.rand(4, 2, dtype=DT), x[:2]])
-    v = torch.randn(6, 2, dtype=DT)
-    # a line: the higher derivatives of nu vanish
-    jet = post.mean_jet([p, v, torch.zeros_like(v), torch.zeros_like(v)])
-
-    def directional(f):
-        return lambda q: jvp(f, (q,), (v,))[1]
-
-    ref = [post.mean(p)]
-    f = post.mean
-    for _ in range(3):
-        f = directional(f)
-        ref.append(f(p))
-    for a in range(4):
-        torch.testing.assert_close(jet[a], ref[a], rtol=1e-10, atol=1e-10)
-
-
 def test_training_kernel_from_differences_matches_gemm_form_and_is_symmetric():
-    from isps_torch.gp._linalg import se_kernel, se_kernel_train
+    from isps_torch.gp.linalg import se_kernel, se_kernel_train
 
     x, _ = _data(57, 3, 2)
     hp = _hp(3, 2)
@@ -272,8 +198,8 @@ def test_refined_alpha_is_closer_to_extended_precision_on_an_ill_conditioned_ker
     if np.finfo(np.longdouble).eps > 1e-18:
         pytest.skip("numpy's longdouble is not extended precision on this platform")
     from isps_torch.gp import PAPER_HYPERPARAMETERS
-    from isps_torch.gp._linalg import se_kernel
     from isps_torch.gp._reference import longdouble_cholesky_solve, longdouble_kernel
+    from isps_torch.gp.linalg import se_kernel
 
     hp = PAPER_HYPERPARAMETERS["manipulator_f2"]
     g = torch.Generator().manual_seed(3)

@@ -23,7 +23,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from ..gp._linalg import se_kernel
+from ..gp.linalg import se_kernel
 from ..gp.model import GPHyperparameters
 from ..gp.posterior import ExactPosterior
 

@@ -1,41 +1,48 @@
-"""Exact Gaussian-process models of the unknown drifts ``f_i`` (paper §3.2, SPEC §5).
+"""Exact Gaussian-process models of the unknown drifts ``f_i`` (paper §3.2), two kinds with one interface.
 
 * :func:`fit_gp` — L-BFGS-B on the exact marginal log likelihood (or fixed hyperparameters) →
-:class:`DriftGP`.
-* :class:`ExactPosterior` — ``mu_i`` and ``rho_i`` of eqs (mean_i), (variance_i) as differentiable torch ops.
-* :class:`GPHyperparameters` — ``sigma_k``, ``l``, ``rho_f`` per output; :data:`PAPER_HYPERPARAMETERS`.
-* :func:`fit_multitask_gp` — correlated outputs (ICM, ``B ⊗ k``) → :class:`MultitaskDriftGP` with a
-  :class:`MultitaskPosterior`; :func:`fit_drift_gp` picks the kind (``gp.kind``).
+  :class:`DriftGP`, ``n`` independent SE-kernel GPs; :class:`GPHyperparameters`, :data:`PAPER_HYPERPARAMETERS`.
+* :func:`fit_multitask_gp` — correlated outputs (ICM, ``B ⊗ k``) → :class:`MultitaskDriftGP`.
+* :func:`fit_drift_gp` / :func:`load_drift_gp` — the kind by name, through the registry :data:`GP_KINDS`.
+* :class:`ExactPosterior`, :class:`MultitaskPosterior` — ``mu_i`` and ``rho_i`` of eqs (mean_i), (variance_i)
+  as differentiable torch ops (the model's ``.posterior``).
+
+One module per role, shared by both kinds (each imports only the ones above it):
+
+* ``linalg`` — SE kernel, Cholesky with a recorded jitter, the ICM joint matrix;
+* ``hyperparameters`` — :class:`GPHyperparameters`, :class:`MultitaskHyperparameters`;
+* ``model`` — the GPyTorch models (checks, tooling) and :func:`exact_gpytorch_settings`;
+* ``kernel_mean`` — :class:`SEKernelMean`: the posterior mean of both kinds, fast path and jets;
+* ``posterior`` — :class:`ExactPosterior`, :class:`MultitaskPosterior`;
+* ``results`` — :class:`FitResult`, :class:`MultitaskFitResult`, :class:`ModelFittingError`;
+* ``files`` — the model file format (save, checked load), :class:`GPFileError`;
+* ``mll`` — the exact marginal log likelihoods and the L-BFGS-B objectives;
+* ``search`` — per kind: the searches, their bounds and start points;
+* ``optimize`` — the L-BFGS-B fit with restarts, written once for both kinds;
+* ``drift`` — :class:`DriftGP`, :class:`MultitaskDriftGP`, the registry :data:`GP_KINDS`;
+* ``fit`` — :func:`fit_gp`, :func:`fit_multitask_gp`, :func:`fit_drift_gp`;
+* ``multitask`` — the ICM model's documentation and its names (re-exported).
 """
 
 from ._checks import Float32InputWarning, prepare_training_data
-from ._linalg import RELATIVE_JITTERS, CholeskyError
-from .drift import DriftGP, GPFileError
-from .fit import fit_gp, log_marginal_likelihood
+from .drift import GP_KINDS, DriftGP, MultitaskDriftGP, MultitaskWarning, load_drift_gp
+from .files import GPFileError
+from .fit import fit_drift_gp, fit_gp, fit_multitask_gp
+from .hyperparameters import PAPER_HYPERPARAMETERS, GPHyperparameters, MultitaskHyperparameters
+from .kernel_mean import SEKernelMean
+from .linalg import RELATIVE_JITTERS, CholeskyError
+from .mll import log_marginal_likelihood
 from .model import (
     LENGTHSCALE_FLOOR,
     NOISE_VARIANCE_FLOOR,
-    PAPER_HYPERPARAMETERS,
     SIGNAL_VARIANCE_FLOOR,
     BatchedExactGP,
-    GPHyperparameters,
+    MultitaskExactGP,
     exact_gpytorch_settings,
     make_likelihood,
 )
-from .multitask import (
-    GP_KINDS,
-    MultitaskDriftGP,
-    MultitaskExactGP,
-    MultitaskFitResult,
-    MultitaskHyperparameters,
-    MultitaskPosterior,
-    MultitaskWarning,
-    fit_drift_gp,
-    fit_multitask_gp,
-    load_drift_gp,
-)
-from .posterior import ExactPosterior, SEKernelMean
-from .results import FitResult, ModelFittingError, RestartRecord, RestartStatus
+from .posterior import ExactPosterior, MultitaskPosterior
+from .results import FitResult, ModelFittingError, MultitaskFitResult, RestartRecord, RestartStatus
 
 __all__ = [
     "fit_gp",

@@ -1,4 +1,5 @@
-"""Checks and conversions of GP training data (float64 by default, SPEC §2)."""
+"""Checks and conversions of GP training data (float64 by default: posterior variances near the data are
+~1e-8, which float32 cannot resolve)."""
 
 from __future__ import annotations
 
@@ -9,7 +10,8 @@ from torch import Tensor
 
 
 class Float32InputWarning(UserWarning):
-    """float32 training data were converted to float64 (SPEC §2: the case studies need float64)."""
+    """float32 training data were converted to float64 (the case studies need float64: in float32 the posterior
+    variances near the data go negative)."""
 
 
 def prepare_training_data(train_x: Tensor, train_y: Tensor) -> tuple[Tensor, Tensor]:

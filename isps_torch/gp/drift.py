@@ -1,17 +1,25 @@
-"""``DriftGP``: the learned drift ``f_i`` of one unknown subsystem, with save/load.
+"""The learned drift ``f_i`` of one unknown subsystem, both GP kinds, and the registry of kinds.
 
-A :class:`DriftGP` holds the training data, the hyperparameters, the GPyTorch model
-(:class:`~isps_torch.gp.model.BatchedExactGP`), the :class:`~isps_torch.gp.results.FitResult` and the exported
-:class:`~isps_torch.gp.posterior.ExactPosterior` (``.posterior``) that the controller and the bounds use.
-What it shares with the multitask (ICM) model :class:`~isps_torch.gp.multitask.MultitaskDriftGP` (the data,
-the prediction methods, save/load) is in their common base :class:`_DriftGPBase`.
+A model holds the training data, the hyperparameters, the GPyTorch model (:mod:`isps_torch.gp.model`), the fit
+result (:mod:`isps_torch.gp.results`) and the exported posterior (``.posterior``,
+:mod:`isps_torch.gp.posterior`) that the controller and the bounds use. Two kinds, with one interface (their
+common base :class:`_DriftGPBase`):
+
+* :class:`DriftGP` — ``n`` independent SE-kernel GPs (paper §3.2);
+* :class:`MultitaskDriftGP` — the multitask (ICM) GP ``B ⊗ k`` (:mod:`isps_torch.gp.multitask`).
+
+A kind is its class: it names its posterior, its GPyTorch model, its hyperparameters, its fit result, its file
+format (:mod:`isps_torch.gp.files`) and how it is fitted (``fit_space``, :mod:`isps_torch.gp.search`;
+``Kind.fit`` runs the shared L-BFGS-B fit of :mod:`isps_torch.gp.optimize`). :data:`GP_KINDS` maps each name
+(config ``gp.kind``) to its class: fitting by name (:func:`~isps_torch.gp.fit.fit_drift_gp`) and loading a
+file of either kind (:func:`load_drift_gp`) go through it, and a new kind is one entry.
 """
 
 from __future__ import annotations
 
 import os
-import pickle
-import secrets
+import time
+import warnings
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any, ClassVar
@@ -20,40 +28,57 @@ import torch
 from torch import Tensor
 
 from ._checks import prepare_training_data
-from ._linalg import RELATIVE_JITTERS, sha256_of_tensors
-from .model import BatchedExactGP, GPHyperparameters, make_likelihood
-from .posterior import ExactPosterior
-from .results import FitResult
+from .files import GPFileError, model_from_payload, read_model_file, save_model_file
+from .hyperparameters import GPHyperparameters, MultitaskHyperparameters, validate_task_rank
+from .linalg import RELATIVE_JITTERS, sha256_of_tensors
+from .model import BatchedExactGP, MultitaskExactGP, make_likelihood
+from .optimize import fit_model
+from .posterior import ExactPosterior, MultitaskPosterior
+from .results import FitResult, MultitaskFitResult
+from .search import IndependentFit, MultitaskFit
 
+__all__ = [
+    "GP_KINDS",
+    "DriftGP",
+    "MultitaskDriftGP",
+    "MultitaskWarning",
+    "GPFileError",
+    "load_drift_gp",
+    "FILE_FORMAT",
+    "FILE_VERSION",
+    "MULTITASK_FILE_FORMAT",
+    "MULTITASK_FILE_VERSION",
+]
+
+#: ``format`` tag and version of a saved :class:`DriftGP`.
 FILE_FORMAT = "isps_torch.DriftGP"
 FILE_VERSION = 1
-_POSTERIOR_BUFFERS = (
-    "train_x",
-    "alpha",
-    "cholesky",
-    "lengthscales",
-    "signal_variance",
-    "noise_variance",
-    "jitter",
-)
-#: ``format`` tag of a saved multitask model (``DriftGP.load`` dispatches on it; the class is in ``multitask``).
-_MULTITASK_FILE_FORMAT = "isps_torch.MultitaskDriftGP"
+#: ``format`` tag and version of a saved :class:`MultitaskDriftGP`.
+MULTITASK_FILE_FORMAT = "isps_torch.MultitaskDriftGP"
+MULTITASK_FILE_VERSION = 1
 
 
-class GPFileError(ValueError):
-    """A file that :meth:`DriftGP.load` refuses: not a DriftGP file, unsafe (a pickle that would run code),
-    corrupt, or whose training data do not match the stored SHA-256."""
+class MultitaskWarning(UserWarning):
+    """A multitask request that is served otherwise (``n = 1``: the multitask GP is the independent one)."""
+
+
+#: ``n = 1``: both kinds are the same model (the independent one is fitted).
+_ONE_OUTPUT = "gp.kind = multitask with n = 1 output: a multitask GP of one output is the independent GP; "
 
 
 class _DriftGPBase:
-    """What :class:`DriftGP` and :class:`~isps_torch.gp.multitask.MultitaskDriftGP` share: the training data,
-    the exported posterior (``.posterior``, which does the work), the GPyTorch model (``.model``), the
-    prediction methods and the file format (:meth:`save`, :meth:`load`).
+    """What :class:`DriftGP` and :class:`MultitaskDriftGP` share: the training data, the exported posterior
+    (``.posterior``, which does the work), the GPyTorch model (``.model``), the prediction methods and the file
+    format (:meth:`save`, :meth:`load`).
 
     Not a public class: ``isinstance(gp, DriftGP)`` stays the test for the independent model with a scalar
-    kernel per output (the RKHS and deterministic bounds need it). A subclass sets the class attributes below
-    and implements :meth:`_make_model`, :meth:`_hyperparameter_buffers` and ``jitter``.
+    kernel per output (the RKHS and deterministic bounds need it). A kind (a subclass, one entry of
+    :data:`GP_KINDS`) sets the class attributes below and implements ``fit``, :meth:`_make_model`,
+    :meth:`_hyperparameter_buffers` and ``jitter``.
     """
+
+    #: The kind's name in :data:`GP_KINDS` (config ``gp.kind``).
+    kind: ClassVar[str]
 
     #: The exported posterior: ``posterior_class.from_data(train_x, train_y, hyperparameters,
     #: relative_jitters=...)`` builds it and ``posterior_class(*buffers)`` (in the order of
@@ -64,6 +89,8 @@ class _DriftGPBase:
     file_format: ClassVar[str]
     file_version: ClassVar[int]
     posterior_buffers: ClassVar[tuple[str, ...]]
+    #: How the kind is fitted (:mod:`isps_torch.gp.search`): its searches, their bounds and start points.
+    fit_space: ClassVar[type]
 
     def __init__(
         self,
@@ -169,50 +196,7 @@ class _DriftGPBase:
             GPFileError: not a file of this kind, an unsafe or corrupt pickle, or a SHA-256 mismatch.
         """
         path = Path(path)
-        return cls._from_payload(path, read_model_file(path, cls._kind_name()), map_location)
-
-    @classmethod
-    def _from_payload(cls, path: Path, payload: Any, map_location):
-        """The model from a file's ``payload`` (as read by :func:`read_model_file`), every SHA-256 and the
-        hyperparameters checked against the posterior buffers, on ``map_location``."""
-        kind = cls._kind_name()
-        if not isinstance(payload, dict) or payload.get("format") != cls.file_format:
-            raise GPFileError(f"{str(path)!r} is not a {kind} file (no format tag {cls.file_format!r})")
-        if payload.get("version") != cls.file_version:
-            raise GPFileError(f"{str(path)!r}: unsupported {kind} file version {payload.get('version')!r}")
-        try:
-            train_x, train_y = payload["train_x"], payload["train_y"]
-            post_buffers = payload["posterior"]
-            digest = sha256_of_tensors(train_x, train_y)
-            if digest != payload["data_sha256"]:
-                raise GPFileError(
-                    f"{str(path)!r}: the training data do not match their stored SHA-256 "
-                    "(file altered or corrupt)"
-                )
-            tensors = [post_buffers[k] for k in cls.posterior_buffers]
-            if sha256_of_tensors(*tensors) != payload["posterior_sha256"]:
-                raise GPFileError(f"{str(path)!r}: the posterior buffers do not match their stored SHA-256")
-            if not torch.equal(post_buffers["train_x"], train_x):
-                raise GPFileError(f"{str(path)!r}: the posterior's inputs differ from the training data")
-            hp = cls.hyperparameters_class.from_dict(payload["hyperparameters"])
-            fit = (
-                cls.fit_result_class.from_dict(payload["fit_result"])
-                if payload["fit_result"] is not None
-                else None
-            )
-            posterior = cls.posterior_class(*tensors)
-            stored, given = cls._hyperparameter_buffers(posterior, hp)
-            if not all(
-                a.shape == b.shape and torch.allclose(a, b, rtol=1e-12, atol=0.0)
-                for a, b in zip(stored, given, strict=True)
-            ):
-                raise GPFileError(f"{str(path)!r}: the hyperparameters do not match the posterior's buffers")
-        except GPFileError:
-            raise
-        except (KeyError, TypeError, ValueError, AttributeError) as exc:
-            raise GPFileError(f"{str(path)!r}: malformed {kind} file: {exc!r}") from exc
-        model = cls(train_x, train_y, hp, fit_result=fit, _posterior=posterior)
-        return model.to(map_location)
+        return model_from_payload(cls, path, read_model_file(path, cls._kind_name()), map_location)
 
     def __repr__(self) -> str:
         method = self.fit_result.method if self.fit_result is not None else "fixed"
@@ -236,18 +220,38 @@ class DriftGP(_DriftGPBase):
 
     Attributes:
         train_x, train_y, hyperparameters, fit_result: as given.
-        posterior: the :class:`ExactPosterior` (mean, variance, std; differentiable to any order).
-        model: the GPyTorch :class:`BatchedExactGP` with the same hyperparameters (its noise includes the
-            jitter, so that both are the same GP); kept for checks and GPyTorch tooling.
+        posterior: the :class:`~isps_torch.gp.posterior.ExactPosterior` (mean, variance, std; differentiable
+            to any order).
+        model: the GPyTorch :class:`~isps_torch.gp.model.BatchedExactGP` with the same hyperparameters (its
+            noise includes the jitter, so that both are the same GP); kept for checks and GPyTorch tooling.
         data_sha256: SHA-256 of the training data.
+        kind: ``"independent"``.
+
+    Examples:
+        >>> import torch
+        >>> from isps_torch.gp import DriftGP, GPHyperparameters
+        >>> x = torch.rand(20, 2, dtype=torch.float64); y = torch.sin(x).sum(-1, keepdim=True)
+        >>> gp = DriftGP(x, y, GPHyperparameters((1.0,), ((0.5, 0.5),), (0.01,)))
+        >>> gp.mean(x[:3]).shape, gp.kind, gp.jitter
+        (torch.Size([3, 1]), 'independent', (0.0,))
     """
 
+    kind = "independent"
     posterior_class = ExactPosterior
     hyperparameters_class = GPHyperparameters
     fit_result_class = FitResult
+    fit_space = IndependentFit
     file_format = FILE_FORMAT
     file_version = FILE_VERSION
-    posterior_buffers = _POSTERIOR_BUFFERS
+    posterior_buffers = (
+        "train_x",
+        "alpha",
+        "cholesky",
+        "lengthscales",
+        "signal_variance",
+        "noise_variance",
+        "jitter",
+    )
 
     hyperparameters: GPHyperparameters
     posterior: ExactPosterior
@@ -277,64 +281,184 @@ class DriftGP(_DriftGPBase):
         return self.model.predict(x)
 
     @classmethod
+    def fit(
+        cls,
+        train_x: Tensor,
+        train_y: Tensor,
+        *,
+        hyperparameters: GPHyperparameters | None = None,
+        task_rank: int | None = None,
+        **options: Any,
+    ) -> DriftGP:
+        """The independent kind's fit: :func:`~isps_torch.gp.fit.fit_gp` (its arguments and errors).
+
+        Raises:
+            ValueError: a ``task_rank`` or multitask hyperparameters (they belong to the multitask kind).
+        """
+        start = time.perf_counter()
+        if task_rank is not None:
+            raise ValueError("gp.task_rank applies to gp.kind = multitask only")
+        if isinstance(hyperparameters, MultitaskHyperparameters):
+            raise ValueError("multitask hyperparameters given with gp.kind = independent")
+        train_x, train_y = prepare_training_data(train_x, train_y)
+        return fit_model(cls, train_x, train_y, hyperparameters=hyperparameters, start=start, **options)
+
+    @classmethod
     def load(cls, path: str | os.PathLike, *, map_location: torch.device | str = "cpu") -> DriftGP:
         """Read a file written by :meth:`save` (``torch.load(weights_only=True)``: no code runs on load).
 
         The posterior buffers are restored as saved, so predictions are identical to the saved model's. A file
-        written by :meth:`~isps_torch.gp.multitask.MultitaskDriftGP.save` is loaded as that model (same
-        interface), so that a run's ``model/gp_f<i>.pt`` loads whatever ``gp.kind`` made it.
+        written by :meth:`MultitaskDriftGP.save` is loaded as that model (same interface), so that a run's
+        ``model/gp_f<i>.pt`` loads whatever ``gp.kind`` made it (:func:`load_drift_gp`).
 
         Raises:
             FileNotFoundError: no such file.
             GPFileError: not a DriftGP file, an unsafe or corrupt pickle, or data that do not match their
                 SHA-256.
         """
-        path = Path(path)
-        payload = read_model_file(path, "DriftGP")
-        if isinstance(payload, dict) and payload.get("format") == _MULTITASK_FILE_FORMAT:
-            from .multitask import MultitaskDriftGP  # a multitask (ICM) model: same interface
-
-            return MultitaskDriftGP._from_payload(path, payload, map_location)
-        return cls._from_payload(path, payload, map_location)
+        return load_drift_gp(path, map_location=map_location)
 
 
-def save_model_file(
-    model: Any, path: str | os.PathLike, fmt: str, version: int, buffers: Sequence[str]
-) -> Path:
-    """Write ``model`` (a :class:`DriftGP` or a multitask one) to ``path`` with ``torch.save``: a dict of plain
-    tensors, strings and numbers only (readable with ``torch.load(weights_only=True)``), with the SHA-256 of the
-    posterior ``buffers``, written atomically."""
-    path = Path(path)
-    payload: dict[str, Any] = {
-        "format": fmt,
-        "version": version,
-        "train_x": model.train_x.detach().cpu().contiguous(),
-        "train_y": model.train_y.detach().cpu().contiguous(),
-        "data_sha256": model.data_sha256,
-        "hyperparameters": model.hyperparameters.to_dict(),
-        "posterior": {k: getattr(model.posterior, k).detach().cpu().contiguous() for k in buffers},
-        "fit_result": model.fit_result.to_dict() if model.fit_result is not None else None,
-    }
-    payload["posterior_sha256"] = sha256_of_tensors(*payload["posterior"].values())
-    # same temporary-name convention as the run folder (".<name>.<random>.tmp"), so that a write cut short is
-    # recognised as such by `isps-torch inspect`
-    tmp = path.with_name(f".{path.name}.{secrets.token_hex(4)}.tmp")
-    torch.save(payload, tmp)
-    os.replace(tmp, path)
-    return path
+class MultitaskDriftGP(_DriftGPBase):
+    """The multitask (ICM) GP model of one unknown drift ``f_i``, with the interface of :class:`DriftGP`
+    (``.posterior``, ``.fit_result``, ``.train_x``, ``.train_y``, ``.save``, ``.load``,
+    ``.mean``/``.variance``/``.std``, ``mean_jet``, ``predict_gpytorch``), so that the pipeline takes either:
+    both derive from the same base (:class:`_DriftGPBase`), which builds the posterior from ``posterior_class``
+    and reads and writes the file. It is not a ``DriftGP`` (``isinstance`` says which models have the scalar
+    kernel per output that the RKHS and deterministic bounds need).
+
+    Usually made by :func:`~isps_torch.gp.fit.fit_multitask_gp`.
+
+    Args:
+        train_x: ``(N, D)`` inputs ``nu_i``.
+        train_y: ``(N, n)`` targets ``y_i``.
+        hyperparameters: a :class:`~isps_torch.gp.hyperparameters.MultitaskHyperparameters`, used exactly.
+        fit_result: how they were obtained.
+        relative_jitters: allowed Cholesky jitters relative to the mean diagonal (``()`` forbids any).
+
+    Attributes:
+        posterior: the :class:`~isps_torch.gp.posterior.MultitaskPosterior`.
+        model: the GPyTorch :class:`~isps_torch.gp.model.MultitaskExactGP` with the same hyperparameters (its
+            task noises include the jitter).
+        kind: ``"multitask"``.
+
+    Examples:
+        >>> import torch
+        >>> from isps_torch.gp import MultitaskDriftGP, MultitaskHyperparameters
+        >>> x = torch.rand(20, 2, dtype=torch.float64); y = torch.cat([torch.sin(x), torch.cos(x)], -1)[:, :2]
+        >>> hp = MultitaskHyperparameters(((1.0, 0.5), (0.5, 1.0)), (0.5, 0.5), (0.01, 0.01))
+        >>> gp = MultitaskDriftGP(x, y, hp)
+        >>> gp.mean(x[:3]).shape, gp.kind
+        (torch.Size([3, 2]), 'multitask')
+    """
+
+    kind = "multitask"
+    posterior_class = MultitaskPosterior
+    hyperparameters_class = MultitaskHyperparameters
+    fit_result_class = MultitaskFitResult
+    fit_space = MultitaskFit
+    file_format = MULTITASK_FILE_FORMAT
+    file_version = MULTITASK_FILE_VERSION
+    posterior_buffers = (
+        "train_x",
+        "lengthscales",
+        "task_covariance",
+        "noise_variance",
+        "alpha",
+        "joint_cholesky",
+        "jitter",
+    )
+
+    hyperparameters: MultitaskHyperparameters
+    posterior: MultitaskPosterior
+    model: MultitaskExactGP
+
+    def _make_model(self) -> MultitaskExactGP:
+        model = MultitaskExactGP(self.train_x, self.train_y)
+        model.set_hyperparameters(self.hyperparameters, extra_noise=float(self.posterior.jitter))
+        return model
+
+    @staticmethod
+    def _hyperparameter_buffers(posterior: MultitaskPosterior, hp: MultitaskHyperparameters):
+        return (
+            (posterior.task_covariance, posterior.lengthscales, posterior.noise_variance),
+            (hp.task_covariance_tensor(), hp.lengthscale_tensor(), hp.noise_variance()),
+        )
+
+    @property
+    def jitter(self) -> tuple[float, ...]:
+        """The joint Cholesky's jitter, repeated per output (0: none)."""
+        return (float(self.posterior.jitter),) * self.num_outputs
+
+    def predict_gpytorch(self, x: Tensor) -> tuple[Tensor, Tensor]:
+        """GPyTorch's latent predictive ``(mean, variance)``, ``(M, n)`` each (exact Cholesky path)."""
+        mean, var, _ = self.model.predict(x)
+        return mean, var
+
+    @classmethod
+    def fit(
+        cls,
+        train_x: Tensor,
+        train_y: Tensor,
+        *,
+        hyperparameters: MultitaskHyperparameters | GPHyperparameters | None = None,
+        task_rank: int | None = None,
+        **options: Any,
+    ) -> MultitaskDriftGP | DriftGP:
+        """The multitask kind's fit: :func:`~isps_torch.gp.fit.fit_multitask_gp` (its arguments and errors).
+
+        Independent ``hyperparameters`` are converted with
+        :meth:`~isps_torch.gp.hyperparameters.MultitaskHyperparameters.from_independent` (``B`` diagonal: the
+        same GP). For ``n = 1`` both kinds are the same model: a :class:`MultitaskWarning` says so and the
+        independent :class:`DriftGP` is fitted.
+        """
+        start = time.perf_counter()
+        if isinstance(hyperparameters, GPHyperparameters):
+            if hyperparameters.num_outputs == 1:
+                warnings.warn(_ONE_OUTPUT + "using the independent model", MultitaskWarning, stacklevel=3)
+                return DriftGP.fit(train_x, train_y, hyperparameters=hyperparameters, **options)
+            hyperparameters = MultitaskHyperparameters.from_independent(hyperparameters)
+        train_x, train_y = prepare_training_data(train_x, train_y)
+        n = train_y.shape[1]
+        rank = validate_task_rank(task_rank, n)
+        if n == 1:
+            warnings.warn(_ONE_OUTPUT + "fitting the independent model", MultitaskWarning, stacklevel=3)
+            marginal = hyperparameters.marginal() if hyperparameters is not None else None
+            return DriftGP.fit(train_x, train_y, hyperparameters=marginal, **options)
+        return fit_model(
+            cls, train_x, train_y, hyperparameters=hyperparameters, task_rank=rank, start=start, **options
+        )
 
 
-def read_model_file(path: Path, kind: str) -> Any:
-    """``torch.load(path, weights_only=True)`` (no code runs on load), with clear errors for a missing, unsafe or
-    foreign file; ``kind`` names the model in the messages."""
-    if not path.is_file():
-        raise FileNotFoundError(f"no {kind} file at {str(path)!r}")
+#: The GP kinds by name (config ``gp.kind``): a kind is its model class (see the module docstring). Fitting by
+#: name (:func:`~isps_torch.gp.fit.fit_drift_gp`, the run's fit stage) and loading a file of either kind
+#: (:func:`load_drift_gp`, :meth:`DriftGP.load`) dispatch through it.
+GP_KINDS: dict[str, type[_DriftGPBase]] = {"independent": DriftGP, "multitask": MultitaskDriftGP}
+
+
+def kind_of(name: str) -> type[_DriftGPBase]:
+    """The kind registered under ``name`` in :data:`GP_KINDS`.
+
+    Raises:
+        ValueError: an unknown name (the message lists the known ones).
+    """
     try:
-        return torch.load(path, map_location="cpu", weights_only=True)
-    except pickle.UnpicklingError as exc:
-        raise GPFileError(
-            f"{str(path)!r} was refused: it is not a plain-tensor file (torch.load(weights_only=True) "
-            f"rejected it; it may contain code to run on load): {exc}"
-        ) from exc
-    except Exception as exc:  # noqa: BLE001 - any other failure to parse: a corrupt or foreign file
-        raise GPFileError(f"{str(path)!r} is not a readable {kind} file: {exc}") from exc
+        return GP_KINDS[name]
+    except (KeyError, TypeError):
+        raise ValueError(f"gp.kind must be one of {list(GP_KINDS)}, got {name!r}") from None
+
+
+def load_drift_gp(path: str | os.PathLike, *, map_location: torch.device | str = "cpu"):
+    """Load a saved GP of either kind (:class:`DriftGP` or :class:`MultitaskDriftGP`): the file's format tag
+    picks the kind in :data:`GP_KINDS` (``torch.load(weights_only=True)``: no code runs on load).
+
+    Raises:
+        FileNotFoundError: no such file.
+        GPFileError: a file of no known kind, an unsafe or corrupt pickle, or data that do not match their
+            SHA-256.
+    """
+    path = Path(path)
+    payload = read_model_file(path, "DriftGP")
+    tag = payload.get("format") if isinstance(payload, dict) else None
+    kind = next((k for k in GP_KINDS.values() if k.file_format == tag), DriftGP)  # DriftGP: says "not a ..."
+    return model_from_payload(kind, path, payload, map_location)

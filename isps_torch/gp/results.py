@@ -1,4 +1,10 @@
-"""Result objects of GP fitting (frozen dataclasses) and the fitting error."""
+"""Result objects of GP fitting, both kinds (frozen dataclasses), and the fitting error.
+
+:class:`FitResult` (independent kind) and :class:`MultitaskFitResult` record what
+:func:`~isps_torch.gp.fit.fit_gp` / :func:`~isps_torch.gp.fit.fit_multitask_gp` did, one :class:`RestartRecord`
+per L-BFGS-B restart; :class:`ModelFittingError` is raised when every restart failed (no model is built).
+They hold plain Python values only, so that ``to_dict`` is safe for JSON and ``torch.load(weights_only=True)``.
+"""
 
 from __future__ import annotations
 
@@ -6,7 +12,7 @@ import enum
 from dataclasses import asdict, dataclass, field
 from typing import Any, ClassVar
 
-from .model import GPHyperparameters
+from .hyperparameters import GPHyperparameters, MultitaskHyperparameters
 
 
 class RestartStatus(str, enum.Enum):
@@ -20,11 +26,12 @@ class RestartStatus(str, enum.Enum):
 
 @dataclass(frozen=True)
 class RestartRecord:
-    """One restart of :func:`~isps_torch.gp.fit.fit_gp` for one output (outputs are fitted independently).
+    """One L-BFGS-B restart of a fit: of one output for :func:`~isps_torch.gp.fit.fit_gp` (outputs are fitted
+    independently), of the joint objective for :func:`~isps_torch.gp.fit.fit_multitask_gp` (``output = -1``).
 
     Attributes:
         index: restart number (0 is the data-driven initial point).
-        output: the output ``j`` (0-based).
+        output: the output ``j`` (0-based); ``-1`` for the joint objective of the multitask kind.
         init: ``"data-driven"`` or ``"sampled"``.
         status: a :class:`RestartStatus` value.
         message: the optimizer's message, or why the restart failed.
@@ -111,6 +118,28 @@ class FitResult:
             "best_restart": tuple(int(v) for v in d.get("best_restart", ())),
             "restarts": tuple(RestartRecord(**r) for r in d.get("restarts", ())),
         }
+
+
+@dataclass(frozen=True)
+class MultitaskFitResult(FitResult):
+    """:class:`~isps_torch.gp.FitResult` of a multitask fit: ``hyperparameters`` is a
+    :class:`MultitaskHyperparameters`; the objective is joint, so ``mll_per_output`` has one entry (the joint
+    MLL), each :class:`RestartRecord` has ``output = -1`` and ``best_restart`` one entry; ``jitter`` repeats
+    the joint jitter per output; ``task_rank`` is ``r``."""
+
+    task_rank: int = 0
+    kind: str = "multitask"
+
+    hyperparameters_class: ClassVar[type] = MultitaskHyperparameters
+
+    def to_dict(self) -> dict[str, Any]:
+        d = super().to_dict()
+        d["task_rank"], d["kind"] = int(self.task_rank), self.kind
+        return d
+
+    @classmethod
+    def _fields_from_dict(cls, d: dict[str, Any]) -> dict[str, Any]:
+        return {**super()._fields_from_dict(d), "task_rank": int(d.get("task_rank", 0))}
 
 
 class ModelFittingError(RuntimeError):

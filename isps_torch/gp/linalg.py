@@ -1,4 +1,13 @@
-"""Private linear algebra for the exact GP path: the SE kernel and a Cholesky with a recorded jitter.
+"""Linear algebra of the exact GP path, shared by both GP kinds and by their users (data design, RKHS bound).
+
+* the ARD squared-exponential kernel of paper §3.2 (:func:`se_kernel`, :func:`se_kernel_train`, and the
+  squared distances :func:`scaled_sqdist`);
+* a Cholesky factor that adds a diagonal jitter only where a plain one fails, and records it
+  (:func:`robust_cholesky`, :data:`RELATIVE_JITTERS`, :class:`CholeskyError`), and the iteratively refined
+  solve of the posterior weights (:func:`refined_cholesky_solve`);
+* the joint matrix ``B ⊗ K + diag(rho_f^2) ⊗ I`` of the multitask (ICM) kind (:func:`joint_matrix`,
+  :func:`stack_targets`);
+* :func:`sha256_of_tensors`, the digest that model files store.
 
 Everything here is plain torch, float64 by default, and differentiable by autograd and ``torch.func``.
 """
@@ -9,6 +18,19 @@ import hashlib
 
 import torch
 from torch import Tensor
+
+__all__ = [
+    "RELATIVE_JITTERS",
+    "CholeskyError",
+    "scaled_sqdist",
+    "se_kernel",
+    "se_kernel_train",
+    "refined_cholesky_solve",
+    "robust_cholesky",
+    "joint_matrix",
+    "stack_targets",
+    "sha256_of_tensors",
+]
 
 #: Jitter schedule, relative to the mean diagonal of the matrix: tried in order after a plain Cholesky fails.
 RELATIVE_JITTERS: tuple[float, ...] = (1e-14, 1e-13, 1e-12, 1e-11, 1e-10, 1e-9, 1e-8, 1e-7, 1e-6)
@@ -145,6 +167,29 @@ def robust_cholesky(
         f"K + sigma^2 I is not positive definite for output(s) {bad} {tried}; the inputs are "
         "(near-)duplicated and the noise is too small"
     )
+
+
+def joint_matrix(k: Tensor, task_covariance: Tensor, noise_variance: Tensor) -> Tensor:
+    """``A = B ⊗ K + diag(rho_f^2) ⊗ I_N`` ``(nN, nN)`` of the multitask (ICM) GP, task-major (index
+    ``t N + k``).
+
+    Args:
+        k: ``K`` ``(N, N)``, the shared kernel's training matrix (unit signal variance).
+        task_covariance: ``B`` ``(n, n)``.
+        noise_variance: ``rho_f^2`` ``(n,)``, one per output.
+
+    Returns:
+        ``(nN, nN)``.
+    """
+    num = k.shape[-1]
+    a = torch.kron(task_covariance, k)
+    return a + torch.diag_embed(noise_variance.repeat_interleave(num))
+
+
+def stack_targets(train_y: Tensor) -> Tensor:
+    """``(N, n) -> (nN,)`` task-major: ``vec(y) = [y_{:,1}; ...; y_{:,n}]`` (the order of
+    :func:`joint_matrix`)."""
+    return train_y.transpose(0, 1).reshape(-1)
 
 
 def sha256_of_tensors(*tensors: Tensor) -> str:
