@@ -66,7 +66,7 @@ def _no_fitting(monkeypatch):
     from isps_torch.experiment.stages import bounds, control, data, models
 
     for mod, name in [
-        (models, "fit_gp"),
+        (models, "fit_drift_gp"),
         (data, "collect_data"),
         (bounds, "max_posterior_std"),
         (bounds, "monte_carlo_inverse"),

@@ -1,16 +1,17 @@
-"""Stage 2, fit models (SPEC §5): ``mu_i`` for each subsystem -> ``model/gp_f<i>.pt``, ``stages/models.json``.
+"""Stage 2, fit models (paper §3.2): ``mu_i`` for each subsystem -> ``model/gp_f<i>.pt``, ``stages/models.json``.
 
-``model: gp`` fits one :class:`~isps_torch.gp.DriftGP` per unknown ``f_i`` (:func:`fit_subsystem`); a new model
-kind (``gp.kind``) is dispatched in :func:`fit_subsystem` and must give a ``mu_i`` the controller can
-differentiate, and, for the bounds stage, a posterior with ``std`` (``rho``) or none (then ``rho_bar`` and the
-RKHS/deterministic bounds are skipped for it: see ``stages/bounds.py``).
+``model: gp`` fits one GP per unknown ``f_i`` (:func:`fit_subsystem`), of the kind ``gp.kind`` names in the
+registry :data:`~isps_torch.gp.GP_KINDS` (a :class:`~isps_torch.gp.DriftGP` by default); a new kind is an entry
+there and must give a ``mu_i`` the controller can differentiate, and, for the bounds stage, a posterior with
+``std`` (``rho``) or none (then ``rho_bar`` and the RKHS/deterministic bounds are skipped for it: see
+``stages/bounds.py``).
 """
 
 from __future__ import annotations
 
 from typing import Any
 
-from ...gp import DriftGP, GPHyperparameters, fit_gp
+from ...gp import DriftGP, GPHyperparameters, MultitaskHyperparameters, fit_drift_gp
 from ..config import ConfigError
 from .common import StageContext, stream_generator
 from .results import DataResult, ModelsResult
@@ -28,7 +29,7 @@ def fixed_hyperparameters(cfg, i: int) -> GPHyperparameters | None:
 
 
 def fit_subsystem(ctx: StageContext, i: int, data: DataResult) -> DriftGP:
-    """Fit (or fix) the GP of ``f_i`` on its data (L-BFGS-B with restarts, SPEC §5)."""
+    """Fit (or fix) the GP of ``f_i`` on its data (L-BFGS-B with restarts, paper §6), of the kind ``gp.kind``."""
     cfg = ctx.cfg
     sub = data.dataset[i]
     hp = fixed_hyperparameters(cfg, i)
@@ -44,21 +45,23 @@ def fit_subsystem(ctx: StageContext, i: int, data: DataResult) -> DriftGP:
         "seed": int(stream_generator(cfg.seed, "gp").initial_seed() % (2**31)) + i,
         "progress": ctx.progress,
     }
-    if cfg.gp.kind == "multitask":
-        return _fit_multitask(ctx, i, sub, hp, options)
-    return fit_gp(sub.inputs, sub.targets, hyperparameters=hp, **options)
+    kind, task_rank, hp = _kind_for(ctx, i, sub.targets.shape[-1], hp)
+    return fit_drift_gp(
+        sub.inputs, sub.targets, kind=kind, task_rank=task_rank, hyperparameters=hp, **options
+    )
 
 
-def _fit_multitask(ctx: StageContext, i: int, sub, hp: GPHyperparameters | None, options: dict):
-    """``gp.kind: multitask``: the ICM GP (:mod:`isps_torch.gp.multitask`); for ``n = 1`` the independent GP,
-    with a note in the log (both kinds are the same model then). Fixed ``gp.hyperparameters.<i>`` become
-    ``B = diag(sigma_k^2)`` with their (shared) lengthscales."""
-    from ...gp.multitask import MultitaskHyperparameters, fit_multitask_gp
-
-    n = sub.targets.shape[-1]
+def _kind_for(ctx: StageContext, i: int, n: int, hp: GPHyperparameters | None) -> tuple[str, int | None, Any]:
+    """The ``gp.kind`` to fit ``f_i`` with, its task rank and fixed hyperparameters. ``gp.kind: multitask``
+    (:mod:`isps_torch.gp.multitask`): for ``n = 1`` the independent GP, with a note in the log (both kinds are
+    the same model then); fixed ``gp.hyperparameters.<i>`` become ``B = diag(sigma_k^2)`` with their (shared)
+    lengthscales."""
+    kind = ctx.cfg.gp.kind
+    if kind != "multitask":
+        return kind, None, hp
     if n == 1:
         ctx.log(f"note: GP f_{i}: gp.kind = multitask with n = 1 output is the independent GP; fitting that")
-        return fit_gp(sub.inputs, sub.targets, hyperparameters=hp, **options)
+        return "independent", None, hp
     mt = None
     if hp is not None:
         try:
@@ -66,7 +69,7 @@ def _fit_multitask(ctx: StageContext, i: int, sub, hp: GPHyperparameters | None,
         except ValueError as exc:
             raise ConfigError(f"gp.hyperparameters.{i} with gp.kind = multitask: {exc}") from exc
     ctx.log(f"GP f_{i}: multitask (ICM), task rank {ctx.cfg.gp.task_rank or n} of n = {n}")
-    return fit_multitask_gp(sub.inputs, sub.targets, task_rank=ctx.cfg.gp.task_rank, hyperparameters=mt, **options)
+    return kind, ctx.cfg.gp.task_rank, mt
 
 
 def fit_models(ctx: StageContext, data: DataResult) -> ModelsResult:
