@@ -1,7 +1,7 @@
-"""Data design: where to measure so that ``rho_bar`` is small for a given ``N`` (SPEC §14).
+"""Data design: where to measure so that ``rho_bar`` is small for a given ``N`` (``docs/theory.md``, "Data design").
 
 Every error bound is ``b_i = ||eta_i|| ||rho_bar_i||`` with ``rho_bar_i`` the largest posterior std over the box
-``N_i`` (SPEC §6), and the posterior variance
+``N_i`` (paper §3.2, Lemmas 3.2 and 3.4), and the posterior variance
 
 .. math::
     \\rho_{i,j}^2(x) = k_j(x, x) - k_j(x, X)^\\top (K_j(X, X) + \\rho_f^2 I)^{-1} k_j(X, x)
@@ -65,7 +65,7 @@ class DesignError(ValueError):
 
 @dataclass(frozen=True)
 class DesignSettings:
-    """Options of the designed data sources (config section ``data.design``; SPEC §14).
+    """Options of the designed data sources (config section ``data.design``; ``docs/theory.md``, "Data design").
 
     Attributes:
         pilot: greedy with fitted hyperparameters: size of the pilot Sobol set that is measured and fitted
@@ -401,7 +401,7 @@ def greedy_variance_design(
     dtype: torch.dtype = torch.float64,
     device: torch.device | str | None = None,
 ) -> Design:
-    """Greedy maximum-variance design of ``count`` new inputs in a box (SPEC §14; module docstring).
+    """Greedy maximum-variance design of ``count`` new inputs in a box (module docstring; ``docs/theory.md``, "Data design").
 
     Step ``t`` adds ``argmax_x sum_j rho_j^2(x | X_{<t})``: the best candidate, then ``ascent_steps`` of projected
     Adam from the ``top_k`` best candidates (the best point found is kept). ``L`` and the candidates' variances

@@ -1,4 +1,4 @@
-"""Data design (SPEC §14): grid, Sobol and greedy maximum-variance inputs."""
+"""Data design (``docs/theory.md``, "Data design"): grid, Sobol and greedy maximum-variance inputs."""
 
 from __future__ import annotations
 

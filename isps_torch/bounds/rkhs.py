@@ -1,4 +1,4 @@
-"""The RKHS (probabilistic) error bound of Lemma 3.2 (paper §3.2, SPEC §6).
+"""The RKHS (probabilistic) error bound of Lemma 3.2 (paper §3.2).
 
 .. math::
     \\eta_{i,j} = B_{i,j} + \\sigma \\sqrt{2(\\gamma_{i,j} + 1 + \\ln(n h / \\varepsilon))},
