@@ -1,4 +1,4 @@
-"""The RKHS (probabilistic) error bound of Lemma 3.2 (paper §3.2, SPEC §6).
+"""The RKHS (probabilistic) error bound of Lemma 3.2 (paper §3.2).
 
 .. math::
     \\eta_{i,j} = B_{i,j} + \\sigma \\sqrt{2(\\gamma_{i,j} + 1 + \\ln(n h / \\varepsilon))},
@@ -23,7 +23,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from ..gp._linalg import se_kernel
+from ..gp.linalg import se_kernel
 from ..gp.model import GPHyperparameters
 from ..gp.posterior import ExactPosterior
 
