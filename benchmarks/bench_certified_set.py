@@ -1,0 +1,160 @@
+"""Certified set by tubes benchmark (issue 23): coverage of the empirical stay-set, cost against simulation, and
+the certified pairs' falsification counts, per case study.
+
+    python benchmarks/bench_certified_set.py [--cases maglev_auto manipulator_region] [--states 20000]
+        [--reference-states 10000] [--pairs 10000] [--workers 2] [--json PATH]
+    python benchmarks/bench_certified_set.py --from-runs RUN_DIR [RUN_DIR ...] [--json PATH]
+
+Each case is a full run of its config (``isps-torch run``) with ``certify.states``, ``certify.reference_states``
+and ``sim.pairs`` certified pairs (``sim.families=[certified]``, sharded on ``--workers``); ``--from-runs``
+tabulates finished run folders instead. Per case: the certified share of ``X`` (Clopper–Pearson), the
+stay-set and the coverage (certified share of the reference states that stayed in ``X``), ``certified_but_left``
+(must be 0), the cost of certifying per state against simulating per state (the two timed in the same run:
+``seconds / states`` against ``stay_seconds / reference_states``), and over the certified pairs exits,
+non-finite states, tube- and corrected-bound violations (all must be 0).
+
+Targets (issue 23), checked and printed: coverage >= 0.95 with its lower limit >= 0.93; ``certified_but_left``
+0; every certified-pair count 0; the cost ratio <= 0.25. The machine and the date are recorded with the results.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+
+def run_case(case: str, args) -> Path:
+    from isps_torch.experiment.config import load_config
+    from isps_torch.experiment.runner import run_experiment
+
+    overrides = [
+        f"certify.states={args.states}",
+        f"certify.reference_states={args.reference_states}",
+        f"sim.pairs={args.pairs}",
+        "sim.families=[certified]",
+        f"sim.workers={args.workers}",
+        f"output.dir={args.out}",
+    ]
+    cfg = load_config(ROOT / "configs" / f"{case}.yaml", overrides)
+    return Path(run_experiment(cfg, progress=not args.no_progress).run_dir)
+
+
+def row_of(run_dir: Path) -> dict:
+    m = json.loads((run_dir / "metrics.json").read_text())
+    c = m["certified_set"]
+    cfg_name = run_dir.name
+    cost = (c["seconds"] / c["states"]) / (c["stay_seconds"] / c["reference_states"])
+    return {
+        "run": cfg_name,
+        "run_dir": str(run_dir),
+        "system": m["system"],
+        "states": c["states"],
+        "volume_fraction": c["volume_fraction"],
+        "ball_volume_fraction": c["ball_volume_fraction"],
+        "reference_states": c["reference_states"],
+        "stayed": c["stayed"],
+        "stay_fraction": c["stay_fraction"],
+        "coverage": c["coverage"],
+        "certified_but_left": c["certified_but_left"],
+        "terminal_time_median": c["terminal_time_median"],
+        "seconds_per_state_certify": c["seconds"] / c["states"],
+        "seconds_per_state_simulate": c["stay_seconds"] / c["reference_states"],
+        "cost_ratio": cost,
+        "pairs": c["pairs"],
+        "exits": c["exits"],
+        "nonfinite": c["nonfinite"],
+        "absolute_violations": c["absolute_violations"],
+        "corrected_violations": c["corrected_violations"],
+        "reasons": (m.get("certified_set_detail") or {}).get("reasons"),
+        "seed": m["seed"],
+    }
+
+
+def targets(r: dict) -> dict[str, bool]:
+    cov = r["coverage"] or [0.0, 0.0]
+    mid = r["stayed"] and (r["coverage"][0] + r["coverage"][1]) / 2
+    counts = ("exits", "nonfinite", "absolute_violations", "corrected_violations")
+    return {
+        "coverage >= 0.95 (lower limit >= 0.93)": bool(mid and mid >= 0.95 and cov[0] >= 0.93),
+        "certified_but_left = 0": r["certified_but_left"] == 0,
+        "certified pairs: 0 exits, 0 non-finite, 0 tube and 0 corrected violations": all(
+            r[k] == 0 for k in counts
+        ),
+        "cost ratio <= 0.25": r["cost_ratio"] <= 0.25,
+    }
+
+
+def table(rows: list[dict]) -> str:
+    def iv(v):
+        return "—" if v is None else f"[{v[0]:.4f}, {v[1]:.4f}]"
+
+    lines = [
+        "| run | certified / states | volume fraction (tube) | (ball) | stayed / reference | coverage | "
+        "certified but left | certify / simulate per state | certified pairs: exits, non-finite, tube, corrected |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        certified = round((r["volume_fraction"][0] + r["volume_fraction"][1]) / 2 * r["states"])
+        lines.append(
+            f"| `{r['run']}` | ~{certified} / {r['states']} | {iv(r['volume_fraction'])} | "
+            f"{iv(r['ball_volume_fraction'])} | {r['stayed']} / {r['reference_states']} | {iv(r['coverage'])} | "
+            f"{r['certified_but_left']} | {r['seconds_per_state_certify'] * 1e3:.3g} ms / "
+            f"{r['seconds_per_state_simulate'] * 1e3:.3g} ms = {r['cost_ratio']:.3g}x | {r['pairs']}: "
+            f"{r['exits']}, {r['nonfinite']}, {r['absolute_violations']}, {r['corrected_violations']} |"
+        )
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--cases", nargs="+", default=["maglev_auto", "manipulator_region"])
+    p.add_argument("--states", type=int, default=20_000)
+    p.add_argument("--reference-states", type=int, default=10_000)
+    p.add_argument("--pairs", type=int, default=10_000)
+    p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--out", default="runs/bench_certified_set")
+    p.add_argument("--from-runs", nargs="+", default=None, help="tabulate finished run folders instead")
+    p.add_argument("--json", default=str(ROOT / "benchmarks" / "results" / "certified_set.json"))
+    p.add_argument("--no-progress", action="store_true")
+    args = p.parse_args(argv)
+    t0 = time.perf_counter()
+    run_dirs = (
+        [Path(d) for d in args.from_runs] if args.from_runs else [run_case(c, args) for c in args.cases]
+    )
+    rows = [row_of(d) for d in run_dirs]
+    print(table(rows))
+    ok = True
+    for r in rows:
+        for name, met in targets(r).items():
+            ok &= met
+            print(f"{r['run']}: {name}: {'met' if met else 'NOT MET'}")
+    record = {
+        "benchmark": "certified set by tubes (issue 23)",
+        "command": "python benchmarks/bench_certified_set.py "
+        + " ".join(argv if argv is not None else sys.argv[1:]),
+        "date": time.strftime("%Y-%m-%d", time.gmtime()),
+        "machine": {
+            "platform": platform.platform(),
+            "processor": platform.processor(),
+            "cpus": os.cpu_count(),
+        },
+        "wall_s": round(time.perf_counter() - t0, 1),
+        "rows": [{**r, "targets": targets(r)} for r in rows],
+    }
+    out = Path(args.json)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(record, indent=1) + "\n")
+    print(f"wrote {out}")
+    return 0 if ok else 1
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
