@@ -7,6 +7,11 @@ every key whose default another change may move (``sim.families``, ``data.source
 stored here as ``<config>.metrics.json`` and ``<config>.closeness.npz``. ``tests/test_goldens.py`` reruns each
 case and compares with :func:`compare` (strings, ints, bools and ``None`` exactly; floats and float arrays to
 1e-12 relative). Regenerate only for a change that is *meant* to move the numbers, and say so in the commit.
+
+The goldens are per CPU type: BLAS picks its kernels by the CPU, and the GP fits' L-BFGS-B paths follow the
+round-off (on an AMD EPYC against the Xeon they were first recorded on: up to 1e-8 relative, and in
+``maglev_auto``'s ``f_3`` fit a stop on another criterion, 1.5e-3). They are recorded on the machine type CI
+runs on; on a new type, regenerate them in their own commit and say so.
 """
 
 from __future__ import annotations
