@@ -78,6 +78,39 @@ def row_of(run_dir: Path) -> dict:
     }
 
 
+def limits(run_dir: Path) -> dict[str, float | None]:
+    """What limits the uncovered share: the coverage of the run's stayed reference states recertified with one
+    ingredient changed (diagnostics, not certificates): the norm tube alone (no block tube), half and zero error
+    bounds (zero: the nominal alone, whose only limit is the step allowance and the terminal ball), a 4x larger
+    step budget."""
+    from isps_torch.experiment.reuse import load_run
+    from isps_torch.tube import CertifiedSet
+
+    r = load_run(run_dir).stages.certify.certified_set
+    R = r.reference_states
+    x = r.certificate.states[:R][r.stayed[:R]]
+    if x.shape[0] == 0:
+        return {}
+    base = r.set.to_dict()
+    ctrl = r.set.controller
+
+    def coverage(**change) -> float:
+        d = {**base, **{k: v for k, v in change.items() if k != "settings"}}
+        d["settings"] = {**base["settings"], **change.get("settings", {})}
+        cs = CertifiedSet.from_dict(d, ctrl)
+        return float(cs.certify(x).certified.double().mean())
+
+    scale = lambda f: [None if b is None else f * b for b in base["error_bounds"]]  # noqa: E731
+    out = {
+        "as run": float(r.certificate.certified[:R][r.stayed[:R]].double().mean()),
+        "norm tube only": coverage(settings={"block_tube": False}),
+        "error bounds x 0.5": coverage(error_bounds=scale(0.5)),
+        "error bounds x 0 (the nominal alone)": coverage(error_bounds=scale(0.0)),
+        "step budget x 4": coverage(settings={"max_steps": 4 * base["settings"]["max_steps"]}),
+    }
+    return out
+
+
 def targets(r: dict) -> dict[str, bool]:
     cov = r["coverage"] or [0.0, 0.0]
     mid = r["stayed"] and (r["coverage"][0] + r["coverage"][1]) / 2
@@ -129,8 +162,12 @@ def main(argv: list[str] | None = None) -> int:
     run_dirs = (
         [Path(d) for d in args.from_runs] if args.from_runs else [run_case(c, args) for c in args.cases]
     )
-    rows = [row_of(d) for d in run_dirs]
+    rows = [{**row_of(d), "limits": limits(d)} for d in run_dirs]
     print(table(rows))
+    for r in rows:
+        print(
+            f"{r['run']}: coverage of the stayed reference states, recertified (diagnostics): {r['limits']}"
+        )
     ok = True
     for r in rows:
         for name, met in targets(r).items():
@@ -138,8 +175,11 @@ def main(argv: list[str] | None = None) -> int:
             print(f"{r['run']}: {name}: {'met' if met else 'NOT MET'}")
     record = {
         "benchmark": "certified set by tubes (issue 23)",
-        "command": "python benchmarks/bench_certified_set.py "
-        + " ".join(argv if argv is not None else sys.argv[1:]),
+        # --from-runs tabulates folders made by the same runs as the default invocation (run_case's overrides,
+        # seed 0): the command that reproduces them is the default one
+        "command": "python benchmarks/bench_certified_set.py"
+        + ("" if args.from_runs else " " + " ".join(argv if argv is not None else sys.argv[1:])).rstrip(),
+        "tabulated_from": [str(d) for d in run_dirs],
         "date": time.strftime("%Y-%m-%d", time.gmtime()),
         "machine": {
             "platform": platform.platform(),

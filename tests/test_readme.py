@@ -28,3 +28,19 @@ def test_readme_python_example_runs():
     assert auto.check.ok
     x = plant.sample_uniform(5)
     assert ctrl(x, 0.0).shape == (5, 1)
+
+
+def test_certified_set_table_is_the_benchmarks_data():
+    """The README's certified-set table is ``benchmarks/bench_certified_set.py``'s rendering of its JSON (the
+    docs' benchmark page renders the same file at build time): no number pasted by hand."""
+    import importlib.util
+    import json
+
+    spec = importlib.util.spec_from_file_location("bench_cs", ROOT / "benchmarks" / "bench_certified_set.py")
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    data = json.loads((ROOT / "benchmarks" / "results" / "certified_set.json").read_text())
+    readme = (ROOT / "README.md").read_text()
+    assert bench.table(data["rows"]) in readme
+    for row in data["rows"]:
+        assert all(row["targets"].values()), row["run"]

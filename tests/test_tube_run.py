@@ -24,7 +24,7 @@ from isps_torch.tube import CertifiedSet
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 FAMILIES = "sim.families=[uniform,certified,certified_near,certified_input]"
-MAGLEV = [*SMALL, "sim.t_final=2.0", FAMILIES, "certify.states=1500", "certify.reference_states=300"]
+MAGLEV = [*SMALL, "sim.t_final=2.0", FAMILIES, "certify.states=800", "certify.reference_states=160"]
 
 
 def _run(config: str, out: Path, *extra: str):
@@ -53,20 +53,20 @@ def test_maglev_certified_states_stay_in_X_and_the_metrics_are_exactly_the_keys(
     _sound(m)
     c = m["certified_set"]
     assert tuple(c) == CERTIFIED_SET_KEYS
-    assert c["method"] == "tube" and c["states"] == 1500 and c["reference_states"] == 300
+    assert c["method"] == "tube" and c["states"] == 800 and c["reference_states"] == 160
     lo, hi = c["coverage"]
     assert 0 <= lo <= hi <= 1 and c["seconds"] > 0 and c["stay_seconds"] > 0
     # the ball is part of the certified set (its states are certified at T = 0)
     assert m["certified_set_detail"]["ball_not_certified"] == 0
     assert m["certified_set_detail"]["absolute_max_ratio"] <= 1.0
     z = np.load(maglev_run.run_dir / "certified_set.npz")
-    assert z["states"].shape == (1500, 3) and z["certified"].dtype == bool
+    assert z["states"].shape == (800, 3) and z["certified"].dtype == bool
     assert int(z["certified"].sum()) == c["certified"] and int(z["stayed"].sum()) == c["stayed"]
-    assert not z["stayed"][300:].any()
+    assert not z["stayed"][160:].any()
     assert not np.isnan(z["margin"]).any() and not np.isnan(z["terminal_time"]).any()
     assert (z["margin"][z["certified"]] > 0).all() and np.isinf(z["terminal_time"][~z["certified"]]).all()
     # the reference states are the first of the certified states: their simulation decided `stayed`
-    assert (z["certified"][:300] & ~z["stayed"][:300]).sum() == 0
+    assert (z["certified"][:160] & ~z["stayed"][:160]).sum() == 0
     for fig in ("certified_set.png", "tubes.png"):
         assert (maglev_run.run_dir / "figures" / fig).stat().st_size > 10_000
 
@@ -74,7 +74,7 @@ def test_maglev_certified_states_stay_in_X_and_the_metrics_are_exactly_the_keys(
 def test_manipulator_region_certified_states_stay_in_X(tmp_path):
     run = _run(
         "manipulator_region", tmp_path, "data.samples=500", "bounds.samples=60000", "sim.t_final=2.0", "sim.pairs=12",
-        "certify.states=1500", "certify.reference_states=400",
+        "certify.states=800", "certify.reference_states=300",
     )  # fmt: skip
     _sound(run.metrics)
 

@@ -19,6 +19,7 @@ from __future__ import annotations
 import ast
 import importlib.util
 import io
+import json
 import re
 import sys
 import tempfile
@@ -342,6 +343,20 @@ def readme_section(title: str) -> str:
     return re.sub(r"^(#{3,5}) ", lambda g: "#" + g.group(1) + " ", body, flags=re.M) + "\n"
 
 
+# ---------------------------------------------------------------------------------------------- benchmark tables
+def benchmark_table(name: str) -> str:
+    """The table of ``benchmarks/results/NAME.json`` rendered by ``benchmarks/bench_NAME.py``'s ``table()``, with
+    the command, the machine and the date it was measured (the data, never a pasted copy)."""
+    data = json.loads((ROOT / "benchmarks" / "results" / f"{name}.json").read_text())
+    bench = _load_by_path(f"_docs_bench_{name}", ROOT / "benchmarks" / f"bench_{name}.py")
+    m = data["machine"]
+    return (
+        bench.table(data["rows"])
+        + f"\n\nMeasured on {data['date']} ({m['cpus']} CPUs, {m['platform']}) by `{data['command']}`"
+        + f" ({data['wall_s']:.0f} s).\n"
+    )
+
+
 # ---------------------------------------------------------------------------------------------- figures
 def figure_scripts() -> list[Path]:
     return sorted(SCRIPTS.glob("fig_*.py"))
@@ -365,6 +380,7 @@ _MARKERS = {
     "config-reference": lambda arg: config_reference(),
     "api-reference": lambda arg: api_reference(),
     "readme-section": readme_section,
+    "benchmark-table": benchmark_table,
 }
 
 

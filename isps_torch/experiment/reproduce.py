@@ -36,6 +36,8 @@ QUICK = [
     "gp.restarts=1",
     "bounds.rho_bar.starts=512",
     "controller.lipschitz.samples=512",
+    "certify.states=4000",
+    "certify.reference_states=500",
 ]
 
 
