@@ -3,7 +3,7 @@
 The data path follows the paper: system → data → GP → bounds → controller → certificate → simulation → report.
 This module is the one place a user imports from.
 
-Example:
+Examples:
     >>> import isps_torch as ip
     >>> plant = ip.maglev_system()
     >>> ctrl = ip.BacksteppingController(plant, list(plant.drifts), [1.5, 3.0, 12.0])  # exact-model controller

@@ -250,7 +250,7 @@ def grid_design(
 
     The actual number of points (``Design.count``, ``<= count``) is the product of ``Design.grid_counts``.
 
-    Example:
+    Examples:
         >>> d = grid_design([0.0, 0.0], [1.0, 2.0], 10)
         >>> d.grid_counts, d.count, float(d.points[:, 1].max())
         ((3, 3), 9, 2.0)
@@ -432,7 +432,7 @@ def greedy_variance_design(
         A :class:`Design` with ``points`` ``(count, D)`` and, per point, the summed variance just before it
         was added.
 
-    Example:
+    Examples:
         >>> hp = GPHyperparameters(signal_std=(1.0,), lengthscales=((0.2,),), noise_std=(0.01,))
         >>> d = greedy_variance_design(hp, [0.0], [1.0], 5, candidates=256, ascent_steps=0)
         >>> d.points.shape, bool((d.variance[1:] <= d.variance[:-1] + 1e-12).all())

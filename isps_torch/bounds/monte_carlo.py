@@ -60,7 +60,7 @@ def clopper_pearson(
     Returns:
         ``(lower, upper)``.
 
-    Example:
+    Examples:
         >>> clopper_pearson(0, 1, delta=1e-10)
         (0.0, 0.99999999995)
     """

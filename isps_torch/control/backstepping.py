@@ -185,7 +185,7 @@ class BacksteppingController(nn.Module):
             ``"taylor"`` when some drift model has a ``mean_jet``, else ``"forward"`` inside a ``torch.func``
             transform or for more than ``AUTO_REVERSE_MAX_STATES`` states, else ``"reverse"``.
 
-    Example:
+    Examples:
         >>> import torch
         >>> from isps_torch import maglev_system
         >>> plant = maglev_system()

@@ -20,7 +20,7 @@ system's factory file); :func:`verify_integrity` and :func:`inspect_run` check t
 truncated, missing or extra records — integrity, not authentication: whoever can edit a record can edit
 ``metrics.json`` too.
 
-Example:
+Examples:
     >>> with RunFolder.create("runs", "maglev_paper") as run:  # doctest: +SKIP
     ...     run.write_yaml("config.yaml", config)
     ...     run.write_npz("closeness.npz", t=t, closeness=d)
@@ -164,7 +164,7 @@ def to_strict_json(obj: Any) -> Any:
         TypeError: for a value with no JSON representation (complex numbers, arbitrary objects); the message
             gives its location, e.g. ``$.bounds.samples``.
 
-    Example:
+    Examples:
         >>> to_strict_json({"k": float("inf"), "rho": np.array([1.0, np.nan])})
         {'k': None, 'rho': [1.0, None]}
     """

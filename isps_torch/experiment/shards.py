@@ -83,7 +83,7 @@ def shard_bounds(
     every shard is a run of whole chunks of the unsharded run (``[k c, (k+1) c)``), so that each chunk is
     integrated exactly as without shards; without it, sizes differ by at most one.
 
-    Example:
+    Examples:
         >>> shard_bounds(10, 2, max_pairs=3)
         [(0, 2), (2, 5), (5, 7), (7, 10)]
         >>> shard_bounds(10, 2, chunk_size=3)

@@ -622,7 +622,7 @@ def simulate_pairs(
     Returns:
         A :class:`PairSimulation`.
 
-    Example:
+    Examples:
         >>> import torch
         >>> from isps_torch.systems import StrictFeedbackSystem
         >>> sys = StrictFeedbackSystem(n=1, couplings=[], input_gain=1.0, drifts=[lambda nu: -nu],

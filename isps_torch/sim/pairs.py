@@ -86,7 +86,7 @@ class PairSet:
         family: ``(P,)`` int64 codes into :attr:`family_names`.
         family_names: the names the codes refer to (:data:`PAIR_FAMILIES` by default).
 
-    Example:
+    Examples:
         >>> from isps_torch.systems import maglev_system
         >>> g = torch.Generator().manual_seed(0)
         >>> ps = sample_pairs(maglev_system(), count=7, v_hat=torch.tensor([200.0]), generator=g)

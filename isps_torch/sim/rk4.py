@@ -89,7 +89,7 @@ class RK4Solution:
 class RK4:
     """Fixed-grid classic RK4 (order 4), with keyword-only options.
 
-    Example:
+    Examples:
         >>> import torch
         >>> sol = RK4().integrate(lambda t, x: -x, torch.ones(3, 1, dtype=torch.float64), t_final=1.0, dt=0.01)
         >>> import math

@@ -20,7 +20,7 @@ from torch import Tensor
 class TrajectoryStatus(IntEnum):
     """Status of a simulated trajectory; larger codes are worse.
 
-    Example:
+    Examples:
         >>> TrajectoryStatus.LEFT_BOX.label
         'left_box'
         >>> TrajectoryStatus.from_label("non_finite") is TrajectoryStatus.NON_FINITE

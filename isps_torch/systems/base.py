@@ -38,7 +38,7 @@ class StrictFeedbackSystem:
         name: a label used in reports.
         dtype: floating dtype of the box tensors (float64 by default, SPEC §2).
 
-    Example:
+    Examples:
         >>> import torch
         >>> sys = StrictFeedbackSystem(n=1, couplings=[1.0], input_gain=2.0,
         ...     drifts=[lambda nu: -nu, lambda nu: torch.sin(nu[..., :1])], unknown=[False, True],

@@ -6,7 +6,7 @@ over *simulated* time are written as scalars whose ``step`` is the index into th
 ``walltime_origin + t[step]`` — so TensorBoard's *Relative* time axis shows the simulated time ``t`` itself —
 and the tag ``time/t`` holds ``t`` against the same steps.
 
-Example:
+Examples:
     >>> with TensorBoardLogger(run.tensorboard_dir) as tb:  # doctest: +SKIP
     ...     tb.log_closeness(t, d, bound_paper, bound_corrected, mask=status == "ok")
     ...     tb.log_certificate({"lambda_1": 1.5}, {"k": 0.8, "c_corrected": 0.01})
