@@ -89,6 +89,8 @@ class DriftDataset:
         source: ``"uniform" | "trajectory" | "file" | "sobol" | "grid" | "greedy_variance"``.
         noise_std: the measurement noise ``rho_f`` that was added (0 for file data: already in the data).
         states: ``(N, d)`` the measured states (for reference and storage).
+        meta: what the source records besides: ``tau`` (trajectory), ``path`` (file), ``design`` (the designed
+            sources' summaries per subsystem); may be empty.
     """
 
     subsystems: dict[int, SubsystemData]
@@ -122,6 +124,18 @@ def build_dataset(
     """Subtract the known terms from measured derivatives and add noise ``N(0, noise_std^2)``.
 
     ``y_i = dxi_i/dt - b_i xi_{i+1}`` (``i < h``) and ``y_h = dxi_h/dt - G(nu_h) u``, for each unknown ``i``.
+
+    Args:
+        system: the plant (couplings, input gain, unknown subsystems).
+        states: ``(N, d)`` measured states ``xi``.
+        derivatives: ``(N, d)`` measured ``dxi/dt``.
+        inputs: ``(N, m)`` the inputs ``u`` applied (needed when the last subsystem is unknown).
+        noise_std: the standard deviation of the added noise (``0``: none).
+        generator: the noise's random stream.
+        source: the name recorded in the dataset (``DriftDataset.source``).
+
+    Returns:
+        The :class:`DriftDataset` of the unknown subsystems.
     """
     d, n = system.d, system.n
     states = torch.as_tensor(states, dtype=system.dtype)
@@ -696,6 +710,22 @@ def collect_data(
     (:class:`~isps_torch.design.DesignSettings` or a mapping of its fields) are used by the designed sources
     ``grid`` (lengthscales only orient the grid) and ``greedy_variance``; ``seed`` seeds the refits of the
     latter and ``progress`` shows its bars. ``uniform``, ``trajectory`` and ``file`` ignore them.
+
+    Args:
+        system: the plant to sample.
+        source: ``uniform``, ``trajectory``, ``file``, ``grid``, ``sobol`` or ``greedy_variance``.
+        samples: the number of samples (see above).
+        noise_std: the measurement noise added to the targets.
+        path: the data file (``source='file'``).
+        tau: the finite-difference step of the ``trajectory`` source.
+        generator: the random stream of the samples and the noise.
+        hyperparameters: ``{i: GPHyperparameters}`` for the designed sources.
+        design: :class:`~isps_torch.design.DesignSettings` (or a mapping of its fields) for ``greedy_variance``.
+        seed: seeds the refits of ``greedy_variance``.
+        progress: show progress bars.
+
+    Returns:
+        The :class:`DriftDataset`.
     """
     if source != "file" and samples is None:
         samples = 200

@@ -250,6 +250,13 @@ def grid_design(
 
     The actual number of points (``Design.count``, ``<= count``) is the product of ``Design.grid_counts``.
 
+    Args:
+        lower, upper: the box, ``(d,)`` each.
+        count: the largest number of points.
+        weights: per-axis weights for the counts (e.g. inverse lengthscales); ``None``: equal.
+        key: the name of ``count`` in error messages (e.g. the config key).
+        dtype, device: of the points.
+
     Examples:
         >>> d = grid_design([0.0, 0.0], [1.0, 2.0], 10)
         >>> d.grid_counts, d.count, float(d.points[:, 1].max())
@@ -283,7 +290,17 @@ def sobol_design(
     device: torch.device | str | None = None,
 ) -> Design:
     """``count`` scrambled Sobol points of the box (:class:`torch.quasirandom.SobolEngine`, ``seed``); the same
-    seed gives the same points."""
+    seed gives the same points.
+
+    Args:
+        lower, upper: the box, ``(d,)`` each.
+        count: the number of points.
+        seed: the scrambling seed.
+        dtype, device: of the points.
+
+    Returns:
+        The :class:`Design`.
+    """
     t0 = time.perf_counter()
     lo, hi = _box(lower, upper, dtype, device)
     if count < 1:

@@ -773,6 +773,7 @@ def certified_region(
         volume_samples, volume_confidence: the Monte Carlo volume fraction and its Clopper–Pearson confidence.
         gain_samples: states of ``R`` (half inside, half on its boundary) over which ``σ_min(G)`` is minimised.
         seed: seeds every Sobol sequence and random draw.
+        grid_evaluations: the largest number of controller evaluations of the grid search.
 
     Returns:
         A :class:`CertifiedRegion`; ``certified = False`` with ``why_none`` (never NaN) when ``x* ∉ int X``,

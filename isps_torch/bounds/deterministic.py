@@ -87,7 +87,15 @@ def kernel_gradient_sup(
 
 
 def rkhs_norm_bound(L: float, grad_sup: float) -> float:
-    """``B = L / sqrt(2 ||dk/dn||)`` (Lemma 3.4), with ``grad_sup`` from :func:`kernel_gradient_sup`."""
+    """``B = L / sqrt(2 ||dk/dn||)`` (Lemma 3.4), with ``grad_sup`` from :func:`kernel_gradient_sup`.
+
+    Args:
+        L: a Lipschitz constant of the drift ``f_i`` on ``X``.
+        grad_sup: ``sup ||dk/dn||`` of the kernel (:func:`kernel_gradient_sup`), positive.
+
+    Returns:
+        The RKHS-norm bound ``B``.
+    """
     if not (math.isfinite(L) and L >= 0):
         raise ValueError(f"L must be finite and >= 0, got {L}")
     if not (math.isfinite(grad_sup) and grad_sup > 0):

@@ -308,6 +308,14 @@ def required_successes(M: int, target: float, confidence: float) -> int:
     """The smallest ``k`` with ``clopper_pearson(k, M, confidence).lower >= target`` (bisection; the lower
     limit increases with ``k``).
 
+    Args:
+        M: the number of Monte Carlo samples.
+        target: the probability the lower limit must reach, in ``(0, 1)``.
+        confidence: the Clopper–Pearson confidence ``1 - delta``.
+
+    Returns:
+        The smallest number of successes ``k``.
+
     Raises:
         MonteCarloError: when even ``k = M`` is not enough (then ``M`` must exceed
             ``ln(delta/2) / ln(target)``).
@@ -357,7 +365,9 @@ def monte_carlo_inverse(
     Args:
         rho_bar_norms: ``{i: ||rho_bar_i||}`` (positive) for every unknown ``i``.
         target: the probability to certify, in ``(0, 1)``.
-        Others: as in :func:`monte_carlo_probability` (same samples for the same generator/seed).
+        system: the plant (its box ``X`` and unknown subsystems).
+        means: ``{i: mu_i}`` the posterior means of the unknown subsystems.
+        samples, confidence, generator, seed, grid, chunk, device: as in :func:`monte_carlo_probability`.
 
     Returns:
         A :class:`MonteCarloInverse` with ``eta``, the ``b_i`` and the :class:`MonteCarloResult` on the same

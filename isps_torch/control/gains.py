@@ -44,6 +44,14 @@ def stage_threshold(i: int, h: int, table: Sequence[Sequence[float]]) -> float:
     """The strict lower bound on ``lambda_i`` (1-based): ``base + sum_{j<i} L_{psi_{i-1} xi_j}``.
 
     ``base = 1.5`` for the last stage ``i = h`` (also when ``h = 1``), else ``1``; no sum for ``i = 1``.
+
+    Args:
+        i: the stage, 1-based (``1 <= i <= h``).
+        h: the number of stages.
+        table: the Lipschitz table ``L_{psi_{i-1} xi_j}`` (row ``i - 2`` for stage ``i``).
+
+    Returns:
+        The threshold ``lambda_i`` must exceed.
     """
     base = 1.5 if i == h else 1.0
     return base + (math.fsum(table[i - 2]) if i >= 2 else 0.0)

@@ -128,6 +128,8 @@ class DesignConfig(_Strict):
 
 
 class DataConfig(_Strict):
+    """``data``: where the training data comes from (the source, its size, noise and design)."""
+
     #: where the training data come from (SPEC §4, §14; see the Theory page, data design)
     source: Literal["uniform", "trajectory", "file", "sobol", "grid", "greedy_variance"] = "uniform"
     samples: Int | None = Field(None, ge=1)  # default 200; for a file: every row
@@ -153,12 +155,16 @@ class DataConfig(_Strict):
 
 
 class GPHyperConfig(_Strict):
+    """``gp.hyperparameters.<i>``: fixed hyperparameters of subsystem ``i`` (signal std, lengthscales, noise std)."""
+
     signal_std: list[float]
     lengthscales: list[list[float]]
     noise_std: list[float] | float | None = None
 
 
 class GPConfig(_Strict):
+    """``gp``: the GP kind (independent or multitask) and its fit (restarts, iterations, noise, jitter)."""
+
     #: fixed hyperparameters per subsystem ``i`` (1-based; no fit for those): the paper's values, for example
     hyperparameters: Annotated[dict[int, GPHyperConfig], BeforeValidator(_int_keys)] = Field(default_factory=dict)
     #: L-BFGS-B runs per output (the first from a data-driven point); the best marginal likelihood wins
@@ -181,12 +187,16 @@ class GPConfig(_Strict):
 
 
 class LipschitzConfig(_Strict):
+    """``controller.lipschitz``: the sampled estimate of the ``L_{psi_j xi_k}`` table (samples, ascent, margin)."""
+
     samples: Int = Field(2048, ge=1)
     ascent_steps: Int = Field(30, ge=0)
     margin: float = Field(0.05, ge=0)
 
 
 class ControllerConfig(_Strict):
+    """``controller``: the backstepping gains ``lambda_i`` (given, or ``auto``) and their Lipschitz table."""
+
     #: ``[lambda_1..lambda_h]`` (each > 0), ``auto``, or a list with ``null`` where a gain is to be chosen
     #: (Theorem 4.1)
     gains: Literal["auto"] | list[float | None] = "auto"
@@ -210,6 +220,8 @@ class ControllerConfig(_Strict):
 
 
 class RhoBarConfig(_Strict):
+    """``bounds.rho_bar``: the search for ``rho_bar_i = max_X sigma_i`` (starts, ascent steps)."""
+
     starts: Int = Field(2048, ge=1)
     ascent_steps: Int = Field(50, ge=0)
 
@@ -231,6 +243,8 @@ class RKHSConfig(_Strict):
 
 
 class BoundsConfig(_Strict):
+    """``bounds``: the model-error bounds ``e_bar_i = ||eta|| ||rho_bar_i||`` (preset, Monte Carlo inverse, or the optional deterministic/RKHS bounds)."""
+
     #: Monte Carlo states ``M`` (uniform in X, or the grid points of ``grid``)
     samples: Int = Field(100_000, ge=1)
     #: ``1 - delta`` of the Clopper-Pearson interval (the paper: delta = 1e-10)
@@ -271,6 +285,8 @@ class VHatConfig(_Strict):
 
 
 class SimConfig(_Strict):
+    """``sim``: the pairs simulated (initial states, sampled pairs and their families), the input ``v_hat`` and the RK4 grid."""
+
     #: the fixed RK4 step
     dt: float = Field(1e-3, gt=0)
     #: the horizon; ``dt`` must divide it
@@ -383,6 +399,8 @@ class CertifyConfig(_Strict):
 
 
 class OutputConfig(_Strict):
+    """``output``: where the run folder goes and what it records (figures, TensorBoard, recorded states)."""
+
     #: the run folder is ``<dir>/<name>``
     dir: str = "runs"
     #: write TensorBoard events into ``tb/``
@@ -392,6 +410,28 @@ class OutputConfig(_Strict):
 
 
 class ExperimentConfig(_Strict):
+    """A whole experiment: one YAML file (:func:`load_config`), validated strictly (unknown keys are errors).
+
+    Every key, its type, default and constraints: the configuration reference (``docs/reference/config.md``),
+    generated from these models.
+
+    Attributes:
+        name: the run folder's name.
+        seed: seeds every random stream.
+        device: the torch device of every computation.
+        threads: torch intra-op threads.
+        system: :class:`SystemConfig`, the plant (a case study or a factory).
+        data: :class:`DataConfig`, the training data.
+        model: ``gp``, ``exact`` (the true drifts, a baseline) or ``zero``.
+        gp: :class:`GPConfig`, the GP fit.
+        controller: :class:`ControllerConfig`, the gains.
+        bounds: :class:`BoundsConfig`, the model-error bounds and their probability.
+        sim: :class:`SimConfig`, the simulated pairs.
+        region: :class:`RegionConfig`, the certified invariant region (off by default).
+        certify: :class:`CertifyConfig`, the certified set by tubes (off by default).
+        output: :class:`OutputConfig`, what the run folder records.
+    """
+
     #: names the run folder (letters, digits, ``_``, ``-``, ``.``)
     name: str = Field(min_length=1)
     #: seeds every random stream (data, fits, Monte Carlo, pairs)

@@ -415,6 +415,8 @@ def simulate_run(
         run_dir: the parent run (must have ``metrics.json``).
         overrides: ``["sim.pairs=10000", ...]``: ``sim.*`` and ``output.*`` keys only.
         out_dir: where the new run folder goes (default: ``output.dir`` if overridden, else beside the parent).
+        progress: show progress bars.
+        log: where the run's lines go (default: printed).
     """
     log = log or stderr_log
     check_reuse_overrides(overrides)

@@ -424,6 +424,10 @@ class RunFolder:
         root: the run folder (``output_dir/name`` or ``output_dir/name_<k>``).
         name: its final folder name (the requested name, or with a ``_<k>`` suffix).
         requested_name: the name asked for.
+
+    Args:
+        root: the run folder (made by :meth:`create`; do not call the constructor directly).
+        requested_name: the name asked for (``root``'s name when ``None``).
     """
 
     def __init__(self, root: str | os.PathLike, *, requested_name: str | None = None) -> None:

@@ -54,6 +54,15 @@ class RunResult:
     """What :func:`run_experiment` returns: the run folder, the metrics written, and the main objects.
 
     ``stages`` holds every stage's result (:class:`~isps_torch.experiment.stages.StageResults`).
+
+    Args:
+        run_dir: the run folder.
+        metrics: what ``metrics.json`` holds (see the run-folder reference).
+        certificate: the :class:`~isps_torch.certificate.Certificate`.
+        controller: the :class:`~isps_torch.control.BacksteppingController`.
+        simulation: the :class:`~isps_torch.sim.PairSimulation` (``None`` when no pairs were simulated or they
+            were simulated in shards).
+        stages: every stage's result.
     """
 
     run_dir: Path
@@ -71,7 +80,17 @@ def run_experiment(
     log: Callable[[str], None] | None = None,
     config_path: str | None = None,
 ) -> RunResult:
-    """Run the whole data path for ``cfg`` and write the run folder (SPEC §11)."""
+    """Run the whole data path for ``cfg`` and write the run folder (SPEC §11).
+
+    Args:
+        cfg: the validated config (:func:`~isps_torch.load_config`).
+        progress: show progress bars.
+        log: where the run's lines go (default: printed).
+        config_path: the config file the run came from (recorded in the run folder, resolves relative inputs).
+
+    Returns:
+        The :class:`RunResult`.
+    """
     log = log or stderr_log
     # One intra-op thread by default: the closed loop is many small ops, for which torch's thread pool costs
     # more than it gains (and is ruinous on a loaded machine); set `threads` for large batches.

@@ -106,6 +106,11 @@ class PairSimulation:
         dt: the step.
         steps: the number of RK4 steps.
         stop_on_exit: whether trajectories were frozen on leaving ``X`` (see :func:`simulate_pairs`).
+        reference_distance, reference_exceed_step, reference_max_ratio: with a certified ``region``: ``(T_s, P,
+            2)`` ``||phi(xi(t)) - zeta*||`` on the recorded-state grid, ``(P, 2)`` the first step above the
+            region's absolute bound (``-1``: never), ``(P, 2)`` the largest ratio to that bound; else ``None``.
+        tube_distance, tube_exceed_step, tube_max_ratio: the same against the tube of the certified set (a
+            :class:`TubeReference`): ``||phi(xi(t)) - zeta_bar(t)||`` and its bound; else ``None``.
     """
 
     t: Tensor

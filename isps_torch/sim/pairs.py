@@ -247,6 +247,14 @@ def place_in_box(x: Tensor, delta: Tensor, lower: Tensor, upper: Tensor) -> Tens
     Each coordinate of ``delta`` that would leave the box is reflected (``||delta||`` unchanged); if
     ``x + delta`` is still outside, ``delta`` is shrunk toward ``x`` by the largest factor ``s in (0, 1]``
     with ``x + s delta`` in the box. ``x`` must lie in the box.
+
+    Args:
+        x: ``(..., d)`` points in the box.
+        delta: ``(..., d)`` offsets.
+        lower, upper: ``(d,)`` the box.
+
+    Returns:
+        ``x + s delta'`` ``(..., d)`` in the box.
     """
     out = (x + delta < lower) | (x + delta > upper)
     delta = torch.where(out, -delta, delta)
@@ -562,6 +570,7 @@ def config_pairs(
         v_hat: ``(n,)`` or ``(P, n)`` input of trajectory ``a``.
         v_hat_prime: the same for trajectory ``b``; defaults to ``v_hat``.
         system: if given, ``d`` and ``n`` are checked against it.
+        dtype, device: of the tensors.
     """
     try:
         s = torch.as_tensor(initial_states, dtype=dtype)
@@ -610,6 +619,12 @@ def concat_pairs(pair_sets: Sequence[PairSet]) -> PairSet:
     """Concatenate pair sets in order (e.g. the config's pairs first, then the sampled ones, SPEC §11).
 
     Family codes are re-mapped onto the union of the sets' ``family_names`` (in order of appearance).
+
+    Args:
+        pair_sets: the sets, in order.
+
+    Returns:
+        One :class:`PairSet`.
     """
     sets = list(pair_sets)
     if not sets:

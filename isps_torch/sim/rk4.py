@@ -23,7 +23,17 @@ class TimeGridError(ValueError):
 
 
 def num_steps(t_final: float, dt: float, t0: float = 0.0, *, rtol: float = 1e-9) -> int:
-    """Number of RK4 steps from ``t0`` to ``t_final``; an error unless ``dt`` divides the horizon."""
+    """Number of RK4 steps from ``t0`` to ``t_final``; an error unless ``dt`` divides the horizon.
+
+    Args:
+        t_final: the end time.
+        dt: the step.
+        t0: the start time.
+        rtol: the relative tolerance on ``(t_final - t0) / dt`` being an integer.
+
+    Returns:
+        The number of steps.
+    """
     if not (math.isfinite(dt) and dt > 0):
         raise TimeGridError(f"the step dt must be positive and finite, got {dt}")
     horizon = t_final - t0
@@ -42,6 +52,13 @@ def save_indices(steps: int, save_every: int | None) -> list[int]:
     """Step indices stored for a grid of ``steps`` steps: every ``save_every``-th, always ``0`` and ``steps``.
 
     ``save_every=None`` stores only the endpoints.
+
+    Args:
+        steps: the number of steps.
+        save_every: the stride (``None``: endpoints only).
+
+    Returns:
+        The indices, increasing.
     """
     if save_every is None:
         return [0, steps]
@@ -58,6 +75,15 @@ def rk4_step(func: VectorField, t: float | Tensor, x: Tensor, dt: float) -> Tens
 
     The stage times ``t, t + dt/2, t + dt`` are passed to ``func`` as given (Python floats on the integrators'
     grids, so that a time-varying input sees exact stage times).
+
+    Args:
+        func: the vector field ``func(t, x)``.
+        t: the time.
+        x: ``(..., d)`` the state.
+        dt: the step.
+
+    Returns:
+        The state after the step, ``(..., d)``.
     """
     half = 0.5 * dt
     # fused ``x + a*k`` (one kernel each) and in-place accumulation into a fresh tensor: 7 elementwise
@@ -150,5 +176,6 @@ def odeint_rk4(
         dt: the fixed step.
         save_every: store every ``save_every``-th step (``1``: all; ``None``: only the endpoints).
         observe: if given, store ``observe(t, x)`` instead of ``x`` (a reduction that saves memory).
+        t0: start time.
     """
     return RK4().integrate(func, x0, t_final=t_final, dt=dt, t0=t0, save_every=save_every, observe=observe)

@@ -51,7 +51,14 @@ def status_labels() -> tuple[str, ...]:
 
 
 def count_statuses(codes: Tensor) -> dict[str, int]:
-    """``{label: count}`` over a tensor of status codes, with every label present (zero counts included)."""
+    """``{label: count}`` over a tensor of status codes, with every label present (zero counts included).
+
+    Args:
+        codes: int :class:`TrajectoryStatus` codes, any shape.
+
+    Returns:
+        The counts.
+    """
     codes = codes.reshape(-1).to(torch.int64)
     counts = torch.bincount(codes.cpu(), minlength=len(TrajectoryStatus)).tolist()
     if len(counts) > len(TrajectoryStatus):

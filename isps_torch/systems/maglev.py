@@ -30,7 +30,16 @@ def maglev_system(
     upper: Sequence[float] = (4.0, 6.0, 18.0),
     name: str = "maglev",
 ) -> StrictFeedbackSystem:
-    """The magnetic levitation system with parameters ``M``, ``g``, ``R``, ``alpha`` (SPEC §10 defaults)."""
+    """The magnetic levitation system with parameters ``M``, ``g``, ``R``, ``alpha`` (SPEC §10 defaults).
+
+    Args:
+        mass, gravity, resistance, alpha: ``M``, ``g``, ``R``, ``alpha``.
+        lower, upper: the box ``X``.
+        name: the system's name.
+
+    Returns:
+        The :class:`StrictFeedbackSystem`.
+    """
     for label, v in (("mass", mass), ("alpha", alpha)):
         if not v > 0:
             raise ValueError(f"maglev {label} must be positive, got {v}")
@@ -66,7 +75,16 @@ def maglev_equilibrium(
     v_hat: float, gains: Sequence[float], *, mass: float = 1.0, gravity: float = 9.81, alpha: float = 0.5
 ) -> Tensor:
     """Equilibrium of the exact-model closed loop under constant ``v_hat`` when ``b_1 = b_2 = 1``:
-    ``xi_1 = v_hat / (l1 + l3 (1 + l1 l2))``, ``xi_2 = 0``, ``xi_3 = 2 alpha M g`` (SPEC §10)."""
+    ``xi_1 = v_hat / (l1 + l3 (1 + l1 l2))``, ``xi_2 = 0``, ``xi_3 = 2 alpha M g`` (SPEC §10).
+
+    Args:
+        v_hat: the constant input ``v_hat``.
+        gains: ``[l1, l2, l3]``.
+        mass, gravity, alpha: the system's ``M``, ``g``, ``alpha``.
+
+    Returns:
+        ``(3,)`` the equilibrium ``xi*``.
+    """
     l1, l2, l3 = gains
     return torch.tensor(
         [v_hat / (l1 + l3 * (1 + l1 * l2)), 0.0, 2 * alpha * mass * gravity], dtype=torch.float64

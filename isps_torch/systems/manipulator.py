@@ -18,7 +18,12 @@ from .base import StrictFeedbackSystem
 
 
 def inertia_matrix(theta: Tensor, *, mass: float = 1.0, length: float = 1.0) -> Tensor:
-    """``M(xi_1)`` ``(..., 2, 2)`` for joint angles ``theta`` ``(..., 2)``."""
+    """``M(xi_1)`` ``(..., 2, 2)`` for joint angles ``theta`` ``(..., 2)``.
+
+    Args:
+        theta: ``(..., 2)`` joint angles.
+        mass, length: ``m``, ``l``.
+    """
     c2 = torch.cos(theta[..., 1])
     m11 = 5.0 / 3.0 + c2
     m12 = 1.0 / 3.0 + 0.5 * c2
@@ -29,14 +34,24 @@ def inertia_matrix(theta: Tensor, *, mass: float = 1.0, length: float = 1.0) -> 
 
 
 def coriolis_vector(theta: Tensor, dtheta: Tensor, *, mass: float = 1.0, length: float = 1.0) -> Tensor:
-    """``H(xi_1, xi_2)`` ``(..., 2)``."""
+    """``H(xi_1, xi_2)`` ``(..., 2)``.
+
+    Args:
+        theta, dtheta: ``(..., 2)`` joint angles and velocities.
+        mass, length: the links' ``m`` and ``l``.
+    """
     s2 = torch.sin(theta[..., 1])
     w1, w2 = dtheta[..., 0], dtheta[..., 1]
     return mass * length**2 * s2.unsqueeze(-1) * torch.stack([-0.5 * w2**2 - w1 * w2, 0.5 * w1**2], dim=-1)
 
 
 def gravity_vector(theta: Tensor, *, mass: float = 1.0, length: float = 1.0, gravity: float = 9.81) -> Tensor:
-    """``c(xi_1)`` ``(..., 2)``."""
+    """``c(xi_1)`` ``(..., 2)``.
+
+    Args:
+        theta: ``(..., 2)`` joint angles.
+        mass, length, gravity: ``m``, ``l``, ``a_g``.
+    """
     c1 = torch.cos(theta[..., 0])
     c12 = torch.cos(theta[..., 0] + theta[..., 1])
     return mass * gravity * length * torch.stack([1.5 * c1 + 0.5 * c12, 0.5 * c12], dim=-1)
@@ -51,7 +66,16 @@ def manipulator_system(
     upper: Sequence[float] = (3.0, 3.0, 0.1, 0.1),
     name: str = "manipulator",
 ) -> StrictFeedbackSystem:
-    """The two-link manipulator with link mass ``m``, length ``l`` and gravity ``a_g`` (SPEC §10 defaults)."""
+    """The two-link manipulator with link mass ``m``, length ``l`` and gravity ``a_g`` (SPEC §10 defaults).
+
+    Args:
+        mass, length, gravity: ``m``, ``l``, ``a_g``.
+        lower, upper: the box ``X``.
+        name: the system's name.
+
+    Returns:
+        The :class:`StrictFeedbackSystem`.
+    """
     for label, v in (("mass", mass), ("length", length)):
         if not v > 0:
             raise ValueError(f"manipulator {label} must be positive, got {v}")

@@ -34,7 +34,15 @@ from .results import BoundsResult, ModelsResult
 
 
 def bound_errors(ctx: StageContext, models: ModelsResult) -> BoundsResult:
-    """``rho_bar``, the error bounds ``b_i`` with their probability, and the optional bounds."""
+    """``rho_bar``, the error bounds ``b_i`` with their probability, and the optional bounds.
+
+    Args:
+        ctx: the run's :class:`StageContext`.
+        models: the models stage's result.
+
+    Returns:
+        The :class:`BoundsResult`.
+    """
     with ctx.timed("rho_bar"):
         rho_bar, rho_norm = rho_bars(ctx, models)
     with ctx.timed("monte_carlo"):

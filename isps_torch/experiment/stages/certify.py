@@ -22,7 +22,16 @@ from .tube import certified_set_from_record, certified_set_record, compute_certi
 
 
 def certify(ctx: StageContext, bounds: BoundsResult, control: ControlResult) -> CertifyResult:
-    """The certificate of Theorem 4.1 for the controller's gains and the bounds' ``b_i``, and the region."""
+    """The certificate of Theorem 4.1 for the controller's gains and the bounds' ``b_i``, and the region.
+
+    Args:
+        ctx: the run's :class:`StageContext`.
+        bounds: the bounds stage's result.
+        control: the control stage's result.
+
+    Returns:
+        The :class:`CertifyResult`.
+    """
     with ctx.timed("certify"):
         cert = certificate_of(bounds, control)
         ctx.log(certificate_line(cert, control.check))

@@ -32,7 +32,15 @@ STAGES_DIR = "stages"
 
 
 def stream_generator(seed: int, stream: str) -> torch.Generator:
-    """A ``torch.Generator`` for one named stream of the run's seed."""
+    """A ``torch.Generator`` for one named stream of the run's seed.
+
+    Args:
+        seed: the run's seed (``seed`` of the config).
+        stream: the stream's name (one of ``STREAMS``).
+
+    Returns:
+        A seeded ``torch.Generator`` (CPU).
+    """
     return torch.Generator().manual_seed((int(seed) * 1_000_003 + STREAMS[stream] * 7919) % (2**63 - 1))
 
 

@@ -16,7 +16,15 @@ from .results import ControlResult, ModelsResult
 
 
 def synthesize_controller(ctx: StageContext, models: ModelsResult) -> ControlResult:
-    """The backstepping controller of Theorem 4.1 for ``models.drift_models``, with its gains checked."""
+    """The backstepping controller of Theorem 4.1 for ``models.drift_models``, with its gains checked.
+
+    Args:
+        ctx: the run's :class:`StageContext`.
+        models: the models stage's result.
+
+    Returns:
+        The :class:`ControlResult`.
+    """
     cc = ctx.cfg.controller
     lip_kw = {
         "samples": cc.lipschitz.samples,

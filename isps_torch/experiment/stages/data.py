@@ -23,7 +23,14 @@ def needs_data(ctx: StageContext) -> bool:
 
 
 def collect(ctx: StageContext) -> DataResult:
-    """Collect the data the config asks for and write ``dataset.npz`` (empty when nothing is learned)."""
+    """Collect the data the config asks for and write ``dataset.npz`` (empty when nothing is learned).
+
+    Args:
+        ctx: the run's :class:`StageContext`.
+
+    Returns:
+        The :class:`DataResult`.
+    """
     dc = ctx.cfg.data
     with ctx.timed("data"):
         dataset: DriftDataset | None = None

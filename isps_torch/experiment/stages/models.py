@@ -73,7 +73,15 @@ def _kind_for(ctx: StageContext, i: int, n: int, hp: GPHyperparameters | None) -
 
 
 def fit_models(ctx: StageContext, data: DataResult) -> ModelsResult:
-    """``mu_i`` per subsystem: the true ``f_i`` (known, or ``model: exact``), zero, or a fitted GP."""
+    """``mu_i`` per subsystem: the true ``f_i`` (known, or ``model: exact``), zero, or a fitted GP.
+
+    Args:
+        ctx: the run's :class:`StageContext`.
+        data: the data stage's result.
+
+    Returns:
+        The :class:`ModelsResult`.
+    """
     cfg, system = ctx.cfg, ctx.system
     drift_models: list[Any] = []
     kinds: list[str] = []

@@ -30,6 +30,11 @@ class DataResult:
 
     Files: ``dataset.npz``. Rebuilt by ``load_run`` from ``dataset.npz`` as arrays only (``dataset`` is
     ``None`` there: a reused run fits nothing).
+
+    Args:
+        dataset: the :class:`~isps_torch.data.DriftDataset`, or ``None``.
+        arrays: the arrays written to ``dataset.npz``.
+        design: the design's record (``metrics.json`` ``data.design``), ``None`` for an undesigned source.
     """
 
     dataset: DriftDataset | None
@@ -196,6 +201,8 @@ class PairOutcomes:
             when a certified region was tracked (SPEC §13), else ``None``; ref_exceed_step: ``(2, P)`` int64
             first step above the region's absolute bound (``-1``: never); ref_max_ratio: ``(2, P)`` the
             largest ``||phi - zeta*|| / bound``.
+        tube_distance, tube_exceed_step, tube_max_ratio: the same for the tube of the certified set
+            (``||phi - zeta_bar(t)||`` against its bound), when one was tracked, else ``None``.
     """
 
     t: Tensor
@@ -259,6 +266,12 @@ class SimulationResult:
 
     ``region``: the certified region the pairs were drawn and checked against (SPEC §13), when it differs from
     ``CertifyResult.region`` (recomputed for a reused run's new ``sim.v_hat``), else ``None``.
+
+    Args:
+        drawn: step (a), the pairs.
+        outcomes: step (b), their trajectories' closeness and statuses.
+        falsification: step (c), the bounds checked.
+        region: see above.
     """
 
     drawn: DrawnPairs
@@ -269,7 +282,12 @@ class SimulationResult:
 
 @dataclass(frozen=True)
 class StageResults:
-    """Every stage's result of one run, in path order (what the report and ``load_run`` hand out)."""
+    """Every stage's result of one run, in path order (what the report and ``load_run`` hand out).
+
+    Args:
+        data, models, bounds, control, certify: the stages' results.
+        simulation: the simulate stage's (``None`` for a run without pairs).
+    """
 
     data: DataResult
     models: ModelsResult

@@ -39,7 +39,16 @@ from .results import CertifyResult, ControlResult, DrawnPairs, Falsification, Pa
 
 
 def simulate(ctx: StageContext, control: ControlResult, certified: CertifyResult) -> SimulationResult:
-    """Steps (a), (b), (c) on the run's device; writes ``closeness.npz``."""
+    """Steps (a), (b), (c) on the run's device; writes ``closeness.npz``.
+
+    Args:
+        ctx: the run's :class:`StageContext`.
+        control: the control stage's result.
+        certified: the certify stage's result.
+
+    Returns:
+        The :class:`SimulationResult`.
+    """
     region = current_region(ctx, control, certified.region)  # recomputed if sim.v_hat changed (a reused run)
     recomputed = region is not certified.region
     if recomputed:
@@ -105,6 +114,13 @@ def draw_pairs(ctx: StageContext, certified: CertifyResult | None = None) -> Dra
 
     ``certified`` carries what a family may need from the certify stage (``certified.region`` for the
     ``region`` family, SPEC §13); the existing families draw from the ``pairs`` stream exactly as before.
+
+    Args:
+        ctx: the run's :class:`StageContext`.
+        certified: see above.
+
+    Returns:
+        The :class:`DrawnPairs`.
     """
     sc, system = ctx.cfg.sim, ctx.system
     zero = torch.zeros(system.n, dtype=F64)
@@ -219,12 +235,14 @@ def integrate_pairs(
             ``b`` gets ``v_hat(t) + pairs.v_hat_prime``.
         v_hat: the common input ``v_hat(t) -> (n,)``.
         record: the pairs (indices into ``pairs``, or a count of leading pairs) whose states are recorded.
-        device: where to integrate. progress: a progress bar over the steps.
+        device: where to integrate.
+        progress: a progress bar over the steps.
         region: a certified :class:`~isps_torch.region.CertifiedRegion`: also track ``||phi - zeta*||`` of every
             trajectory against its absolute bound (SPEC §13; ``PairOutcomes.ref_*``).
         certified_set: a :class:`~isps_torch.tube.CertifiedSet`: also track ``||phi - zeta_bar(t)||`` of every
             trajectory against its tube (``PairOutcomes.tube_*``), with ``tube_key`` ``(P, 2)`` the input
             deviation of each trajectory's tube.
+        tube_key: per pair, the index of its initial state in the certified set (``-1``: not tracked).
     """
     off_a, off_b = pairs.v_hat.to(device), pairs.v_hat_prime.to(device)
     rec = tuple(range(record)) if isinstance(record, int) else tuple(record)
@@ -275,7 +293,14 @@ _OUTCOME_TENSORS = (
 
 
 def gather_outcomes(parts: Sequence[PairOutcomes]) -> PairOutcomes:
-    """The outcomes of consecutive shards, concatenated in pair order (recorded states in shard order)."""
+    """The outcomes of consecutive shards, concatenated in pair order (recorded states in shard order).
+
+    Args:
+        parts: the shards' outcomes, in pair order.
+
+    Returns:
+        One :class:`PairOutcomes`.
+    """
     if not parts:
         raise ValueError("gather_outcomes needs at least one shard")
     if len(parts) == 1:
@@ -312,7 +337,19 @@ def falsify(
     tubes: bool = False,
 ) -> Falsification:
     """Both bounds of the certificate along each pair, and the pairs whose closeness exceeds them; with a
-    certified ``region``, the region pairs' counts (:func:`region_counts`)."""
+    certified ``region``, the region pairs' counts (:func:`region_counts`).
+
+    Args:
+        sc: the ``sim`` section.
+        cert: the certificate.
+        drawn: the pairs.
+        out: their outcomes.
+        region: the certified region, if any.
+        tubes: the pairs were tracked against the tubes of the certified set (count the ``certified*`` families).
+
+    Returns:
+        The :class:`Falsification`.
+    """
     t, clos, d0, dv = out.t, out.closeness, out.d0, out.dv_inf
     status = out.status.clone()
     # A pair whose closeness is NaN while both states stayed finite (phi itself failed, e.g. a user model

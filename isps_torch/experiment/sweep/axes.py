@@ -78,6 +78,12 @@ def _split_top_level(text: str) -> list[str]:
 def parse_axis(spec: str) -> Axis:
     """``"KEY=V1,V2,..."`` → :class:`Axis` (values parsed like ``--set`` values).
 
+    Args:
+        spec: ``KEY=V1,V2,...``.
+
+    Returns:
+        The :class:`Axis`.
+
     Raises:
         SweepError: no ``=``, a bad key, an empty axis or an empty value, a value that is not YAML, brackets
             that do not close, a repeated value; the message names the axis.

@@ -24,6 +24,12 @@ def headline_metrics(metrics: Mapping[str, Any]) -> dict:
     where known), the Monte Carlo interval (``mc_lower``, ``mc_upper``, ``mc_confidence``), the violation
     counts, ``pairs``, ``status_counts``, ``final_closeness_max``, ``region_radius`` (``metrics["region"]
     ["radius"]`` where the run has a region) and the run's own wall time ``wall_s`` (``timings_s.total``).
+
+    Args:
+        metrics: a run's ``metrics.json``.
+
+    Returns:
+        The summary, a flat ``dict``.
     """
     mc = metrics.get("mc_probability") or {}
     v = metrics.get("violations") or {}

@@ -25,7 +25,14 @@ __all__ = ["SweepPlan", "SweepRun", "plan_sweep"]
 
 @dataclass(frozen=True)
 class SweepRun:
-    """One run of a sweep: its index in the product, its name (the run folder's) and its axis values."""
+    """One run of a sweep: its index in the product, its name (the run folder's) and its axis values.
+
+    Args:
+        index: its index in the product of the axes.
+        name: the run folder's name.
+        values: ``{key: value}`` its axis values.
+        sets: its ``--set`` overrides (``KEY=VALUE``).
+    """
 
     index: int
     name: str
