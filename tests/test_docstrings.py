@@ -33,15 +33,17 @@ PACKAGES = [
 # documented its XPASS fails the suite and the name must leave this list.
 GP_PENDING = {
     "isps_torch.gp._checks.prepare_training_data",
-    "isps_torch.gp.fit.log_marginal_likelihood",
+    "isps_torch.gp.drift.load_drift_gp",
+    "isps_torch.gp.kernel_mean.SEKernelMean",
+    "isps_torch.gp.mll.log_marginal_likelihood",
+    "isps_torch.gp.model.MultitaskExactGP",
     "isps_torch.gp.model.make_likelihood",
-    "isps_torch.gp.multitask.MultitaskExactGP",
-    "isps_torch.gp.multitask.MultitaskFitResult",
-    "isps_torch.gp.posterior.SEKernelMean",
-    "isps_torch.gp.multitask.MultitaskPosterior",
-    "isps_torch.gp.multitask.fit_drift_gp",
-    "isps_torch.gp.multitask.fit_multitask_gp",
-    "isps_torch.gp.multitask.load_drift_gp",
+    "isps_torch.gp.posterior.MultitaskPosterior",
+    "isps_torch.gp.results.MultitaskFitResult",
+}
+# isps_torch/tube.py belongs to the certified-set work (another engineer); the same rule.
+TUBE_PENDING = {
+    "isps_torch.tube.certified_set",
 }
 
 _SECTION = re.compile(r"^(\s*)(Args|Arguments|Parameters|Attributes|Keyword Args|Other Parameters):\s*$")
@@ -207,13 +209,7 @@ _GP_XFAIL = pytest.mark.xfail(
 )
 
 
-@pytest.mark.parametrize(
-    "key,obj",
-    [
-        pytest.param(k, o, marks=_GP_XFAIL, id=k) if k in GP_PENDING else pytest.param(k, o, id=k)
-        for k, o in PUBLIC
-    ],
-)
+@pytest.mark.parametrize("key,obj", [_case(k, o) for k, o in PUBLIC])
 def test_parameters_documented(key, obj):
     absent, has_section = missing(obj)
     assert has_section, f"{key} has parameters {_parameters(obj)} but no Args: section"
