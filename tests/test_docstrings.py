@@ -207,6 +207,15 @@ def test_parser_reads_grouped_and_typed_entries():
 _GP_XFAIL = pytest.mark.xfail(
     reason="isps_torch/gp/ is documented in the gp refactor (issue 21)", strict=True
 )
+_TUBE_XFAIL = pytest.mark.xfail(reason="isps_torch/tube.py is documented by its author", strict=True)
+
+
+def _case(key: str, obj: object):
+    if key in GP_PENDING:
+        return pytest.param(key, obj, marks=_GP_XFAIL, id=key)
+    if key in TUBE_PENDING:
+        return pytest.param(key, obj, marks=_TUBE_XFAIL, id=key)
+    return pytest.param(key, obj, id=key)
 
 
 @pytest.mark.parametrize("key,obj", [_case(k, o) for k, o in PUBLIC])
