@@ -28,7 +28,18 @@ nav:
   - Reference:
       - Configuration: reference/config.md
       - Run folder and metrics.json: reference/run-folder.md
-      - Python API: reference/api.md
+      - Python API:
+          - Overview: reference/api/index.md
+          - Systems: reference/api/systems.md
+          - Data: reference/api/data.md
+          - GP models: reference/api/gp.md
+          - Error bounds: reference/api/bounds.md
+          - Controller: reference/api/control.md
+          - Certificate: reference/api/certificate.md
+          - Region and certified set: reference/api/region.md
+          - Simulation: reference/api/simulation.md
+          - Experiment: reference/api/experiment.md
+          - Visualisation: reference/api/visualisation.md
   - Benchmarks: benchmarks.md
 
 theme:
@@ -92,3 +103,4 @@ plugins:
             filters: ["!^_"]
             merge_init_into_class: true
             heading_level: 2
+            line_length: 100

@@ -371,6 +371,26 @@ def test_api_reference_lists_every_public_name():
         assert f"::: isps_torch.{n}\n" in text
 
 
+def test_api_reference_split_by_topic():
+    """Every public name is on exactly one topic page, and every topic has its page with its marker."""
+    import isps_torch
+
+    hook = _hook()
+    pages = {t: hook.api_reference(t) for t in hook.API_TOPICS}
+    for n in isps_torch.__all__:
+        on = [t for t, text in pages.items() if f"::: isps_torch.{n}\n" in text]
+        assert on == [hook.api_topic(n)], (n, on)
+    for t in hook.API_TOPICS:
+        page = DOCS / "reference" / "api" / f"{t}.md"
+        assert f"<!-- generated:api-reference {t} -->" in page.read_text(), page
+    assert "isps_torch.experiment.stages.simulate" in pages["experiment"]
+    assert {"CertifiedSet", "certify_states", "StateCertificate", "TubeSettings"} <= {
+        n for n in isps_torch.__all__ if hook.api_topic(n) == "region"
+    }
+    index = hook.api_index()
+    assert all(f"({t}.md)" in index for t in hook.API_TOPICS)
+
+
 @pytest.mark.slow
 def test_mkdocs_build_strict(tmp_path):
     """``mkdocs build --strict`` (in this process: the package is imported once for the figure scripts)."""
@@ -407,6 +427,7 @@ def test_mkdocs_build_strict(tmp_path):
         "theory/index.html",
         "reference/config/index.html",
         "reference/api/index.html",
+        "reference/api/region/index.html",
     ):
         assert (site / page).is_file(), page
     for fig in ("counterexample.png", "maglev_psi2.png", "region.png"):

@@ -4,8 +4,10 @@
   ``isps_torch/experiment/config.py`` (every key, its type, default and constraints; the descriptions are the
   models' docstrings and the ``#:`` / trailing comments on the fields). Keys that other modules add appear
   without touching the docs.
-* ``<!-- generated:api-reference -->`` → one ``::: isps_torch.NAME`` block per name of ``isps_torch.__all__``
-  (grouped by the comments in that list), plus the pipeline-stage modules when they exist.
+* ``<!-- generated:api-reference TOPIC -->`` → one ``::: isps_torch.NAME`` block per name of
+  ``isps_torch.__all__`` defined in the modules of ``TOPIC`` (:data:`API_TOPICS`; grouped by the comments in
+  that list), plus the pipeline-stage modules on the ``experiment`` page; ``<!-- generated:api-index -->`` →
+  the table of those pages and their names.
 * ``<!-- generated:readme-section TITLE -->`` → the README's ``## TITLE`` section, verbatim (headings shifted
   one level down), so the tables on the site are the README's, never a hand copy.
 * Figures: every ``docs/scripts/fig_*.py`` defines ``make(out_dir) -> list[Path]``; the hook runs each into a
@@ -312,24 +314,97 @@ def _private_base(name: str) -> bool:
     )
 
 
-def api_reference() -> str:
+#: The API reference's pages, in the paper's order: ``slug -> (title, module prefixes, what the page covers)``.
+#: A public name goes on the page of the module that defines it (``obj.__module__``), so a name added to
+#: ``__all__`` lands on the right page without an edit here; a name whose module no page claims fails the build.
+API_TOPICS: dict[str, tuple[str, tuple[str, ...], str]] = {
+    "systems": ("Systems", ("isps_torch.systems",), "the strict-feedback plant, the case studies, user factories"),
+    "data": ("Data", ("isps_torch.data", "isps_torch.design"), "training data: the sources and the designs"),
+    "gp": ("GP models", ("isps_torch.gp",), "the exact GPs of the unknown drifts: fit, posterior, files"),
+    "bounds": ("Error bounds", ("isps_torch.bounds",), "rho_bar, the Monte Carlo, RKHS and deterministic bounds"),
+    "control": ("Controller", ("isps_torch.control",), "the backstepping controller, its gains and Lipschitz table"),
+    "certificate": ("Certificate", ("isps_torch.certificate",), "the certificate of Theorem 4.1 (k, c_tilde)"),
+    "region": (
+        "Region and certified set",
+        ("isps_torch.region", "isps_torch.tube"),
+        "the certified invariant ball and the per-state certified set by tubes",
+    ),
+    "simulation": ("Simulation", ("isps_torch.sim",), "RK4, the closed loop, pairs, statuses"),
+    "experiment": (
+        "Experiment",
+        ("isps_torch.experiment",),
+        "configs, runs, run folders, reuse, sweeps, and the pipeline stages",
+    ),
+    "visualisation": ("Visualisation", ("isps_torch.viz",), "figures and TensorBoard"),
+}
+
+
+def api_topic(name: str) -> str:
+    """The API page (a key of :data:`API_TOPICS`) of ``isps_torch.NAME``: the one whose prefix matches the
+    defining module best (longest prefix)."""
+    import isps_torch
+
+    module = getattr(getattr(isps_torch, name), "__module__", "") or ""
+    best = ("", "")
+    for slug, (_, prefixes, _) in API_TOPICS.items():
+        for prefix in prefixes:
+            if (module == prefix or module.startswith(prefix + ".")) and len(prefix) > len(best[1]):
+                best = (slug, prefix)
+    if not best[0]:
+        raise ValueError(f"isps_torch.{name} (module {module}) is on no API page: add its module to API_TOPICS")
+    return best[0]
+
+
+def _api_block(name: str) -> str:
+    extra = "      inherited_members: true\n" if _private_base(name) else ""
+    return f"::: isps_torch.{name}\n    options:\n      heading_level: 3\n{extra}"
+
+
+def _stages_block() -> str:
+    names = stage_names()
+    if not names:
+        return ""
+    out = [
+        "## Pipeline stages\n",
+        "The stages that [`run_experiment`][isps_torch.run_experiment] calls in order (see "
+        "[Concepts](../../concepts.md)), from `isps_torch.experiment.stages`: each is "
+        "`stage(ctx, *previous results) -> frozen result` and writes its own files into the run folder.\n",
+    ]
+    for name in names:
+        out.append(f"::: {name}\n    options:\n      heading_level: 3\n      show_root_full_path: true\n")
+    return "\n".join(out)
+
+
+def api_reference(topic: str | None = None) -> str:
+    """The ``::: isps_torch.NAME`` blocks of one API page (``topic``), grouped by the comments of
+    ``isps_torch.__all__``; every page's when ``topic`` is ``None`` (with a heading per page)."""
+    if topic is None:
+        return "\n".join(f"# {API_TOPICS[t][0]}\n\n" + api_reference(t) for t in API_TOPICS)
+    if topic not in API_TOPICS:
+        raise ValueError(f"no API page {topic!r}: one of {sorted(API_TOPICS)}")
     out = []
     for group, names in public_names():
+        mine = [n for n in names if api_topic(n) == topic]
+        if not mine:
+            continue
         out.append(f"## {group[:1].upper() + group[1:]}\n")
-        for name in names:
-            extra = "      inherited_members: true\n" if _private_base(name) else ""
-            out.append(f"::: isps_torch.{name}\n    options:\n      heading_level: 3\n{extra}")
-    names = stage_names()
-    if names:
-        out.append("## Pipeline stages\n")
-        out.append(
-            "The stages that [`run_experiment`][isps_torch.run_experiment] calls in order (see "
-            "[Concepts](../concepts.md)), from `isps_torch.experiment.stages`: each is "
-            "`stage(ctx, *previous results) -> frozen result` and writes its own files into the run folder.\n"
-        )
-        for name in names:
-            out.append(f"::: {name}\n    options:\n      heading_level: 3\n      show_root_full_path: true\n")
+        out += [_api_block(n) for n in mine]
+    if topic == "experiment":
+        out.append(_stages_block())
     return "\n".join(out)
+
+
+def api_index(arg: str = "") -> str:
+    """The API reference's contents: one row per page, its public names."""
+    by_topic: dict[str, list[str]] = {t: [] for t in API_TOPICS}
+    for _, names in public_names():
+        for n in names:
+            by_topic[api_topic(n)].append(n)
+    lines = ["| page | what | names |", "|---|---|---|"]
+    for slug, (title, _, what) in API_TOPICS.items():
+        names = ", ".join(f"[`{n}`][isps_torch.{n}]" for n in by_topic[slug])
+        lines.append(f"| [{title}]({slug}.md) | {what} | {names} |")
+    return "\n".join(lines) + "\n"
 
 
 # ---------------------------------------------------------------------------------------------- README sections
@@ -378,7 +453,8 @@ def make_figures(out_dir: Path) -> list[Path]:
 # ---------------------------------------------------------------------------------------------- mkdocs events
 _MARKERS = {
     "config-reference": lambda arg: config_reference(),
-    "api-reference": lambda arg: api_reference(),
+    "api-reference": lambda arg: api_reference(arg or None),
+    "api-index": api_index,
     "readme-section": readme_section,
     "benchmark-table": benchmark_table,
 }
