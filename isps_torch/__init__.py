@@ -28,6 +28,7 @@ from .experiment.config import ConfigError, ExperimentConfig, load_config
 from .experiment.reuse import LoadedRun, load_run, simulate_run
 from .experiment.run_folder import RunFolder, inspect_run
 from .experiment.runner import RunResult, run_experiment
+from .experiment.stages.system import config_set_point
 from .experiment.sweep import SweepError, SweepResult, plan_sweep, run_sweep
 from .gp import DriftGP, ExactPosterior, GPHyperparameters, ModelFittingError, fit_gp
 from .gp.multitask import (
@@ -38,7 +39,15 @@ from .gp.multitask import (
     fit_multitask_gp,
     load_drift_gp,
 )
-from .region import CertifiedRegion, RegionError, certified_region, phi_inverse
+from .region import (
+    CertifiedRegion,
+    RegionError,
+    SetPoint,
+    certified_region,
+    input_for_set_point,
+    phi_inverse,
+    set_point,
+)
 from .sim import RK4, RK4Solution, TimeGridError, odeint_rk4, sample_pairs, simulate_pairs
 from .sim.status import TrajectoryStatus
 from .systems import StrictFeedbackSystem, build_from_factory, maglev_system, manipulator_system
@@ -100,6 +109,10 @@ __all__ = [
     "RegionError",
     "certified_region",
     "phi_inverse",
+    "set_point",
+    "input_for_set_point",
+    "config_set_point",
+    "SetPoint",
     # certified set by tubes: each initial state certified by a tube around its linear nominal
     "CertifiedSet",
     "CertifiedSetError",

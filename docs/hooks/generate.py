@@ -8,6 +8,10 @@
   ``isps_torch.__all__`` defined in the modules of ``TOPIC`` (:data:`API_TOPICS`; grouped by the comments in
   that list), plus the pipeline-stage modules on the ``experiment`` page; ``<!-- generated:api-index -->`` →
   the table of those pages and their names.
+* ``<!-- generated:run-folder TABLE -->`` → a table of the run-folder reference (files, ``stages/*.json``,
+  ``closeness.npz``, ``certified_set.npz``, the pair families, the ``metrics.json`` keys and blocks): the names
+  from the code's own constants where it declares them, the descriptions from ``docs/hooks/run_schema.py``; a
+  name without a description fails the build.
 * ``<!-- generated:readme-section TITLE -->`` → the README's ``## TITLE`` section, verbatim (headings shifted
   one level down), so the tables on the site are the README's, never a hand copy.
 * Figures: every ``docs/scripts/fig_*.py`` defines ``make(out_dir) -> list[Path]``; the hook runs each into a
@@ -306,11 +310,16 @@ def _private_base(name: str) -> bool:
     import isps_torch
 
     obj = getattr(isps_torch, name, None)
-    return isinstance(obj, type) and any(
-        b.__name__.startswith("_")
-        and b.__module__.startswith("isps_torch")
-        and any(not k.startswith("_") and callable(v) for k, v in vars(b).items())  # not a settings-only base
-        for b in obj.__mro__[1:]
+    return (
+        isinstance(obj, type)
+        and any(
+            b.__name__.startswith("_")
+            and b.__module__.startswith("isps_torch")
+            and any(
+                not k.startswith("_") and callable(v) for k, v in vars(b).items()
+            )  # not a settings-only base
+            for b in obj.__mro__[1:]
+        )
     )
 
 
@@ -318,12 +327,28 @@ def _private_base(name: str) -> bool:
 #: A public name goes on the page of the module that defines it (``obj.__module__``), so a name added to
 #: ``__all__`` lands on the right page without an edit here; a name whose module no page claims fails the build.
 API_TOPICS: dict[str, tuple[str, tuple[str, ...], str]] = {
-    "systems": ("Systems", ("isps_torch.systems",), "the strict-feedback plant, the case studies, user factories"),
+    "systems": (
+        "Systems",
+        ("isps_torch.systems",),
+        "the strict-feedback plant, the case studies, user factories",
+    ),
     "data": ("Data", ("isps_torch.data", "isps_torch.design"), "training data: the sources and the designs"),
     "gp": ("GP models", ("isps_torch.gp",), "the exact GPs of the unknown drifts: fit, posterior, files"),
-    "bounds": ("Error bounds", ("isps_torch.bounds",), "rho_bar, the Monte Carlo, RKHS and deterministic bounds"),
-    "control": ("Controller", ("isps_torch.control",), "the backstepping controller, its gains and Lipschitz table"),
-    "certificate": ("Certificate", ("isps_torch.certificate",), "the certificate of Theorem 4.1 (k, c_tilde)"),
+    "bounds": (
+        "Error bounds",
+        ("isps_torch.bounds",),
+        "rho_bar, the Monte Carlo, RKHS and deterministic bounds",
+    ),
+    "control": (
+        "Controller",
+        ("isps_torch.control",),
+        "the backstepping controller, its gains and Lipschitz table",
+    ),
+    "certificate": (
+        "Certificate",
+        ("isps_torch.certificate",),
+        "the certificate of Theorem 4.1 (k, c_tilde)",
+    ),
     "region": (
         "Region and certified set",
         ("isps_torch.region", "isps_torch.tube"),
@@ -351,7 +376,9 @@ def api_topic(name: str) -> str:
             if (module == prefix or module.startswith(prefix + ".")) and len(prefix) > len(best[1]):
                 best = (slug, prefix)
     if not best[0]:
-        raise ValueError(f"isps_torch.{name} (module {module}) is on no API page: add its module to API_TOPICS")
+        raise ValueError(
+            f"isps_torch.{name} (module {module}) is on no API page: add its module to API_TOPICS"
+        )
     return best[0]
 
 
@@ -407,6 +434,81 @@ def api_index(arg: str = "") -> str:
     return "\n".join(lines) + "\n"
 
 
+# ---------------------------------------------------------------------------------------------- run folder
+def _schema() -> types.ModuleType:
+    return _load_by_path("_docs_run_schema", Path(__file__).resolve().parent / "run_schema.py")
+
+
+def _same_names(what: str, declared, described) -> None:
+    declared, described = list(declared), list(described)
+    missing = [k for k in declared if k not in described]
+    extra = [k for k in described if k not in declared]
+    if missing or extra:
+        raise ValueError(
+            f"docs/hooks/run_schema.py is out of date for {what}: undescribed {missing}, not in the code {extra}"
+        )
+
+
+def _key_table(rows: dict[str, str], header: str = "key") -> str:
+    lines = [f"| {header} | what |", "|---|---|"]
+    lines += [f"| `{k}` | {v} |" for k, v in rows.items()]
+    return "\n".join(lines) + "\n"
+
+
+def _array_table(rows: dict[str, tuple[str, str]]) -> str:
+    lines = ["| array | shape | what |", "|---|---|---|"]
+    lines += [f"| `{k}` | `{shape}` | {v} |" for k, (shape, v) in rows.items()]
+    return "\n".join(lines) + "\n"
+
+
+def run_folder_reference(table: str) -> str:
+    """One table of the run-folder reference (``files``, ``stages``, ``closeness``, ``certified-set-npz``,
+    ``families``, ``metrics``, ``input_gain``, ``violations``, ``integrity``, ``region``, ``region-detail``,
+    ``certified-set``, ``certified-set-detail``): the names from the code's constants where it declares them,
+    the descriptions from ``docs/hooks/run_schema.py``."""
+    from isps_torch.experiment import report  # noqa: PLC0415
+    from isps_torch.experiment.stages import tube  # noqa: PLC0415
+    from isps_torch.sim.pairs import PAIR_FAMILIES  # noqa: PLC0415
+
+    s = _schema()
+    if table == "files":
+        return _key_table(s.FILES, "file")
+    if table == "stages":
+        out = []
+        for stage, keys in s.STAGE_KEYS.items():
+            out.append(f"`stages/{stage}.json`\n\n" + _key_table(keys))
+        return "\n".join(out)
+    if table == "closeness":
+        return _array_table(s.CLOSENESS_NPZ)
+    if table == "certified-set-npz":
+        _same_names(
+            "certified_set.npz (stages.tube.CERTIFIED_SET_KEYS)", tube.CERTIFIED_SET_KEYS, s.CERTIFIED_SET_NPZ
+        )
+        return _array_table({k: s.CERTIFIED_SET_NPZ[k] for k in tube.CERTIFIED_SET_KEYS})
+    if table == "families":
+        _same_names("the pair families (sim.pairs.PAIR_FAMILIES)", PAIR_FAMILIES, s.FAMILIES)
+        return _key_table({k: s.FAMILIES[k] for k in PAIR_FAMILIES}, "family")
+    if table == "metrics":
+        return _key_table(s.METRICS)
+    if table in s.BLOCKS:
+        return _key_table(s.BLOCKS[table])
+    if table == "region":
+        _same_names('metrics.json["region"] (report.REGION_KEYS)', report.REGION_KEYS, s.REGION)
+        return _key_table({k: s.REGION[k] for k in report.REGION_KEYS})
+    if table == "region-detail":
+        return _key_table(s.REGION_DETAIL)
+    if table == "certified-set":
+        _same_names(
+            'metrics.json["certified_set"] (report.CERTIFIED_SET_KEYS)',
+            report.CERTIFIED_SET_KEYS,
+            s.CERTIFIED_SET,
+        )
+        return _key_table({k: s.CERTIFIED_SET[k] for k in report.CERTIFIED_SET_KEYS})
+    if table == "certified-set-detail":
+        return _key_table(s.CERTIFIED_SET_DETAIL)
+    raise ValueError(f"no run-folder table {table!r}")
+
+
 # ---------------------------------------------------------------------------------------------- README sections
 def readme_section(title: str) -> str:
     """The body of the README's ``## title`` section, headings shifted one level down."""
@@ -455,6 +557,7 @@ _MARKERS = {
     "config-reference": lambda arg: config_reference(),
     "api-reference": lambda arg: api_reference(arg or None),
     "api-index": api_index,
+    "run-folder": run_folder_reference,
     "readme-section": readme_section,
     "benchmark-table": benchmark_table,
 }

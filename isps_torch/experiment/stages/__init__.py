@@ -41,7 +41,7 @@ from .results import (
     StageResults,
 )
 from .simulate import draw_pairs, falsify, gather_outcomes, integrate_pairs, simulate
-from .system import build_system, check_against_system
+from .system import build_system, check_against_system, config_set_point
 
 __all__ = [
     "STREAMS",
@@ -49,6 +49,7 @@ __all__ = [
     "stream_generator",
     "build_system",
     "check_against_system",
+    "config_set_point",
     "collect",
     "fit_models",
     "bound_errors",

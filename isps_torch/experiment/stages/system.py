@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import torch
 
+from ...control.backstepping import BacksteppingController
 from ...data import DataError, load_measurements
+from ...region import SetPoint, set_point
 from ...sim.rk4 import num_steps
 from ...systems import (
     StrictFeedbackSystem,
@@ -161,3 +163,43 @@ def check_against_system(
         errors.append("sim.address: is the Ray cluster of sim.backend: ray (the backend is local)")
     if errors:
         raise ConfigError("invalid config for system " + repr(system.name) + ":\n  " + "\n  ".join(errors))
+
+
+def config_set_point(cfg: ExperimentConfig, gains: list[float] | None = None) -> SetPoint:
+    """The set point ``x*`` of a config's constant input ``sim.v_hat`` under the exact-model controller.
+
+    Before a run: ``x* = φ⁻¹(-A⁻¹Eυ̂)`` with the config's gains (or ``gains``) and the plant's true drifts, so
+    that ``X`` and ``υ̂`` can be chosen with ``x*`` inside ``X`` (the certified region and the certified set
+    need it). A learned controller's ``x*`` differs from this one by the models' error; a finished run's own
+    is ``set_point(load_run(d).stages.control.controller, v_hat)``. A time-varying ``sim.v_hat`` gives the
+    set point of its constant part.
+
+    Args:
+        cfg: the config.
+        gains: ``[λ_1..λ_h]`` (needed when ``controller.gains`` is ``auto`` or has a ``null``: those are chosen
+            by the run's control stage); default: the config's.
+
+    Returns:
+        A :class:`~isps_torch.region.SetPoint`.
+
+    Raises:
+        ConfigError: no gains to use.
+
+    Examples:
+        >>> import isps_torch as ip
+        >>> cfg = ip.load_config("configs/maglev_auto.yaml")  # doctest: +SKIP
+        >>> ip.config_set_point(cfg, gains=[1.5, 3.0, 12.0]).x_star  # doctest: +SKIP
+        tensor([2.9630, 0.0000, 9.8100], dtype=torch.float64)
+    """
+    system = build_system(cfg)
+    if gains is None:
+        gains = cfg.controller.gains
+        if not isinstance(gains, list) or any(g is None for g in gains):
+            raise ConfigError(
+                f"controller.gains is {gains!r}: pass gains=[...] (the control stage chooses automatic gains; a "
+                "finished run's are in metrics.json 'gains')"
+            )
+    v = cfg.sim.v_hat
+    v_hat = list(v) if isinstance(v, list) else list(v.constant)
+    controller = BacksteppingController(system, list(system.drifts), [float(g) for g in gains])
+    return set_point(controller, v_hat)
