@@ -3,6 +3,12 @@ site_description: >-
   Learning-based incremental stabilization (delta-ISpS) of strict-feedback systems with exact Gaussian
   processes and backstepping, in PyTorch + GPyTorch.
 repo_name: isps_torch
+# the repository's address (the header's source link); confirm when the repository is published
+repo_url: https://github.com/isps-torch/isps_torch
+edit_uri: ""
+copyright: >-
+  isps_torch implements D. S. Sundarsingh, B. S. Dey and P. Jagtap, "Backstepping Design for Incremental
+  Input-to-State Stabilization of Unknown Systems" (see How to cite on the home page).
 docs_dir: docs
 site_dir: site
 strict: true
@@ -72,7 +78,8 @@ markdown_extensions:
 
 extra_javascript:
   - javascripts/mathjax.js
-  - https://cdn.jsdelivr.net/npm/mathjax@3/es5/tex-mml-chtml.js
+  # MathJax from the docs extra (django-static-mathjax), served by docs/hooks/generate.py: no CDN, renders offline
+  - javascripts/mathjax/tex-mml-chtml.js
 
 plugins:
   - search

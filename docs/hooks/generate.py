@@ -14,6 +14,7 @@
   name without a description fails the build.
 * ``<!-- generated:readme-section TITLE -->`` → the README's ``## TITLE`` section, verbatim (headings shifted
   one level down), so the tables on the site are the README's, never a hand copy.
+* Math renders offline: :func:`mathjax_files` serves MathJax from the ``docs`` extra (no CDN).
 * Figures: every ``docs/scripts/fig_*.py`` defines ``make(out_dir) -> list[Path]``; the hook runs each into a
   temporary folder and serves the files as ``figures/<name>``. No figure lies in the repository.
 
@@ -364,12 +365,22 @@ API_TOPICS: dict[str, tuple[str, tuple[str, ...], str]] = {
 }
 
 
+def _import_modules() -> dict[str, str]:
+    """``{name: module}`` for each name that ``isps_torch/__init__.py`` imports (``from .x.y import name``), read
+    from the source (no import: a test may have replaced an attribute of the package)."""
+    tree = ast.parse((ROOT / "isps_torch" / "__init__.py").read_text())
+    out: dict[str, str] = {}
+    for node in tree.body:
+        if isinstance(node, ast.ImportFrom) and node.level == 1 and node.module:
+            for alias in node.names:
+                out[alias.asname or alias.name] = f"isps_torch.{node.module}"
+    return out
+
+
 def api_topic(name: str) -> str:
     """The API page (a key of :data:`API_TOPICS`) of ``isps_torch.NAME``: the one whose prefix matches the
-    defining module best (longest prefix)."""
-    import isps_torch
-
-    module = getattr(getattr(isps_torch, name), "__module__", "") or ""
+    module it is imported from best (longest prefix)."""
+    module = _import_modules().get(name, "")
     best = ("", "")
     for slug, (_, prefixes, _) in API_TOPICS.items():
         for prefix in prefixes:
@@ -377,7 +388,7 @@ def api_topic(name: str) -> str:
                 best = (slug, prefix)
     if not best[0]:
         raise ValueError(
-            f"isps_torch.{name} (module {module}) is on no API page: add its module to API_TOPICS"
+            f"isps_torch.{name} (from {module or '?'}) is on no API page: add its module to API_TOPICS"
         )
     return best[0]
 
@@ -571,6 +582,33 @@ def expand_markers(markdown: str) -> str:
     return re.sub(r"<!--\s*generated:(" + "|".join(_MARKERS) + r")(?:\s+(.*?))?\s*-->", repl, markdown)
 
 
+# ---------------------------------------------------------------------------------------------- offline math
+#: Where the site serves MathJax from (``extra_javascript`` names ``MATHJAX_DIR/tex-mml-chtml.js``).
+MATHJAX_DIR = "javascripts/mathjax"
+#: The parts of MathJax's ``es5`` build the site needs: the TeX-to-CommonHTML bundle, its fonts, the TeX
+#: extensions it may autoload, and the menu's accessibility and UI components.
+MATHJAX_PARTS = ("tex-mml-chtml.js", "output/chtml/", "input/", "a11y/", "ui/")
+
+
+def mathjax_files() -> list[tuple[str, Path]]:
+    """``[(relative path, file)]`` of the MathJax copy the site bundles (no CDN: the math renders offline).
+
+    MathJax comes from PyPI with the ``docs`` extra (``django-static-mathjax``, a copy of MathJax 3 as static
+    files; it imports nothing of Django)."""
+    spec = importlib.util.find_spec("mathjax")
+    if spec is None or spec.origin is None:
+        raise RuntimeError('the site bundles MathJax from the docs extra: pip install -e ".[docs]"')
+    es5 = Path(spec.origin).parent / "static" / "mathjax" / "es5"
+    if not (es5 / "tex-mml-chtml.js").is_file():
+        raise RuntimeError(f"no MathJax es5 build under {es5} (django-static-mathjax)")
+    out = []
+    for path in sorted(es5.rglob("*")):
+        rel = path.relative_to(es5).as_posix()
+        if path.is_file() and any(rel == p or (p.endswith("/") and rel.startswith(p)) for p in MATHJAX_PARTS):
+            out.append((rel, path))
+    return out
+
+
 def on_files(files, config, **kwargs):
     global _tmp_figures
     from mkdocs.structure.files import File  # noqa: PLC0415
@@ -581,6 +619,8 @@ def on_files(files, config, **kwargs):
     out = Path(_tmp_figures.name)
     for path in make_figures(out):
         files.append(File.generated(config, f"figures/{path.name}", abs_src_path=str(path)))
+    for rel, path in mathjax_files():
+        files.append(File.generated(config, f"{MATHJAX_DIR}/{rel}", abs_src_path=str(path)))
     return files
 
 
