@@ -71,7 +71,7 @@ __all__ = [
     "build_dataset",
     "DriftDataset",
     "SubsystemData",
-    # data design (SPEC §14)
+    # data design (Theory: data design)
     "greedy_variance_design",
     "grid_design",
     "sobol_design",
@@ -104,7 +104,7 @@ __all__ = [
     "auto_gains",
     "Certificate",
     "compute_certificate",
-    # certified invariant region (SPEC §13)
+    # certified invariant region (Theory: certified region)
     "CertifiedRegion",
     "RegionError",
     "certified_region",

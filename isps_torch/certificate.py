@@ -1,4 +1,4 @@
-"""The delta-ISpS certificate of Theorem 4.1 (with Theorem 2.1 and Remark 4.4), as corrected in SPEC §8.
+"""The delta-ISpS certificate of Theorem 4.1 (with Theorem 2.1 and Remark 4.4), as corrected in Theorem 4.1.
 
 The proof of Theorem 4.1 shows, for ``V = ||phi(x) - phi(x')||^2`` and ``d = sqrt(V)``,
 
@@ -8,8 +8,8 @@ The proof of Theorem 4.1 shows, for ``V = ||phi(x) - phi(x')||^2`` and ``d = sqr
     k_1 = 2\\lambda_1 - 2,\\quad k_i = 2\\lambda_i - 2 - 2\\sum_{j<i} L_{\\psi_{i-1}\\xi_j},\\quad
     k_h = 2\\lambda_h - 3 - 2\\sum_{j<h} L_{\\psi_{h-1}\\xi_j}\\quad (h = 1:\\ k_1 = 2\\lambda_1 - 3),
 
-    \\tilde c = 2\\sum_i b_i^2 + 2\\sum_{i\\ge 2}\\sum_{j<i} L_{\\psi_{i-1}\\xi_j}\\, b_j^2,
-    \\qquad b_i = \\|\\eta_i\\|\\|\\bar\\rho_i\\| \\ (0 \\text{ where } f_i \\text{ is known}),
+    \\tilde c = 2\\sum_i \\bar e_i^2 + 2\\sum_{i\\ge 2}\\sum_{j<i} L_{\\psi_{i-1}\\xi_j}\\, \\bar e_j^2,
+    \\qquad \\bar e_i = \\|\\eta_i\\|\\|\\bar\\rho_i\\| \\ (0 \\text{ where } f_i \\text{ is known}),
 
 which is sound. The comparison lemma then gives the **corrected** bound (the default)
 
@@ -26,7 +26,7 @@ whereas the paper's final step (Theorem 2.1's Gronwall step ``V <= e^{-kt}V0 + t
 which is not a bound (it is below ``d0`` at ``t = 0`` for ``d0 < 1/6`` once ``c`` is small). Both are offered:
 ``paper`` to reproduce the figures, ``corrected`` to rely on. When ``k <= 0`` there is no certificate: every
 bound and constant is ``+inf`` (never NaN, never negative). The certificate holds with the probability
-attached to the error bounds ``b_i`` used (Remark 4.3), recorded in ``probability`` / ``probability_source``.
+attached to the error bounds ``ē_i`` used (Remark 4.3), recorded in ``probability`` / ``probability_source``.
 """
 
 from __future__ import annotations
@@ -59,7 +59,7 @@ class Certificate:
         k_i: the decay rates per stage (may be ``<= 0``).
         k: ``min k_i``.
         c_tilde: the practical constant ``c~`` of ``V' <= -kV + ||dv||^2 + c~``.
-        error_bounds: per subsystem ``b_i = ||eta_i|| ||rho_bar_i||``; ``None`` where ``f_i`` is known.
+        error_bounds: per subsystem ``ē_i = ||eta_i|| ||rho_bar_i||``; ``None`` where ``f_i`` is known.
         lipschitz: the table ``L[j-1][k-1]`` used.
         probability: the lower confidence limit on the probability that the error bounds hold, or ``None``.
         probability_source: which bound that probability belongs to (Remark 4.3).
@@ -210,7 +210,7 @@ class Certificate:
 
 
 def decay_rates(gains: Sequence[float], lipschitz: LipschitzLike) -> tuple[float, ...]:
-    """``k_i`` of Theorem 4.1 (SPEC §8).
+    """``k_i`` of Theorem 4.1.
 
     .. math::
         k_1 = 2\\lambda_1 - 2,\\quad k_i = 2\\lambda_i - 2 - 2\\sum_{j<i} L_{\\psi_{i-1}\\xi_j},\\quad
@@ -228,7 +228,7 @@ def decay_rates(gains: Sequence[float], lipschitz: LipschitzLike) -> tuple[float
 
 
 def practical_constant(lipschitz: LipschitzLike, error_bounds: Sequence[float | None]) -> float:
-    """``c~ = 2 sum_i b_i^2 + 2 sum_{i>=2} sum_{j<i} L_{psi_{i-1} xi_j} b_j^2`` (``None`` counts as 0)."""
+    """``c~ = 2 sum_i ē_i^2 + 2 sum_{i>=2} sum_{j<i} L_{psi_{i-1} xi_j} ē_j^2`` (``None`` counts as 0)."""
     b = [0.0 if v is None else float(v) for v in error_bounds]
     h = len(b)
     table = _lipschitz_table(lipschitz, h)
@@ -255,9 +255,9 @@ def compute_certificate(
     Args:
         gains: ``[lambda_1, ..., lambda_h]``.
         lipschitz: a :class:`isps_torch.control.PsiLipschitz` or the table ``L[j-1][k-1]``.
-        error_bounds: per subsystem ``b_i = ||eta_i|| ||rho_bar_i||`` (``0`` or ``None`` where ``f_i`` is
+        error_bounds: per subsystem ``ē_i = ||eta_i|| ||rho_bar_i||`` (``0`` or ``None`` where ``f_i`` is
             known or the model is exact).
-        probability: the probability (a lower confidence limit) that every ``||f_i - mu_i|| <= b_i`` on ``X``
+        probability: the probability (a lower confidence limit) that every ``||f_i - mu_i|| <= ē_i`` on ``X``
             holds; the certificate inherits it (Remark 4.3).
         probability_source: which bound that probability belongs to (e.g. "Monte Carlo, Clopper-Pearson lower
             limit at confidence 1 - 1e-10, M = 10^6"); a default text says what was (not) given.

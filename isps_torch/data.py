@@ -1,4 +1,4 @@
-"""Training data for the unknown drifts (paper Assumption 3.3 and the text after it; SPEC §4).
+"""Training data for the unknown drifts (paper Assumption 3.3 and the text after it; paper Assumption 3.3).
 
 Every source yields measured triples ``(x, dx/dt, u)``; :func:`build_dataset` subtracts the known terms
 ``b_i xi_{i+1}`` (and ``G u`` for the last subsystem) so that the targets are ``y_i = f_i(nu_i) + w``.
@@ -14,7 +14,7 @@ Sources:
   names them ``x1..xd, dx1..dxd, u1..un``, in any order). States must lie in ``X``; see
   :func:`load_measurements` for every check.
 
-Designed sources (SPEC §14, :mod:`isps_torch.design`), same measurement model as ``uniform``
+Designed sources (Theory: data design, :mod:`isps_torch.design`), same measurement model as ``uniform``
 (``y_i = f_i(nu_i) + w``, the known terms subtracted from the true vector field at ``u = 0``):
 
 * ``sobol`` — states from one scrambled, seeded Sobol set of ``X`` (shared by every subsystem, like ``uniform``;
@@ -593,7 +593,7 @@ def greedy_variance_dataset(
     seed: int = 0,
     progress: bool = False,
 ) -> DriftDataset:
-    """Designed source ``greedy_variance`` (SPEC §14), per unknown subsystem ``i``:
+    """Designed source ``greedy_variance`` (Theory: data design), per unknown subsystem ``i``:
 
     * with ``hyperparameters[i]`` (fixed, e.g. the paper's): :func:`~isps_torch.design.greedy_variance_design`
       of ``samples`` inputs directly (the variance needs no targets), then one measurement at each;
@@ -685,7 +685,7 @@ def greedy_variance_dataset(
 
 #: The values of ``data.source``.
 SOURCES = ("uniform", "trajectory", "file", "sobol", "grid", "greedy_variance")
-#: The designed sources (SPEC §14).
+#: The designed sources (Theory: data design).
 DESIGNED_SOURCES = ("sobol", "grid", "greedy_variance")
 
 
@@ -703,7 +703,7 @@ def collect_data(
     seed: int = 0,
     progress: bool = False,
 ) -> DriftDataset:
-    """Dispatch to one of the sources (SPEC §4, §14).
+    """Dispatch to one of the sources (paper Assumption 3.3; Theory: data design).
 
     ``samples`` defaults to 200 for the simulated sources and to every row for a file (a smaller ``samples``
     keeps the file's first rows). ``hyperparameters`` (``{i: GPHyperparameters}``, fixed ones) and ``design``

@@ -1,6 +1,6 @@
 """Data design: where to measure so that ``rho_bar`` is small for a given ``N`` (``docs/theory.md``, "Data design").
 
-Every error bound is ``b_i = ||eta_i|| ||rho_bar_i||`` with ``rho_bar_i`` the largest posterior std over the box
+Every error bound is ``ē_i = ||eta_i|| ||rho_bar_i||`` with ``rho_bar_i`` the largest posterior std over the box
 ``N_i`` (paper §3.2, Lemmas 3.2 and 3.4), and the posterior variance
 
 .. math::

@@ -1,7 +1,7 @@
 """The certified invariant region ``R ⊂ X`` (SPEC §13): the paper's forward-invariance assumption made checkable.
 
 The paper *assumes* (§2, after its notation) that the box ``X`` is forward invariant; outside ``X`` the error
-bounds ``b_i``, the Lipschitz constants and so the certificate say nothing. This module computes a subset of
+bounds ``ē_i``, the Lipschitz constants and so the certificate say nothing. This module computes a subset of
 ``X`` that provably stays in ``X`` under the controller, given the error bounds.
 
 **Absolute ζ dynamics.** With ``e_j = f_j - mu_j`` and ``J_ij = d psi_{i-1} / d xi_j``, along the true closed loop
@@ -18,7 +18,7 @@ bounds ``b_i``, the Lipschitz constants and so the certificate say nothing. This
 .. math::
     \\tfrac{d}{dt}\\|\\varepsilon\\|^2 \\le -k_a\\|\\varepsilon\\|^2 + W^2,\\qquad
     k_a = \\min_i(2\\lambda_i - 1),\\qquad W^2 = \\sum_i W_i^2,\\qquad
-    W_i = b_i + \\sum_{j<i} L_{\\psi_{i-1}\\xi_j} b_j,
+    W_i = \\bar e_i + \\sum_{j<i} L_{\\psi_{i-1}\\xi_j} \\bar e_j,
 
     \\|\\varepsilon(t)\\| \\le \\sqrt{e^{-k_a t}\\|\\varepsilon(0)\\|^2 + W^2(1 - e^{-k_a t})/k_a}
         \\le \\max(\\|\\varepsilon(0)\\|, r_\\infty),\\qquad r_\\infty = W/\\sqrt{k_a}.
@@ -36,7 +36,7 @@ branch-and-bound; only where the face dimension ``d - 1 ≤ 4``). ``L_φ`` is it
 the lower bound is rigorous given ``L_φ``. The radius used is ``r = max(r_∞, radius_fraction · r_X)`` (default
 ``radius_fraction = 0.95``), strictly below the lower bound and at least ``r_∞``.
 
-The region holds with the probability attached to the ``b_i`` (Remark 4.3), like the certificate.
+The region holds with the probability attached to the ``ē_i`` (Remark 4.3), like the certificate.
 """
 
 from __future__ import annotations
@@ -81,7 +81,7 @@ def _jf(v: float | None) -> float | None:
 
 # ---------------------------------------------------------------------------------------------- phi and phi^-1
 def phi_inverse(controller: BacksteppingController, zeta: Tensor) -> Tensor:
-    """The explicit inverse of the change of coordinates ``ζ = φ(x)`` (SPEC §13).
+    """The explicit inverse of the change of coordinates ``ζ = φ(x)`` (Theory: certified region).
 
     .. math::
         \\xi_1 = \\zeta_1,\\qquad \\xi_i = \\zeta_i + \\psi_{i-1}(\\xi_1, \\dots, \\xi_{i-1}),\\quad i = 2..h,
@@ -153,7 +153,7 @@ def _zeta_matrix(gains: Sequence[float], couplings: Sequence[float], n: int) -> 
 def zeta_equilibrium(
     gains: Sequence[float], couplings: Sequence[float], v_hat: Tensor | Sequence[float] | float, n: int
 ) -> Tensor:
-    """``ζ* = -A^{-1} E υ̂`` (SPEC §13), ``(d,)`` float64, by a linear solve."""
+    """``ζ* = -A^{-1} E υ̂`` (Theory: certified region), ``(d,)`` float64, by a linear solve."""
     gains = [float(g) for g in gains]
     h = len(gains)
     v = torch.as_tensor(v_hat, dtype=F64).flatten().cpu()
@@ -307,10 +307,10 @@ def region_rates(
     *,
     input_deviation: float = 0.0,
 ) -> tuple[float, tuple[float, ...], float, float]:
-    """``(k_a, (W_1..W_h), W, r_∞)`` of SPEC §13.
+    """``(k_a, (W_1..W_h), W, r_∞)`` of Theory: certified region.
 
     ``k_a = min_i (2λ_i - 1)`` (``2λ_h - 2`` for the last stage when ``input_deviation > 0``),
-    ``W_i = b_i + Σ_{j<i} L_{ψ_{i-1}ξ_j} b_j`` (``b_j = 0`` where ``f_j`` is known), ``W = (Σ W_i² + Δ²)^{1/2}``
+    ``W_i = ē_i + Σ_{j<i} L_{ψ_{i-1}ξ_j} ē_j`` (``ē_j = 0`` where ``f_j`` is known), ``W = (Σ W_i² + Δ²)^{1/2}``
     (``Δ`` included), ``r_∞ = W / √k_a`` (``+inf`` when ``k_a ≤ 0``).
     """
     gains = [float(g) for g in gains]
@@ -353,7 +353,7 @@ class CertifiedRegion:
         v_hat: ``υ̂_0`` the region was computed for.
         input_deviation: ``Δ``: the region holds for every input within ``Δ`` of ``υ̂_0`` (time-varying or not).
         k_a: ``min_i(2λ_i - 1)`` (``2λ_h - 2`` in the last stage when ``Δ > 0``).
-        W_i: ``b_i + Σ_{j<i} L_{ψ_{i-1}ξ_j} b_j``.
+        W_i: ``ē_i + Σ_{j<i} L_{ψ_{i-1}ξ_j} ē_j``.
         W: ``(Σ W_i² + Δ²)^{1/2}``.
         r_inf: ``W / √k_a`` (``+inf`` when ``k_a ≤ 0``).
         r_X_bound: the lower bound on ``r_X`` (face grid + ``L_φ``); ``None`` where the face dimension forbids a
@@ -370,7 +370,7 @@ class CertifiedRegion:
         volume_samples, volume_confidence: its settings.
         G_min_singular_value: the smallest ``σ_min(G(x))`` found over samples of ``R`` (an estimate).
         lower, upper: the box ``X``.
-        error_bounds, lipschitz: the ``b_i`` and the ``L_{psi_j xi_k}`` table the region was computed from.
+        error_bounds, lipschitz: the ``ē_i`` and the ``L_{psi_j xi_k}`` table the region was computed from.
         controller: the controller ``φ`` belongs to (not serialised; needed by :meth:`contains` and
             :meth:`sample`; :meth:`with_controller` attaches one to a region read back by :meth:`from_dict`).
     """
@@ -889,7 +889,7 @@ def certified_region(
     Args:
         controller: the backstepping controller (``φ`` = its ``transform``; ``G`` = its system's input gain).
         gains: ``[λ_1..λ_h]``, checked against the controller's (``None``: the controller's).
-        error_bounds: per subsystem ``b_i`` (``None``/``0`` where ``f_i`` is known), as for the certificate.
+        error_bounds: per subsystem ``ē_i`` (``None``/``0`` where ``f_i`` is known), as for the certificate.
         lipschitz: the ``L_{ψ_j ξ_k}`` table (or a :class:`~isps_torch.control.PsiLipschitz`).
         lower, upper: the box ``X`` (default: the system's).
         v_hat: ``υ̂_0`` ``(n,)``: the constant input, or the mean of a time-varying one.
@@ -899,7 +899,7 @@ def certified_region(
             lower bound on ``r_X`` (0.95 leaves a 5 % safety gap to ``∂X`` for round-off and integration).
         face_points: Sobol points per face for ``r_X_sampled``.
         descent_starts, descent_steps: projected Gauss–Newton starts per face and iterations.
-        max_grid_dim: the largest ``d`` for which the face grid (lower bound) is used (SPEC: ``d ≤ 5``).
+        max_grid_dim: the largest ``d`` for which the face grid (lower bound) is used (default ``d ≤ 5``).
         grid_cells: initial cells per face; grid_evaluations: the most ``φ`` evaluations of the refinement;
         grid_tolerance: stop refining when the bound is within this fraction of the best value seen.
         lipschitz_samples, lipschitz_ascent_steps, lipschitz_starts, lipschitz_margin: the ``L_φ`` estimate.

@@ -1,4 +1,4 @@
-"""The deterministic error bound of Lemmas 3.4–3.5 (paper §3.2, after Maddalena et al.; SPEC §6).
+"""The deterministic error bound of Lemmas 3.4–3.5 (paper §3.2, after Maddalena et al.; paper Lemmas 3.2–3.5).
 
 **Lemma 3.4** turns a Hölder-1/2 constant into an RKHS-norm bound: if
 ``|f(n) - f(n')| <= L sqrt(||n - n'||)`` on ``N_i``, then

@@ -1,10 +1,10 @@
-"""Monte Carlo validation of the model-error bound, as the paper's §6 actually does (SPEC §6).
+"""Monte Carlo validation of the model-error bound, as the paper's §6 actually does (paper Lemmas 3.2–3.5).
 
-For error bounds ``b_i`` (the paper presets ``b_i = ||eta_i|| ||rho_bar_i||``) the event of Lemma 3.2
+For error bounds ``ē_i`` (the paper presets ``ē_i = ||eta_i|| ||rho_bar_i||``) the event of Lemma 3.2
 restricted to sampled states is
 
 .. math::
-    E(x) = \\bigcap_{i \\text{ unknown}} \\{\\|f_i(\\nu_i) - \\mu_i(\\nu_i)\\|_2 \\le b_i\\},
+    E(x) = \\bigcap_{i \\text{ unknown}} \\{\\|f_i(\\nu_i) - \\mu_i(\\nu_i)\\|_2 \\le \\bar e_i\\},
 
 ``M`` states are drawn uniformly in ``X`` (or on a grid), ``k`` of them satisfy ``E``, and the probability
 ``p = P_{x \\sim U(X)}(E(x))`` is bracketed by the exact Clopper–Pearson interval at confidence ``1 - delta``
@@ -93,7 +93,7 @@ def clopper_pearson(
 
 @dataclass(frozen=True)
 class MonteCarloResult:
-    """The Monte Carlo estimate of ``P(||f_i - mu_i|| <= b_i for every unknown i)`` over ``X``.
+    """The Monte Carlo estimate of ``P(||f_i - mu_i|| <= ē_i for every unknown i)`` over ``X``.
 
     Attributes:
         lower, upper: the Clopper–Pearson interval at ``confidence``.
@@ -102,7 +102,7 @@ class MonteCarloResult:
         successes: ``k``, states where the bound holds for every unknown subsystem (jointly).
         successes_per_subsystem: ``{i: k_i}``, states where it holds for subsystem ``i``.
         max_error: ``{i: max ||f_i - mu_i||}`` over the samples.
-        error_bounds: ``{i: b_i}`` used.
+        error_bounds: ``{i: ē_i}`` used.
         grid: whether the states were a grid (``points_per_axis`` per axis) rather than uniform samples.
         points_per_axis: grid resolution (0 for uniform samples).
     """
@@ -126,11 +126,11 @@ class MonteCarloResult:
 
 @dataclass(frozen=True)
 class MonteCarloInverse:
-    """The smallest common scale ``eta`` of ``b_i = eta ||rho_bar_i||`` certifying a target probability.
+    """The smallest common scale ``eta`` of ``ē_i = eta ||rho_bar_i||`` certifying a target probability.
 
     Attributes:
-        eta: the scale (the common ``||eta_i||`` of the paper's ``b_i = ||eta_i|| ||rho_bar_i||``).
-        error_bounds: ``{i: b_i}``.
+        eta: the scale (the common ``||eta_i||`` of the paper's ``ē_i = ||eta_i|| ||rho_bar_i||``).
+        error_bounds: ``{i: ē_i}``.
         target: the probability the Clopper–Pearson lower limit had to reach.
         required_successes: the smallest ``k`` with ``clopper_pearson(k, M).lower >= target``.
         result: the :class:`MonteCarloResult` of these bounds on the same samples.
@@ -256,13 +256,13 @@ def monte_carlo_probability(
     chunk: int = 16384,
     device: torch.device | str | None = None,
 ) -> MonteCarloResult:
-    """Clopper–Pearson interval of ``P(||f_i - mu_i||_2 <= b_i for every unknown i)``, ``x ~ U(X)`` (SPEC §6).
+    """Clopper–Pearson interval of ``P(||f_i - mu_i||_2 <= ē_i for every unknown i)``, ``x ~ U(X)``.
 
     Args:
         system: the plant (its true ``f_i`` are used here, and only here and in simulation).
         means: ``{i: mu_i}`` for every unknown ``i`` (1-based); ``mu_i`` maps ``nu_i`` ``(..., i*n)`` to
             ``(..., n)`` (a :class:`~isps_torch.gp.DriftGP`, an ``ExactPosterior`` or any callable).
-        error_bounds: ``{i: b_i}`` for the same ``i``.
+        error_bounds: ``{i: ē_i}`` for the same ``i``.
         samples: ``M``; with ``grid`` the grid has ``round(M^(1/d))`` points per axis (endpoints included).
         confidence: ``1 - delta``.
         generator: random generator for the uniform states (default: a new one seeded with ``seed``).
@@ -355,7 +355,7 @@ def monte_carlo_inverse(
     chunk: int = 16384,
     device: torch.device | str | None = None,
 ) -> MonteCarloInverse:
-    """The smallest ``eta`` such that the bounds ``b_i = eta ||rho_bar_i||`` have a Clopper–Pearson lower
+    """The smallest ``eta`` such that the bounds ``ē_i = eta ||rho_bar_i||`` have a Clopper–Pearson lower
     limit ``>= target`` on ``M`` samples (SPEC §6, the inverse of :func:`monte_carlo_probability`).
 
     Exact: for each sample ``r = max_i ||f_i - mu_i|| / ||rho_bar_i||``; sorted, ``eta = r_(k)`` with
@@ -370,7 +370,7 @@ def monte_carlo_inverse(
         samples, confidence, generator, seed, grid, chunk, device: as in :func:`monte_carlo_probability`.
 
     Returns:
-        A :class:`MonteCarloInverse` with ``eta``, the ``b_i`` and the :class:`MonteCarloResult` on the same
+        A :class:`MonteCarloInverse` with ``eta``, the ``ē_i`` and the :class:`MonteCarloResult` on the same
         samples.
 
     Raises:

@@ -1,4 +1,4 @@
-"""The backstepping controller of the paper's Theorem 4.1 (SPEC §7), for any ``h >= 1`` and ``n >= 1``.
+"""The backstepping controller of the paper's Theorem 4.1, for any ``h >= 1`` and ``n >= 1``.
 
 .. math::
     \\psi_i = -\\frac{1}{b_i}\\Big(\\mu_i + b_{i-1}\\zeta_{i-1} + \\lambda_i\\zeta_i
@@ -30,7 +30,7 @@ and ``D psi_{h-1} = psi_{h-1}^{(1)}``. So the only nonlinear quantities are the 
 derivatives, one per order, each returning *all* the tangents of the level below and reusing the model values
 that level evaluated for ``F`` (:meth:`BacksteppingController.drift_lie_derivatives`). Each ``mu_i`` is called
 ``h - i + 1`` times per forward, ``h (h + 1) / 2`` calls in all, against the exponential count of nesting
-``psi_{i-1}`` inside ``psi_i`` naively (SPEC §12). (The arithmetic of the deepest call still carries nested
+``psi_{i-1}`` inside ``psi_i`` naively (Theory). (The arithmetic of the deepest call still carries nested
 first-order derivatives, whose size doubles per level, as any AD without Taylor-mode arithmetic does; for the
 ``h <= 6`` of practice that is small.) Each directional derivative is a ``torch.func.jvp`` (forward mode) or,
 for small batches outside ``torch.func`` transforms, the same ``J v`` by two reverse passes (``derivatives``).
@@ -245,7 +245,7 @@ class BacksteppingController(nn.Module):
     def exact(
         cls, system: StrictFeedbackSystem, gains: Sequence[float] | Tensor, **kwargs: str
     ) -> BacksteppingController:
-        """The exact-model controller ``mu_i = f_i`` (the true drifts; a baseline, SPEC §7)."""
+        """The exact-model controller ``mu_i = f_i`` (the true drifts; a baseline, Theorem 4.1)."""
         return cls(system, list(system.drifts), gains, **kwargs)
 
     @classmethod

@@ -1,4 +1,4 @@
-"""The gain conditions of Theorem 4.1 (SPEC §8) and an automatic choice of gains that meets them.
+"""The gain conditions of Theorem 4.1 and an automatic choice of gains that meets them.
 
 .. math::
     \\lambda_1 > 1,\\qquad

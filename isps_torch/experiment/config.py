@@ -1,4 +1,4 @@
-"""Experiment configuration: YAML → validated, typed config (SPEC §11; issue 5 and 7).
+"""Experiment configuration: YAML → validated, typed config (run-folder reference; issue 5 and 7).
 
 Validation happens on load, before any work: an unknown key, a wrong type, NaN/inf, a non-positive step or a
 word where a number belongs each give a :class:`ConfigError` naming the key path. YAML 1.1 reads ``1e-3`` as a
@@ -88,7 +88,7 @@ class _Strict(BaseModel):
 class SystemConfig(_Strict):
     """``kind`` (a case study, with ``params``) or ``factory`` (``"file.py:function"``, with ``kwargs``)."""
 
-    #: a case study built in (SPEC §10): ``maglev`` or ``manipulator``
+    #: a case study built in (paper §5): ``maglev`` or ``manipulator``
     kind: Literal["maglev", "manipulator"] | None = None
     #: a user system: ``"path/to/file.py:function"`` returning a StrictFeedbackSystem (relative to the config;
     #: saved absolute). The file is Python code: it runs when the config is loaded, like a script
@@ -251,7 +251,7 @@ class BoundsConfig(_Strict):
     confidence: float = Field(1 - 1e-10, gt=0, lt=1)
     #: Monte Carlo on a regular grid of about ``samples`` points instead of uniform samples
     grid: bool = False
-    #: a preset ``b_i = ||eta_i|| ||rho_bar_i||``: one value, a list per subsystem, or ``{i: b_i}``
+    #: a preset ``ē_i = ||eta_i|| ||rho_bar_i||``: one value, a list per subsystem, or ``{i: ē_i}``
     error_bound: Annotated[float | list[float | None] | dict[int, float] | None, BeforeValidator(_int_keys)] = None
     #: instead of error_bound: the smallest bounds whose Monte Carlo lower limit reaches this probability
     target_probability: float | None = Field(None, gt=0, lt=1)
@@ -313,7 +313,7 @@ class SimConfig(_Strict):
     save_every: Int = Field(10, ge=1)
     #: pairs integrated at once (bounds memory; default: all)
     chunk_size: Int | None = Field(None, ge=1)
-    #: sharded pairs (SPEC §15): shards simulated on this many workers (1: in the run's own process)
+    #: sharded pairs (How-to: sweeps): shards simulated on this many workers (1: in the run's own process)
     workers: Int = Field(1, ge=1)
     #: where the shards run: local processes, or a Ray cluster (``address``; none: a local cluster)
     backend: Literal["local", "ray"] = "local"

@@ -1,4 +1,4 @@
-"""Run folders with atomic files and an explicit completion marker (SPEC §11, reliability).
+"""Run folders with atomic files and an explicit completion marker (run-folder reference, reliability).
 
 (Why one module of ~680 lines: it is self-contained — numpy and the standard library only, no package
 imports — so that a process can load it by path without importing torch; the kill tests in
@@ -449,7 +449,7 @@ class RunFolder:
         ...}`` is written at once.
 
         Args:
-            output_dir: the parent folder (SPEC's ``output.dir``, default ``runs``).
+            output_dir: the parent folder (the config's ``output.dir``, default ``runs``).
             name: the run name (a single folder name).
             max_tries: give up after this many taken names.
 
@@ -607,7 +607,7 @@ class RunFolder:
         :func:`integrity_record` of the folder as it is now); a ``dict`` passed in gets the same entry.
 
         Args:
-            metrics: the run's metrics (SPEC §11 keys); NaN/±inf become ``null``.
+            metrics: the run's metrics (run-folder reference keys); NaN/±inf become ``null``.
             inputs: files outside the folder the records depend on (``{"system.factory": path}`` or
                 ``(path, sha256)``), hashed into the record as well.
 

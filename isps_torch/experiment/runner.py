@@ -1,7 +1,7 @@
 """The main job: one config through the paper's data path (issue 5), as a pipeline of stages (issue 14).
 
 system → data → GP → bounds → controller → certificate → simulation → report, leaving a run folder
-(SPEC §11) whose ``metrics.json`` is written last and atomically. Each stage lives in
+(run-folder reference) whose ``metrics.json`` is written last and atomically. Each stage lives in
 :mod:`isps_torch.experiment.stages` (one module per stage, results as frozen dataclasses); the report is
 :mod:`isps_torch.experiment.report`. :func:`run_experiment` below is the whole path.
 """
@@ -80,7 +80,7 @@ def run_experiment(
     log: Callable[[str], None] | None = None,
     config_path: str | None = None,
 ) -> RunResult:
-    """Run the whole data path for ``cfg`` and write the run folder (SPEC §11).
+    """Run the whole data path for ``cfg`` and write the run folder (run-folder reference).
 
     Args:
         cfg: the validated config (:func:`~isps_torch.load_config`).
@@ -106,7 +106,7 @@ def run_experiment(
     with run:
         run.write_yaml("config.yaml", config_to_dict(cfg))
         with stage_context(cfg, system, run, progress=progress, log=log) as ctx:
-            data = collect(ctx)  # SPEC §4 -> dataset.npz
+            data = collect(ctx)  # paper Assumption 3.3 -> dataset.npz
             models = fit_models(ctx, data)  # §5 -> model/gp_f<i>.pt
             bounds = bound_errors(ctx, models)  # §6: rho_bar, Monte Carlo, optional bounds
             control = synthesize_controller(ctx, models)  # §7: gains, Lipschitz table, conditions

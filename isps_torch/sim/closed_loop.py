@@ -1,4 +1,4 @@
-"""Closed-loop simulation of trajectory pairs with statuses (SPEC §9).
+"""Closed-loop simulation of trajectory pairs with statuses (Concepts: simulation).
 
 Both trajectories of every pair ``(x, x')`` are integrated as one batch of ``2P`` states with classic RK4
 (:func:`~isps_torch.sim.rk4.rk4_step`) of the closed loop
@@ -8,9 +8,9 @@ Both trajectories of every pair ``(x, x')`` are integrated as one batch of ``2P`
 
 where ``F = system.vector_field`` uses the plant's *true* drifts and ``kappa = controller`` the controller's
 *models* ``mu_i``. Along the way the closeness ``d(t) = ||phi(xi(t)) - phi(xi'(t))||_2`` (``phi`` =
-``controller.transform``, SPEC §8) is recorded at every step.
+``controller.transform``, Theorem 4.1) is recorded at every step.
 
-Statuses (SPEC §9). Every state on the grid (the initial one included, step ``0``) is checked:
+Statuses (Concepts: simulation). Every state on the grid (the initial one included, step ``0``) is checked:
 
 * **Leaving the box is recorded, not fatal.** The first step ``k`` at which a trajectory's state is outside
   ``X`` (beyond ``box_atol``) is its ``exit_step``; from then on its status is

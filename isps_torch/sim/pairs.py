@@ -70,7 +70,7 @@ PAIR_FAMILIES: tuple[str, ...] = (
 )
 #: The default sampled families (all of ``X``).
 SAMPLED_FAMILIES: tuple[str, ...] = ("uniform", "near", "input")
-#: The families sampled in the certified invariant region (SPEC §13); they need ``region=``.
+#: The families sampled in the certified invariant region (Theory: certified region); they need ``region=``.
 REGION_FAMILIES: tuple[str, ...] = ("region", "region_near", "region_input")
 #: The families sampled in the tube-certified set; they need ``certified_set=`` (and ``certified_input_set=``).
 CERTIFIED_FAMILIES: tuple[str, ...] = ("certified", "certified_near", "certified_input")

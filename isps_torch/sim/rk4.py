@@ -1,4 +1,4 @@
-"""Classic fixed-step fourth-order Runge–Kutta, batched over any leading shape (SPEC §9).
+"""Classic fixed-step fourth-order Runge–Kutta, batched over any leading shape (Concepts: simulation).
 
 The solver is kept apart from the vector field and from the save grid (as in diffrax/torchdiffeq): the vector
 field is any ``F(t, x) -> dx/dt`` on ``(..., d)`` tensors; the grid is ``t0 + k*dt``; what is stored is chosen

@@ -1,4 +1,4 @@
-"""Trajectory statuses (SPEC §9): ok, left the box ``X``, or non-finite.
+"""Trajectory statuses (Concepts: simulation): ok, left the box ``X``, or non-finite.
 
 A trajectory that leaves ``X`` is outside the region where the GP error bounds (and hence the certificate)
 hold: that is recorded (it stays ``LEFT_BOX`` even if it comes back) and, by default, the trajectory goes on

@@ -1,4 +1,4 @@
-"""Strict-feedback systems (paper §3.1, generalised as in SPEC §3).
+"""Strict-feedback systems (paper §3.1, generalised as in paper §3.1).
 
 .. math::
     \\dot\\xi_i = f_i(\\nu_i) + b_i \\xi_{i+1},\\quad i = 1..h-1, \\qquad
@@ -36,7 +36,7 @@ class StrictFeedbackSystem:
         unknown: ``[bool] * h``: which ``f_i`` the controller must learn.
         lower, upper: the box ``X`` (length ``d = h*n`` each, ``lower < upper``).
         name: a label used in reports.
-        dtype: floating dtype of the box tensors (float64 by default, SPEC §2).
+        dtype: floating dtype of the box tensors (float64 by default, conventions).
 
     Examples:
         >>> import torch

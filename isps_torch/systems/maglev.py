@@ -1,4 +1,4 @@
-"""Magnetic levitation (paper §6.1, parameters of SPEC §10).
+"""Magnetic levitation (paper §6.1, parameters of paper §5).
 
 .. math::
     \\dot\\xi_1 = \\xi_2 / M,\\quad \\dot\\xi_2 = \\xi_3/(2\\alpha) - M g,\\quad
@@ -30,7 +30,7 @@ def maglev_system(
     upper: Sequence[float] = (4.0, 6.0, 18.0),
     name: str = "maglev",
 ) -> StrictFeedbackSystem:
-    """The magnetic levitation system with parameters ``M``, ``g``, ``R``, ``alpha`` (SPEC §10 defaults).
+    """The magnetic levitation system with parameters ``M``, ``g``, ``R``, ``alpha`` (paper §5 defaults).
 
     Args:
         mass, gravity, resistance, alpha: ``M``, ``g``, ``R``, ``alpha``.
@@ -75,7 +75,7 @@ def maglev_equilibrium(
     v_hat: float, gains: Sequence[float], *, mass: float = 1.0, gravity: float = 9.81, alpha: float = 0.5
 ) -> Tensor:
     """Equilibrium of the exact-model closed loop under constant ``v_hat`` when ``b_1 = b_2 = 1``:
-    ``xi_1 = v_hat / (l1 + l3 (1 + l1 l2))``, ``xi_2 = 0``, ``xi_3 = 2 alpha M g`` (SPEC §10).
+    ``xi_1 = v_hat / (l1 + l3 (1 + l1 l2))``, ``xi_2 = 0``, ``xi_3 = 2 alpha M g`` (paper §5).
 
     Args:
         v_hat: the constant input ``v_hat``.

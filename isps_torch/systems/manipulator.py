@@ -66,7 +66,7 @@ def manipulator_system(
     upper: Sequence[float] = (3.0, 3.0, 0.1, 0.1),
     name: str = "manipulator",
 ) -> StrictFeedbackSystem:
-    """The two-link manipulator with link mass ``m``, length ``l`` and gravity ``a_g`` (SPEC §10 defaults).
+    """The two-link manipulator with link mass ``m``, length ``l`` and gravity ``a_g`` (paper §5 defaults).
 
     Args:
         mass, length, gravity: ``m``, ``l``, ``a_g``.

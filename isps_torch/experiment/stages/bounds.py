@@ -34,7 +34,7 @@ from .results import BoundsResult, ModelsResult
 
 
 def bound_errors(ctx: StageContext, models: ModelsResult) -> BoundsResult:
-    """``rho_bar``, the error bounds ``b_i`` with their probability, and the optional bounds.
+    """``rho_bar``, the error bounds ``ē_i`` with their probability, and the optional bounds.
 
     Args:
         ctx: the run's :class:`StageContext`.
@@ -101,7 +101,7 @@ def model_means(ctx: StageContext, models: ModelsResult) -> dict:
 
 
 def monte_carlo(ctx: StageContext, models: ModelsResult, rho_norm: dict[int, float]):
-    """The error bounds ``b_i`` and the Clopper–Pearson probability that they hold on ``X`` (Remark 4.3).
+    """The error bounds ``ē_i`` and the Clopper–Pearson probability that they hold on ``X`` (Remark 4.3).
 
     Returns ``(error_bounds, mc, probability_lower, probability_source)``.
     """
@@ -178,7 +178,7 @@ def error_bounds_from_config(ctx: StageContext) -> list[float | None]:
 
 def roundoff_notes(ctx: StageContext, models: ModelsResult, error_bounds) -> list[str]:
     """The Monte Carlo bound is on ``||f_i - mu_i||`` as computed, round-off included; but round-off above
-    1 % of ``b_i`` also perturbs the controller's derivatives of ``mu_i``: say so (degenerate hyperparameters)."""
+    1 % of ``ē_i`` also perturbs the controller's derivatives of ``mu_i``: say so (degenerate hyperparameters)."""
     notes = []
     for i, r_i in models.roundoff.items():
         r, b = max(r_i), error_bounds[i - 1]

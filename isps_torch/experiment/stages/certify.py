@@ -1,4 +1,4 @@
-"""Stage 5, certify (SPEC §8, Theorem 4.1; §13 the certified region): ``k``, ``c~``, both bounds, and the
+"""Stage 5, certify (Theorem 4.1, Theorem 4.1; §13 the certified region): ``k``, ``c~``, both bounds, and the
 region's slot -> ``stages/certify.json``.
 
 The certified invariant region (SPEC §13) is computed in :func:`compute_region`, after the certificate, from
@@ -22,7 +22,7 @@ from .tube import certified_set_from_record, certified_set_record, compute_certi
 
 
 def certify(ctx: StageContext, bounds: BoundsResult, control: ControlResult) -> CertifyResult:
-    """The certificate of Theorem 4.1 for the controller's gains and the bounds' ``b_i``, and the region.
+    """The certificate of Theorem 4.1 for the controller's gains and the bounds' ``ē_i``, and the region.
 
     Args:
         ctx: the run's :class:`StageContext`.
@@ -54,7 +54,7 @@ def certificate_of(bounds: BoundsResult, control: ControlResult) -> Certificate:
 
 
 def region_inputs(cfg) -> tuple[list[float], float, float]:
-    """``(v_hat_0, Delta, Delta_pairs)`` the region is computed for (SPEC §13).
+    """``(v_hat_0, Delta, Delta_pairs)`` the region is computed for (Theory: certified region).
 
     ``v_hat_0`` is ``sim.v_hat`` (its ``constant``, the mean of a sinusoidal input); ``Delta`` the largest
     ``||v_hat(t) - v_hat_0||`` it must allow: ``||amplitude||`` of a time-varying input plus ``Delta_pairs``,
@@ -136,7 +136,7 @@ def current_region(
     ctx: StageContext, control: ControlResult, region: CertifiedRegion | None
 ) -> CertifiedRegion | None:
     """``region`` if it was computed for the input ``ctx.cfg`` asks for, else the region recomputed for it (a
-    reused run with another ``sim.v_hat`` or input deviation; the ``b_i`` and ``L`` table are the region's)."""
+    reused run with another ``sim.v_hat`` or input deviation; the ``ē_i`` and ``L`` table are the region's)."""
     if region is None or not ctx.cfg.region.enabled:
         return region
     if region.controller is None:

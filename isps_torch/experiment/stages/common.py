@@ -90,7 +90,7 @@ class StageContext:
 
 
 def json_float(x) -> float | None:
-    """``float(x)``, or ``None`` for ``None``/NaN/inf (strict JSON, SPEC §11)."""
+    """``float(x)``, or ``None`` for ``None``/NaN/inf (strict JSON, run-folder reference)."""
     if x is None:
         return None
     x = float(x)

@@ -1,4 +1,4 @@
-"""Stage 4, synthesize the controller (SPEC §7, §8): gains (automatic where asked), the Lipschitz table
+"""Stage 4, synthesize the controller (Theorem 4.1): gains (automatic where asked), the Lipschitz table
 ``L_{psi_j xi_k}``, the theorem's gain conditions, and whether ``G`` is invertible on ``X`` (sampled minimum
 singular value) -> ``stages/control.json``."""
 

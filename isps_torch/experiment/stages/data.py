@@ -1,4 +1,4 @@
-"""Stage 1, collect data (SPEC §4): the training data of each unknown ``f_i`` -> ``dataset.npz``.
+"""Stage 1, collect data (paper Assumption 3.3): the training data of each unknown ``f_i`` -> ``dataset.npz``.
 
 A new ``data.source`` is dispatched in :func:`isps_torch.data.collect_data`; a source that needs GP
 hyperparameters or a fit of its own (e.g. a variance-driven design, SPEC §14) is called here instead, with the

@@ -45,7 +45,7 @@ class DataResult:
 
 @dataclass(frozen=True)
 class ModelsResult:
-    """Fit models (SPEC §5).
+    """Fit models (paper §3.2).
 
     Attributes:
         drift_models: ``mu_i`` per subsystem (``h`` entries): a GP posterior, the true ``f_i`` (known
@@ -67,13 +67,13 @@ class ModelsResult:
 
 @dataclass(frozen=True)
 class BoundsResult:
-    """Bound errors (SPEC §6).
+    """Bound errors (paper Lemmas 3.2–3.5).
 
     Attributes:
         rho_bar: per subsystem ``{"norm", "values", "argmax"}`` of ``max rho`` over ``N_i``, ``None`` where
             known or not a GP.
         rho_norm: ``{i: ||rho_bar_i||}``.
-        error_bounds: per subsystem the ``b_i = ||eta_i|| ||rho_bar_i||`` used (``None`` where known).
+        error_bounds: per subsystem the ``ē_i = ||eta_i|| ||rho_bar_i||`` used (``None`` where known).
         mc: ``metrics.json["mc_probability"]``.
         probability_lower: the lower confidence limit the certificate inherits (Remark 4.3).
         probability_source: which bound that probability belongs to.
@@ -97,7 +97,7 @@ class BoundsResult:
 
 @dataclass(frozen=True)
 class ControlResult:
-    """Synthesize the controller (SPEC §7, §8 first two items).
+    """Synthesize the controller (Theorem 4.1 first two items).
 
     Attributes:
         gains: ``(lambda_1, ..., lambda_h)`` (automatic where the config says ``auto``/``null``).
@@ -150,7 +150,7 @@ class CertifiedSetResult:
 
 @dataclass(frozen=True)
 class CertifyResult:
-    """Certify (SPEC §8; §13 for the region; the certified set by tubes).
+    """Certify (Theorem 4.1; §13 for the region; the certified set by tubes).
 
     Attributes:
         certificate: ``k``, ``c~``, both bounds (paper, corrected).
@@ -170,7 +170,7 @@ class CertifyResult:
 
 @dataclass(frozen=True)
 class DrawnPairs:
-    """Simulate, step (a): every pair of the run, drawn before any sharding (SPEC §9).
+    """Simulate, step (a): every pair of the run, drawn before any sharding (Concepts: simulation).
 
     Attributes:
         pairs: the config's pairs first, then the sampled ones; ``v_hat``/``v_hat_prime`` hold the per-pair

@@ -1,4 +1,4 @@
-"""Stage 6, simulate pairs (SPEC §9) in three steps with clear boundaries -> ``closeness.npz``:
+"""Stage 6, simulate pairs (Concepts: simulation) in three steps with clear boundaries -> ``closeness.npz``:
 
 (a) :func:`draw_pairs` draws *every* pair of the run (the config's pairs, then the sampled families) from the
     ``pairs`` stream, before anything is split; a new family (e.g. ``region``) is drawn here;
@@ -65,7 +65,7 @@ def simulate(ctx: StageContext, control: ControlResult, certified: CertifyResult
         f"dt = {sc.dt}"
     )
     with ctx.timed("simulation"):
-        if sc.workers > 1 and len(drawn.pairs) > 1:  # SPEC §15: shards on sc.workers workers, gathered
+        if sc.workers > 1 and len(drawn.pairs) > 1:  # How-to: sweeps: shards on sc.workers workers, gathered
             from ..shards import integrate_sharded
 
             outcomes = integrate_sharded(
@@ -135,7 +135,7 @@ def draw_pairs(ctx: StageContext, certified: CertifyResult | None = None) -> Dra
         )
         families = tuple(f for f in families if f not in REGION_FAMILIES)
         wanted = []
-    if wanted:  # SPEC §13: drawn after the families listed before them, from the same stream
+    if wanted:  # Theory: certified region: drawn after the families listed before them, from the same stream
         if region is None:
             raise RegionError(
                 f"sim.families {wanted} sample the certified invariant region, which was not computed "
@@ -238,7 +238,7 @@ def integrate_pairs(
         device: where to integrate.
         progress: a progress bar over the steps.
         region: a certified :class:`~isps_torch.region.CertifiedRegion`: also track ``||phi - zeta*||`` of every
-            trajectory against its absolute bound (SPEC §13; ``PairOutcomes.ref_*``).
+            trajectory against its absolute bound (Theory: certified region; ``PairOutcomes.ref_*``).
         certified_set: a :class:`~isps_torch.tube.CertifiedSet`: also track ``||phi - zeta_bar(t)||`` of every
             trajectory against its tube (``PairOutcomes.tube_*``), with ``tube_key`` ``(P, 2)`` the input
             deviation of each trajectory's tube.
@@ -364,7 +364,7 @@ def falsify(
     finite = status != int(TrajectoryStatus.NON_FINITE)
     viol_paper, viol_corr = exceeds(clos, b_paper), exceeds(clos, b_corr)
     violations = {
-        # SPEC §8/§11: over all pairs (and all times) whose closeness is defined, i.e. every finite pair
+        # Theorem 4.1/§11: over all pairs (and all times) whose closeness is defined, i.e. every finite pair
         "paper": int((viol_paper & finite).sum()),
         "corrected": int((viol_corr & finite).sum()),
         "pairs_counted": int(finite.sum()),
@@ -401,7 +401,7 @@ def recorded_extra(drawn: DrawnPairs, per_group: int = 8) -> tuple[list[int], li
 
 
 def region_mask(families: Sequence[str]) -> Tensor:
-    """``(P,)`` bool: the pairs of the region families (SPEC §13)."""
+    """``(P,)`` bool: the pairs of the region families (Theory: certified region)."""
     return torch.tensor([f in REGION_FAMILIES for f in families], dtype=torch.bool)
 
 

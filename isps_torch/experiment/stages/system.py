@@ -154,7 +154,7 @@ def check_against_system(
         errors.append(f"sim.save_every: {cfg.sim.save_every} exceeds the {steps} steps of the horizon")
     if cfg.device.startswith("cuda") and not torch.cuda.is_available():
         errors.append(f"device: {cfg.device!r} requested but CUDA is not available")
-    if cfg.sim.workers > 1 and cfg.sim.backend == "ray":  # sharded pairs on Ray (SPEC §15): say it now
+    if cfg.sim.workers > 1 and cfg.sim.backend == "ray":  # sharded pairs on Ray (How-to: sweeps): say it now
         import importlib.util
 
         if importlib.util.find_spec("ray") is None:
