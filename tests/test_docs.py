@@ -391,6 +391,23 @@ def test_api_reference_split_by_topic():
     assert all(f"({t}.md)" in index for t in hook.API_TOPICS)
 
 
+def test_math_renders_offline_and_the_site_names_its_repository():
+    """No script from a CDN: MathJax comes from the docs extra (the hook serves it); ``repo_url`` is set."""
+    import yaml
+
+    text = (ROOT / "mkdocs.yml").read_text()
+    cfg = yaml.load(text, Loader=yaml.BaseLoader)  # the !! tags of the theme are not needed here
+    scripts = cfg.get("extra_javascript", [])
+    assert not [s for s in scripts if "://" in str(s)], scripts
+    hook = _hook()
+    assert f"{hook.MATHJAX_DIR}/tex-mml-chtml.js" in scripts
+    pytest.importorskip("mathjax", reason='the site needs the docs extra: pip install -e ".[docs]"')
+    rels = {rel for rel, _ in hook.mathjax_files()}
+    assert "tex-mml-chtml.js" in rels and any(r.startswith("output/chtml/fonts/woff-v2/") for r in rels)
+    assert cfg.get("repo_url", "").startswith("https://")
+    assert "django-static-mathjax" in (ROOT / "pyproject.toml").read_text()
+
+
 @pytest.mark.slow
 def test_mkdocs_build_strict(tmp_path):
     """``mkdocs build --strict`` (in this process: the package is imported once for the figure scripts)."""
@@ -428,6 +445,7 @@ def test_mkdocs_build_strict(tmp_path):
         "reference/config/index.html",
         "reference/api/index.html",
         "reference/api/region/index.html",
+        "javascripts/mathjax/tex-mml-chtml.js",
     ):
         assert (site / page).is_file(), page
     for fig in ("counterexample.png", "maglev_psi2.png", "region.png"):

@@ -70,7 +70,9 @@ def test_every_file_is_described(run_dir: Path):
     assert "metrics.json" in files and "certified_set.npz" in files
     assert any(f.startswith("tb/") for f in files) and any(f.startswith("figures/") for f in files)
     undocumented = [f for f in files if not _described_file(f)]
-    assert not undocumented, f"files a run writes that the run-folder reference does not describe: {undocumented}"
+    assert not undocumented, (
+        f"files a run writes that the run-folder reference does not describe: {undocumented}"
+    )
 
 
 def test_every_array_is_described(run_dir: Path):
