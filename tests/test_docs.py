@@ -384,6 +384,8 @@ def test_api_reference_split_by_topic():
         page = DOCS / "reference" / "api" / f"{t}.md"
         assert f"<!-- generated:api-reference {t} -->" in page.read_text(), page
     assert "isps_torch.experiment.stages.simulate" in pages["experiment"]
+    for section in ("SystemConfig", "SimConfig", "CertifyConfig"):
+        assert f"::: isps_torch.experiment.config.{section}\n" in pages["experiment"]
     assert {"CertifiedSet", "certify_states", "StateCertificate", "TubeSettings"} <= {
         n for n in isps_torch.__all__ if hook.api_topic(n) == "region"
     }

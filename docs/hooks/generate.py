@@ -413,6 +413,31 @@ def _stages_block() -> str:
     return "\n".join(out)
 
 
+def config_section_names() -> list[str]:
+    """The section models of ``isps_torch/experiment/config.py`` (the ``_Strict`` subclasses other than
+    ``ExperimentConfig``), in source order, read from the source."""
+    tree = ast.parse((ROOT / "isps_torch" / "experiment" / "config.py").read_text())
+    return [
+        n.name
+        for n in tree.body
+        if isinstance(n, ast.ClassDef)
+        and n.name != "ExperimentConfig"
+        and any(getattr(b, "id", None) == "_Strict" for b in n.bases)
+    ]
+
+
+def _config_sections_block() -> str:
+    out = [
+        "## Config sections\n",
+        "The sections of [`ExperimentConfig`][isps_torch.ExperimentConfig], from `isps_torch.experiment.config`; "
+        "every key with its type, default and constraints is in the "
+        "[configuration reference](../config.md).\n",
+    ]
+    for name in config_section_names():
+        out.append(f"::: isps_torch.experiment.config.{name}\n    options:\n      heading_level: 3\n")
+    return "\n".join(out)
+
+
 def api_reference(topic: str | None = None) -> str:
     """The ``::: isps_torch.NAME`` blocks of one API page (``topic``), grouped by the comments of
     ``isps_torch.__all__``; every page's when ``topic`` is ``None`` (with a heading per page)."""
@@ -428,6 +453,7 @@ def api_reference(topic: str | None = None) -> str:
         out.append(f"## {group[:1].upper() + group[1:]}\n")
         out += [_api_block(n) for n in mine]
     if topic == "experiment":
+        out.append(_config_sections_block())
         out.append(_stages_block())
     return "\n".join(out)
 
