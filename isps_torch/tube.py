@@ -358,9 +358,9 @@ class CertifiedSet:
         >>> ctrl = ip.BacksteppingController(plant, list(plant.drifts), [1.5, 3.0, 12.0])  # exact model
         >>> cs = ip.CertifiedSet(ctrl, error_bounds=[None, 0.0, 0.0], lipschitz=[[1.5], [6.0, 5.0]],
         ...                      v_hat=[200.0])
-        >>> cert = cs.certify(torch.tensor([[2.9, 0.1, 9.9], [0.1, 5.9, 0.1]], dtype=torch.float64))
+        >>> cert = cs.certify(torch.tensor([[2.9, 0.1, 9.9], [4.5, 0.0, 9.8]], dtype=torch.float64))
         >>> cert.certified.tolist(), cert.reason
-        ([True, False], ['certified', 'tube'])
+        ([True, False], ['certified', 'outside'])
     """
 
     def __init__(
@@ -826,7 +826,20 @@ def certified_set(
     region: CertifiedRegion | None = None,
     settings: TubeSettings | None = None,
 ) -> CertifiedSet:
-    """The :class:`CertifiedSet` of a controller and its certificate's inputs (see its arguments)."""
+    """The :class:`CertifiedSet` of a controller and its certificate's inputs.
+
+    Args:
+        controller: the backstepping controller.
+        error_bounds: per subsystem ``ē_i`` (``None`` where ``f_i`` is known).
+        lipschitz: the ``L_{ψ_j ξ_k}`` table of the certificate.
+        v_hat: ``υ̂_0`` ``(n,)``.
+        input_deviation: ``Δ``: the set holds for every input within ``Δ`` of ``υ̂_0``.
+        region: the terminal ball (default: computed, :func:`~isps_torch.region.certified_region`).
+        settings: :class:`TubeSettings`.
+
+    Returns:
+        The :class:`CertifiedSet`.
+    """
     return CertifiedSet(
         controller,
         error_bounds=error_bounds,

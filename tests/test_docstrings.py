@@ -28,23 +28,11 @@ PACKAGES = [
     "isps_torch.viz",
 ]
 
-# isps_torch/gp/ is being restructured in another branch (issue 21); its docstrings are completed there. The
-# names below still miss an Args entry; they are expected failures (strict), not exemptions: when one is
-# documented its XPASS fails the suite and the name must leave this list.
-GP_PENDING = {
-    "isps_torch.gp._checks.prepare_training_data",
-    "isps_torch.gp.drift.load_drift_gp",
-    "isps_torch.gp.kernel_mean.SEKernelMean",
-    "isps_torch.gp.mll.log_marginal_likelihood",
-    "isps_torch.gp.model.MultitaskExactGP",
-    "isps_torch.gp.model.make_likelihood",
-    "isps_torch.gp.posterior.MultitaskPosterior",
-    "isps_torch.gp.results.MultitaskFitResult",
-}
+# Names still missing an Args entry would be listed here as expected failures (strict), not exemptions: when
+# one is documented its XPASS fails the suite and the name must leave the list. None are left.
+GP_PENDING: set[str] = set()
 # isps_torch/tube.py belongs to the certified-set work (another engineer); the same rule.
-TUBE_PENDING = {
-    "isps_torch.tube.certified_set",
-}
+TUBE_PENDING: set[str] = set()
 
 _SECTION = re.compile(r"^(\s*)(Args|Arguments|Parameters|Attributes|Keyword Args|Other Parameters):\s*$")
 _HEADER = re.compile(r"^\s*[A-Z][A-Za-z ]*:\s*$")

@@ -36,10 +36,7 @@ MODULES = _modules()
 
 # Examples in files another engineer owns right now; each is an expected failure (strict: when it is fixed the
 # XPASS fails and the entry must go), not an exemption.
-PENDING = {
-    # the CertifiedSet example expects the second state to fail its tube; it is certified (issue 22 report)
-    "isps_torch.tube": "CertifiedSet example: expected ([True, False], ...), got ([True, True], ...)",
-}
+PENDING: dict[str, str] = {}
 
 
 def test_some_modules_have_examples():

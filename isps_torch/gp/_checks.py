@@ -19,6 +19,13 @@ def prepare_training_data(train_x: Tensor, train_y: Tensor) -> tuple[Tensor, Ten
 
     Warns with :class:`Float32InputWarning` when given float32 (or lower precision) data.
 
+    Args:
+        train_x: inputs ``(N, D)``.
+        train_y: targets ``(N, n)`` or ``(N,)``.
+
+    Returns:
+        ``(train_x, train_y)`` as float64 ``(N, D)``, ``(N, n)``.
+
     Raises:
         ValueError: on wrong shapes, no data, or non-finite values.
     """

@@ -452,6 +452,13 @@ def load_drift_gp(path: str | os.PathLike, *, map_location: torch.device | str =
     """Load a saved GP of either kind (:class:`DriftGP` or :class:`MultitaskDriftGP`): the file's format tag
     picks the kind in :data:`GP_KINDS` (``torch.load(weights_only=True)``: no code runs on load).
 
+    Args:
+        path: the ``.pt`` file (``model/gp_f<i>.pt`` of a run folder).
+        map_location: where the tensors are loaded.
+
+    Returns:
+        The :class:`DriftGP` or :class:`MultitaskDriftGP`.
+
     Raises:
         FileNotFoundError: no such file.
         GPFileError: a file of no known kind, an unsafe or corrupt pickle, or data that do not match their

@@ -120,8 +120,11 @@ class SEKernelMean(torch.nn.Module):
     (its base class) and of :class:`~isps_torch.gp.posterior.MultitaskPosterior` (its ``mean_model``, with
     the ICM weights ``mu_j = k(x, X) (B alpha)_j``).
 
-    Buffers: ``train_x`` ``(N, D)``; ``alpha`` ``(n, N)``; ``lengthscales`` ``(n, D)``; ``signal_variance``
-    ``(n,)``.
+    Args:
+        train_x: the training inputs ``X`` ``(N, D)``.
+        alpha: the weights ``(n, N)`` (``(K + rho_f^2 I)^{-1} y`` per output).
+        lengthscales: ``l_j`` ``(n, D)``.
+        signal_variance: ``sigma_{k,j}^2`` ``(n,)``.
     """
 
     train_x: Tensor

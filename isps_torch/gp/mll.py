@@ -62,7 +62,17 @@ def log_marginal_likelihood(
     relative_jitters: Sequence[float] = RELATIVE_JITTERS,
 ) -> tuple[float, ...]:
     """The exact log marginal likelihood ``log p(y_j | X, theta_j)`` of each output at ``hyperparameters``
-    (float64 Cholesky, jitter only if it fails)."""
+    (float64 Cholesky, jitter only if it fails).
+
+    Args:
+        train_x: inputs ``(N, D)``.
+        train_y: targets ``(N, n)``.
+        hyperparameters: the :class:`~isps_torch.gp.GPHyperparameters` of the ``n`` outputs.
+        relative_jitters: the jitters tried in turn when the Cholesky factorization fails.
+
+    Returns:
+        One value per output.
+    """
     train_x, train_y = prepare_training_data(train_x, train_y)
     kw = {"dtype": train_x.dtype, "device": train_x.device}
     with torch.no_grad():

@@ -92,7 +92,15 @@ def make_likelihood(
     num_outputs: int, *, dtype: torch.dtype = torch.float64
 ) -> gpytorch.likelihoods.GaussianLikelihood:
     """A batched :class:`~gpytorch.likelihoods.GaussianLikelihood` whose noise constraint is
-    ``GreaterThan(NOISE_VARIANCE_FLOOR)`` (admits ``rho_f = 0.01`` and far smaller)."""
+    ``GreaterThan(NOISE_VARIANCE_FLOOR)`` (admits ``rho_f = 0.01`` and far smaller).
+
+    Args:
+        num_outputs: ``n``, the batch of independent outputs.
+        dtype: the likelihood's dtype.
+
+    Returns:
+        The likelihood.
+    """
     lik = gpytorch.likelihoods.GaussianLikelihood(
         batch_shape=torch.Size([num_outputs]), noise_constraint=GreaterThan(NOISE_VARIANCE_FLOOR)
     )
@@ -198,6 +206,7 @@ class MultitaskExactGP(gpytorch.models.ExactGP):
     Args:
         train_x: ``(N, D)``.
         train_y: ``(N, n)``.
+        likelihood: the likelihood (default :func:`make_multitask_likelihood`).
     """
 
     def __init__(self, train_x: Tensor, train_y: Tensor, likelihood=None):

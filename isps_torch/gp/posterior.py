@@ -232,6 +232,15 @@ class ExactPosterior(SEKernelMean):
 class MultitaskPosterior(torch.nn.Module):
     """The exact ICM posterior of one subsystem as a differentiable torch module (no GPyTorch at evaluation).
 
+    Args:
+        train_x: the training inputs ``(N, D)``.
+        lengthscales: the shared kernel's lengthscales ``(D,)``.
+        task_covariance: ``B`` ``(n, n)``.
+        noise_variance: ``rho_f^2`` ``(n,)``.
+        alpha: ``A^{-1} vec(y)`` as ``(n, N)``.
+        joint_cholesky: the lower factor of ``A`` ``(nN, nN)``.
+        jitter: the jitter added to ``A`` (0 unless the plain Cholesky failed).
+
     Buffers: ``train_x`` ``(N, D)``; ``lengthscales`` ``(D,)``; ``task_covariance`` ``B`` ``(n, n)``;
     ``noise_variance`` ``rho_f^2`` ``(n,)``; ``jitter`` ``()`` (0 unless the plain Cholesky failed; then ``A``
     is ``B ⊗ K + Sigma + jitter I``); ``alpha`` ``(n, N)`` ``= A^{-1} vec(y)``; ``joint_cholesky`` ``(nN, nN)``,

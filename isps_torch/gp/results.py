@@ -125,7 +125,14 @@ class MultitaskFitResult(FitResult):
     """:class:`~isps_torch.gp.FitResult` of a multitask fit: ``hyperparameters`` is a
     :class:`MultitaskHyperparameters`; the objective is joint, so ``mll_per_output`` has one entry (the joint
     MLL), each :class:`RestartRecord` has ``output = -1`` and ``best_restart`` one entry; ``jitter`` repeats
-    the joint jitter per output; ``task_rank`` is ``r``."""
+    the joint jitter per output; ``task_rank`` is ``r``.
+
+    Attributes:
+        method, hyperparameters, mll, mll_per_output, jitter, learn_noise, num_train, duration_s, best_restart,
+            restarts: as in :class:`~isps_torch.gp.FitResult`.
+        task_rank: the rank ``r`` of the task-correlation factor.
+        kind: ``"multitask"``.
+    """
 
     task_rank: int = 0
     kind: str = "multitask"
