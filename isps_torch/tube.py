@@ -470,6 +470,14 @@ class CertifiedSet:
                 f"the region allows an input deviation of {r.input_deviation:.6g} < {self.input_deviation:.6g}"
                 " asked of the tube: compute the region with input_deviation >= the tube's"
             )
+        # the ball must be invariant under this set's error bounds too (r >= r_inf of them)
+        _, _, _, r_inf = region_rates(self.gains, self.lipschitz, list(self.error_bounds),
+                                      input_deviation=r.input_deviation)  # fmt: skip
+        if r_inf > r.radius:
+            return (
+                f"the ball's radius {r.radius:.4g} is below r_inf = {r_inf:.4g} of these error bounds: it is not "
+                "invariant under them (recompute the region with the same error bounds)"
+            )
         if self.tube_limit >= r.radius:
             return (
                 f"the tube's limit {self.tube_limit:.4g} is not below the region's radius {r.radius:.4g}: no "

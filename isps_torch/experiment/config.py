@@ -387,6 +387,12 @@ class CertifyConfig(_Strict):
     max_steps: Int = Field(1024, ge=1)
     #: confidence of the Clopper-Pearson intervals (volume fraction, stay fraction, coverage)
     confidence: float = Field(0.999, gt=0, lt=1)
+    #: the model-error bound of the tubes: "sampled_max" (the largest ||f_i - mu_i|| over the Monte Carlo
+    #: states, times 1 + error_margin, and at least the certificate's bound: a tube needs a bound at every state
+    #: of X) or "certificate" (the certificate's bound, which holds with its Monte Carlo probability only)
+    error_bound: Literal["sampled_max", "certificate"] = "sampled_max"
+    #: the relative margin on the sampled maximum
+    error_margin: float = Field(0.1, ge=0)
 
     @model_validator(mode="after")
     def _reference(self):

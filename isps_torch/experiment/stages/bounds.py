@@ -146,6 +146,9 @@ def monte_carlo(ctx: StageContext, models: ModelsResult, rho_norm: dict[int, flo
         "successes": int(result.successes),
         "grid": bc.grid,
         "how": how,
+        # the largest ||f_i - mu_i|| over the same states: the certified set's tubes need a bound at every
+        # state of X, not with a probability (Theory, "Certified set by tubes")
+        "max_error": {str(i): float(v) for i, v in result.max_error.items()},
     }
     prob_lower = float(result.lower)
     prob_source = (

@@ -49,6 +49,23 @@ def tube_settings(cfg) -> TubeSettings:
     return TubeSettings(block_tube=c.block_tube, max_step=c.max_step, levels=c.levels, max_steps=c.max_steps)
 
 
+def tube_error_bounds(cfg, bounds: BoundsResult) -> list[float | None]:
+    """The model-error bounds of the tubes (``certify.error_bound``): the certificate's ``ē_i``, or (the
+    default) ``max(ē_i, (1 + certify.error_margin) · max ||f_i - mu_i||)`` with the maximum over the Monte
+    Carlo states: the tube argument needs ``||f_i - mu_i|| <= ē_i`` at every state a trajectory visits, and a
+    bound at probability ``p`` fails on a share ``1 - p`` of ``X`` (an estimate of the supremum, like the
+    Lipschitz constants)."""
+    eb = list(bounds.error_bounds)
+    sampled = (bounds.mc or {}).get("max_error")
+    if cfg.certify.error_bound == "certificate" or not sampled:
+        return eb
+    grow = 1.0 + cfg.certify.error_margin
+    return [
+        None if b is None else max(float(b), grow * float(sampled.get(str(i), 0.0)))
+        for i, b in enumerate(eb, start=1)
+    ]
+
+
 def compute_certified_set(
     ctx: StageContext, bounds: BoundsResult, control: ControlResult, region
 ) -> CertifiedSetResult | None:
@@ -59,7 +76,7 @@ def compute_certified_set(
         return None
     v0, amp, pairs_dev = set_inputs(ctx.cfg)
     common = dict(
-        error_bounds=list(bounds.error_bounds),
+        error_bounds=tube_error_bounds(ctx.cfg, bounds),
         lipschitz=control.lipschitz,
         v_hat=v0,
         region=region if region is not None and region.input_deviation >= amp + pairs_dev else None,
@@ -184,7 +201,7 @@ def certified_set_detail(r: CertifiedSetResult) -> dict[str, Any]:
     cert = r.certificate
     steps = cert.steps[cert.certified]
     return {
-        **{k: v for k, v in r.set.to_dict().items() if k not in ("region", "error_bounds", "lipschitz")},
+        **{k: v for k, v in r.set.to_dict().items() if k not in ("region", "lipschitz")},
         "reasons": cert.counts(),
         "steps_median": float(steps.double().median()) if steps.numel() else None,
         "steps_max": int(cert.steps.max()) if len(cert) else 0,
