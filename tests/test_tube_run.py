@@ -86,7 +86,11 @@ def test_simulate_reuses_the_certified_set_without_recomputing(maglev_run, tmp_p
     monkeypatch.setattr(tube_stage, "compute_certified_set", boom)
     monkeypatch.setattr(tube_stage, "reference_stay_set", boom)
     child = reuse.simulate_run(
-        maglev_run.run_dir, ["sim.pairs=12", "output.figures=false"], out_dir=tmp_path, progress=False, log=lambda m: None
+        maglev_run.run_dir,
+        ["sim.pairs=12", "output.figures=false"],
+        out_dir=tmp_path,
+        progress=False,
+        log=lambda m: None,
     )
     keep = [k for k in CERTIFIED_SET_KEYS if k not in ("pairs", "exits", "nonfinite", "absolute_violations",
                                                        "corrected_violations")]  # fmt: skip
@@ -134,3 +138,18 @@ def test_certify_states_on_cuda_equals_the_cpu(maglev_run):
     ctrl = r.set.controller.to("cuda")
     gpu = CertifiedSet.from_dict(r.set.to_dict(), ctrl).certify(x.cuda())
     assert torch.equal(gpu.reason_code.cpu(), cpu.reason_code)
+
+
+def test_the_tubes_use_the_sampled_maximum_of_the_model_error(maglev_run):
+    m = maglev_run.metrics
+    sampled = m["mc_probability"]["max_error"]
+    used = m["certified_set_detail"]["error_bounds"]
+    for i, (b, e) in enumerate(zip(m["error_bound"], used, strict=True), start=1):
+        if b is None:
+            assert e is None
+        else:  # max(the certificate's bound, 1.1 x the largest error over the Monte Carlo states)
+            assert e == pytest.approx(max(b, 1.1 * sampled[str(i)]), rel=1e-12)
+    from isps_torch.experiment.stages.tube import tube_error_bounds
+
+    cfg = load_config(CONFIGS / "maglev_auto.yaml", [*MAGLEV, "certify.error_bound=certificate"])
+    assert tube_error_bounds(cfg, reuse.load_run(maglev_run.run_dir).stages.bounds) == m["error_bound"]
