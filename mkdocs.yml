@@ -30,6 +30,7 @@ nav:
       - Run folder and metrics.json: reference/run-folder.md
       - Python API: reference/api.md
   - Benchmarks: benchmarks.md
+  - Contributing: contributing.md
 
 theme:
   name: material

@@ -61,7 +61,7 @@ from isps_torch.experiment.stages import (  # noqa: E402
     fit_models,
     synthesize_controller,
 )
-from isps_torch.experiment.stages.bounds import monte_carlo  # noqa: E402
+from isps_torch.experiment.stages.error_bounds import monte_carlo  # noqa: E402
 from isps_torch.experiment.stages.results import DataResult  # noqa: E402
 from isps_torch.gp import PAPER_HYPERPARAMETERS, fit_gp  # noqa: E402
 
@@ -93,7 +93,7 @@ def _quiet(msg: str) -> None:
 def collect_stage(ctx: StageContext) -> DataResult:
     """The pipeline's data stage (``stages.collect``: every source, the designed ones with the ``gp`` section's
     fixed hyperparameters or its fitting options)."""
-    from isps_torch.experiment.stages.data import collect
+    from isps_torch.experiment.stages.collect_data import collect
 
     return collect(ctx)
 

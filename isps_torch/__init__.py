@@ -25,7 +25,7 @@ from .control import BacksteppingController, auto_gains, check_gain_conditions, 
 from .data import DriftDataset, SubsystemData, build_dataset, collect_data
 from .design import Design, DesignSettings, greedy_variance_design, grid_design, sobol_design
 from .experiment.config import ConfigError, ExperimentConfig, load_config
-from .experiment.reuse import LoadedRun, load_run, simulate_run
+from .experiment.load import LoadedRun, load_run, simulate_run
 from .experiment.run_folder import RunFolder, inspect_run
 from .experiment.runner import RunResult, run_experiment
 from .experiment.sweep import SweepError, SweepResult, plan_sweep, run_sweep

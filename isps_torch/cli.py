@@ -33,7 +33,7 @@ def _build_parser() -> argparse.ArgumentParser:
     r.add_argument("--debug", action="store_true", help="show the traceback of an unexpected error")
     from .experiment._workers import add_shard_arguments
 
-    add_shard_arguments(r)  # --workers N [--backend ray] [--address ADDR]: sharded pairs (SPEC §15)
+    add_shard_arguments(r)  # --workers N [--backend ray] [--address ADDR]: sharded pairs
     i = sub.add_parser("inspect", help="say whether a run folder is complete, and summarize it")
     i.add_argument("run_dir")
     s = sub.add_parser(
@@ -70,7 +70,8 @@ def _f(value, spec: str = ".6g") -> str:
 
 
 def _region_line(r: dict) -> str:
-    """One line for the certified invariant region (SPEC §13) and its falsification counts."""
+    """One line for the certified invariant region (``docs/theory.md#the-certified-invariant-region``) and its
+    falsification counts."""
     if not r.get("certified"):
         return f"region: NONE ({r.get('why_none')})"
     vf = r.get("volume_fraction") or [None, None]
@@ -194,7 +195,7 @@ def main(argv: list[str] | None = None) -> int:
 
     try:
         if args.command == "simulate":
-            from .experiment.reuse import simulate_run
+            from .experiment.load import simulate_run
 
             progress = not args.no_progress
             result = simulate_run(args.run_dir, args.overrides, out_dir=args.out, progress=progress)

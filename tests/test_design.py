@@ -298,7 +298,7 @@ def test_config_validation_errors_name_the_key(data, pattern):
 def test_data_stage_designs_with_the_gp_sections_fixed_hyperparameters():
     from isps_torch.experiment.config import load_config
     from isps_torch.experiment.stages import StageContext, build_system
-    from isps_torch.experiment.stages.data import collect
+    from isps_torch.experiment.stages.collect_data import collect
 
     overrides = [
         "data.source=greedy_variance",

@@ -155,7 +155,10 @@ def check_run_folder(run_dir: Path, *, model: str = "gp") -> dict:
         family, status = z["family"], z["status"]
         assert family.shape == status.shape == (m["pairs"],)
         assert list(family[:n_cfg]) == ["config"] * n_cfg
-        assert set(family[n_cfg:]) <= {"uniform", "near", "input", "region", "region_near", "region_input"}
+        assert set(family[n_cfg:]) <= {
+            "uniform", "near", "input", "region", "region_near", "region_input",
+            "certified", "certified_near", "certified_input",
+        }  # fmt: skip
         assert set(status) <= STATUSES
         for s in STATUSES:
             assert int((status == s).sum()) == m["status_counts"][s]

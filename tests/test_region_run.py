@@ -19,8 +19,8 @@ import pytest
 
 from isps_torch import cli
 from isps_torch.experiment.config import ConfigError, load_config
+from isps_torch.experiment.load import load_run, simulate_run
 from isps_torch.experiment.report import REGION_KEYS
-from isps_torch.experiment.reuse import load_run, simulate_run
 
 REPO = Path(__file__).resolve().parents[1]
 CONFIGS = REPO / "configs"

@@ -27,13 +27,13 @@ def test_reproduce_writes_a_table_beside_the_paper(tmp_path, monkeypatch):
     manip = text.split("## manipulator")[1]
     row = next(line for line in manip.splitlines() if line.startswith("| c (corrected"))
     assert row.split("|")[3].strip() == "∞"
-    # the row set with designed data (SPEC §14), one per case study
+    # the row set with designed data (docs/theory.md#data-design), one per case study
     for system in ("maglev", "manipulator"):
         assert f"### {system}: designed data (`configs/{system}_design.yaml`" in text
     design = text.split("### manipulator: designed data")[1]
-    assert "| certified region exists (SPEC §13) |" in design
-    # the certified-region rows (SPEC §13): maglev_auto and manipulator_region, with the paper's assumption
+    assert "| certified region exists (docs/theory.md) |" in design
+    # the certified-region rows (docs/theory.md): maglev_auto and manipulator_region, with the paper's assumption
     for system in ("maglev", "manipulator"):
-        assert f"### {system}: certified invariant region (SPEC §13)" in text
+        assert f"### {system}: certified invariant region (docs/theory.md)" in text
     assert "forward invariant" in text and "| region exists |" in text
     assert len(list((tmp_path / "runs").glob("*/metrics.json"))) == 7

@@ -21,7 +21,7 @@ from sweep_helpers import CONFIG, TINY, comparable
 from isps_torch import cli
 from isps_torch.experiment import shards
 from isps_torch.experiment.config import load_config
-from isps_torch.experiment.reuse import simulate_run
+from isps_torch.experiment.load import simulate_run
 from isps_torch.experiment.run_folder import inspect_run
 from isps_torch.experiment.runner import run_experiment
 

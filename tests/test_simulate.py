@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 
 from isps_torch import cli, load_run
-from isps_torch.experiment import reuse
+from isps_torch.experiment import load as reuse
 from isps_torch.experiment.config import load_config
 from isps_torch.experiment.runner import run_experiment
 
@@ -64,16 +64,16 @@ def _no_fitting(monkeypatch):
     def boom(*args, **kwargs):
         raise AssertionError("a reused run must not fit or estimate anything")
 
-    from isps_torch.experiment.stages import bounds, control, data, models
+    from isps_torch.experiment.stages import collect_data, error_bounds, models, synthesize
 
     for mod, name in [
         (models, "fit_drift_gp"),
-        (data, "collect_data"),
-        (bounds, "max_posterior_std"),
-        (bounds, "monte_carlo_inverse"),
-        (bounds, "monte_carlo_probability"),
-        (control, "auto_gains"),
-        (control, "estimate_psi_lipschitz"),
+        (collect_data, "collect_data"),
+        (error_bounds, "max_posterior_std"),
+        (error_bounds, "monte_carlo_inverse"),
+        (error_bounds, "monte_carlo_probability"),
+        (synthesize, "auto_gains"),
+        (synthesize, "estimate_psi_lipschitz"),
     ]:
         monkeypatch.setattr(mod, name, boom)
 

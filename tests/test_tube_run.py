@@ -15,7 +15,7 @@ import pytest
 import torch
 from test_experiment_e2e import SMALL
 
-from isps_torch.experiment import reuse
+from isps_torch.experiment import load as reuse
 from isps_torch.experiment.config import load_config
 from isps_torch.experiment.report import CERTIFIED_SET_KEYS
 from isps_torch.experiment.runner import run_experiment

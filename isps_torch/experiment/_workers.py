@@ -1,8 +1,10 @@
-"""Worker processes for sweeps and pair shards (SPEC §15; issue 13): a local pool and a Ray pool.
+"""Worker processes for sweeps and pair shards (issue 13): a local pool and a Ray pool, by name in :data:`POOLS`.
 
-Both run *tasks* (plain dicts: ``kind`` ``"run"`` for a sweep run, ``"shard"`` for a shard of one run's pairs)
-through :func:`dispatch` and hand each result (a dict) to a callback as it arrives, so that a caller can stream
-results and never holds more than it keeps.
+Both run *tasks* (plain dicts: a sweep run, a shard of one run's pairs) through the task function their caller
+hands them (``execute``: :func:`isps_torch.experiment.sweep.tasks.execute_task`,
+:func:`isps_torch.experiment.shards.execute_shard`; a module-level function, sent to the workers by name) and
+hand each result (a dict) to a callback as it arrives, so that a caller can stream results and never holds
+more than it keeps. The pools import neither the sweep nor the shards.
 
 * :class:`LocalPool`: ``workers`` processes started with :mod:`subprocess` (never :mod:`multiprocessing`, so the
   caller's ``__main__`` is not re-imported), each importing the package once and reused for many tasks, torch
@@ -37,13 +39,18 @@ from .config import ConfigError
 __all__ = [
     "BackendError",
     "LocalPool",
+    "POOLS",
     "RayPool",
+    "TaskFunction",
     "cores",
     "die_with_parent",
-    "dispatch",
     "describe_exit",
     "import_ray",
+    "make_pool",
 ]
+
+#: What a pool runs for each task: ``execute(task) -> result`` (both plain dicts), a module-level function.
+TaskFunction = Callable[[Mapping[str, Any]], dict]
 
 #: ``prctl`` option: the signal this process gets when its parent dies (``<linux/prctl.h>``).
 _PR_SET_PDEATHSIG = 1
@@ -53,24 +60,19 @@ class BackendError(ConfigError):
     """A backend that cannot be used (Ray missing, a cluster out of reach, bad workers): nothing has run."""
 
 
-def dispatch(task: Mapping[str, Any]) -> dict:
-    """Run one task in this process: a sweep run (``kind == "run"``) or a shard of pairs (``"shard"``)."""
-    if task.get("kind") == "shard":
-        from .shards import execute_shard
-
-        return execute_shard(task)
-    from .sweep import execute_task
-
-    return execute_task(task)
-
-
-def make_pool(backend: str, workers: int | None, threads: int, *, address: str | None = None, log_dir: Path):
-    """A :class:`LocalPool` or :class:`RayPool`."""
-    if backend == "local":
-        return LocalPool(workers or 1, threads, log_dir)
-    if backend == "ray":
-        return RayPool(workers, threads, address)
-    raise BackendError(f"backend must be 'local' or 'ray', got {backend!r}")
+def make_pool(
+    backend: str,
+    workers: int | None,
+    threads: int,
+    *,
+    execute: TaskFunction,
+    address: str | None = None,
+    log_dir: Path | None = None,
+):
+    """The pool of kind ``backend`` (a name of :data:`POOLS`) that runs ``execute`` on each task."""
+    if backend not in POOLS:
+        raise BackendError(f"backend must be one of {sorted(POOLS)}, got {backend!r}")
+    return POOLS[backend].create(workers, threads, execute=execute, address=address, log_dir=log_dir)
 
 
 def describe_exit(code: int | None) -> str:
@@ -154,7 +156,8 @@ def worker_entry() -> None:  # pragma: no cover - runs in a child process
             return
         if task is None:
             return
-        conn.send(dispatch(task))
+        execute, payload = task
+        conn.send(execute(payload))
 
 
 @dataclass
@@ -179,10 +182,15 @@ class LocalPool:
 
     name = "local"
 
-    def __init__(self, workers: int, threads: int, log_dir: Path) -> None:
-        self.workers, self.threads, self.log_dir = workers, threads, log_dir
+    def __init__(self, workers: int, threads: int, log_dir: Path, *, execute: TaskFunction) -> None:
+        self.workers, self.threads, self.log_dir, self.execute = workers, threads, log_dir, execute
         self._pool: list[_Worker] = []
         self._spawned = 0
+
+    @classmethod
+    def create(cls, workers, threads, *, execute, address=None, log_dir=None) -> LocalPool:
+        """:data:`POOLS`' constructor: ``workers`` (default 1) processes logging into ``log_dir``."""
+        return cls(workers or 1, threads, log_dir, execute=execute)
 
     def _spawn(self) -> _Worker:
         parent, child = socket.socketpair()
@@ -245,7 +253,7 @@ class LocalPool:
                         break
                     task = pending.popleft()
                     try:
-                        w.conn.send(task)
+                        w.conn.send((self.execute, task))
                     except OSError:
                         self._pool.remove(w)
                         pending.appendleft(task)
@@ -314,8 +322,8 @@ def import_ray():
     return ray
 
 
-def _ray_execute(task: dict) -> dict:  # pragma: no cover - runs in a Ray worker
-    return dispatch(task)
+def _ray_execute(execute: TaskFunction, task: dict) -> dict:  # pragma: no cover - runs in a Ray worker
+    return execute(task)
 
 
 class RayPool:
@@ -323,10 +331,17 @@ class RayPool:
 
     name = "ray"
 
-    def __init__(self, workers: int | None, threads: int, address: str | None) -> None:
+    def __init__(
+        self, workers: int | None, threads: int, address: str | None, *, execute: TaskFunction
+    ) -> None:
         self.ray = import_ray()
-        self.workers, self.threads, self.address = workers, threads, address
+        self.workers, self.threads, self.address, self.execute = workers, threads, address, execute
         self._started_here = False
+
+    @classmethod
+    def create(cls, workers, threads, *, execute, address=None, log_dir=None) -> RayPool:
+        """:data:`POOLS`' constructor: ``workers`` concurrent tasks (``None``: the cluster's capacity)."""
+        return cls(workers, threads, address, execute=execute)
 
     def _init(self) -> None:
         ray = self.ray
@@ -367,7 +382,7 @@ class RayPool:
             while pending or inflight:
                 while pending and len(inflight) < limit:
                     task = pending.popleft()
-                    inflight[remote.remote(task)] = (task, time.perf_counter())
+                    inflight[remote.remote(self.execute, task)] = (task, time.perf_counter())
                     on_start(task, None)
                 ready, _ = ray.wait(list(inflight), num_returns=1, timeout=5.0)
                 for ref in ready:
@@ -405,6 +420,10 @@ def first_line(exc: BaseException) -> str:
     return lines[-1] if lines else type(exc).__name__
 
 
+#: The pool kinds by name (``sim.backend``, ``isps-torch sweep --backend``): a new backend is one entry.
+POOLS: dict[str, type] = {"local": LocalPool, "ray": RayPool}
+
+
 def cores() -> int:
     try:
         return len(os.sched_getaffinity(0))
@@ -422,7 +441,7 @@ def add_shard_arguments(parser) -> None:
         help="simulate the pairs in shards on N workers (sets sim.workers; 1: in this process)",
     )
     parser.add_argument(
-        "--backend", choices=("local", "ray"), default=None, help="where the shards run (sets sim.backend)"
+        "--backend", choices=tuple(POOLS), default=None, help="where the shards run (sets sim.backend)"
     )
     parser.add_argument("--address", default=None, help="Ray cluster address for --backend ray (sim.address)")
 

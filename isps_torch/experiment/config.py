@@ -1,4 +1,4 @@
-"""Experiment configuration: YAML → validated, typed config (SPEC §11; issue 5 and 7).
+"""Experiment configuration: YAML → validated, typed config (``docs/reference/config.md``; issues 5, 7).
 
 Validation happens on load, before any work: an unknown key, a wrong type, NaN/inf, a non-positive step or a
 word where a number belongs each give a :class:`ConfigError` naming the key path. YAML 1.1 reads ``1e-3`` as a
@@ -88,7 +88,7 @@ class _Strict(BaseModel):
 class SystemConfig(_Strict):
     """``kind`` (a case study, with ``params``) or ``factory`` (``"file.py:function"``, with ``kwargs``)."""
 
-    #: a case study built in (SPEC §10): ``maglev`` or ``manipulator``
+    #: a case study built in (``docs/case-studies.md``): ``maglev`` or ``manipulator``
     kind: Literal["maglev", "manipulator"] | None = None
     #: a user system: ``"path/to/file.py:function"`` returning a StrictFeedbackSystem (relative to the config;
     #: saved absolute). The file is Python code: it runs when the config is loaded, like a script
@@ -111,7 +111,8 @@ class SystemConfig(_Strict):
 
 
 class DesignConfig(_Strict):
-    """``data.design``: options of the designed sources (SPEC §14; :class:`isps_torch.design.DesignSettings`).
+    """``data.design``: options of the designed sources (``docs/theory.md#data-design``;
+    :class:`isps_torch.design.DesignSettings`).
 
     ``pilot`` and ``batches`` apply to ``greedy_variance`` with fitted hyperparameters (the refits use the
     ``gp`` section's ``restarts``, ``max_iter`` and ``learn_noise``); the rest tune the greedy maximization.
@@ -128,7 +129,7 @@ class DesignConfig(_Strict):
 
 
 class DataConfig(_Strict):
-    #: where the training data come from (SPEC §4, §14; see the Theory page, data design)
+    #: where the training data come from (``docs/theory.md#data-design``)
     source: Literal["uniform", "trajectory", "file", "sobol", "grid", "greedy_variance"] = "uniform"
     samples: Int | None = Field(None, ge=1)  # default 200; for a file: every row
     #: ``rho_f``: the std of the measurement noise ``w`` (and the GP's fixed noise unless gp.learn_noise)
@@ -297,7 +298,7 @@ class SimConfig(_Strict):
     save_every: Int = Field(10, ge=1)
     #: pairs integrated at once (bounds memory; default: all)
     chunk_size: Int | None = Field(None, ge=1)
-    #: sharded pairs (SPEC §15): shards simulated on this many workers (1: in the run's own process)
+    #: sharded pairs: shards simulated on this many workers (1: in the run's own process)
     workers: Int = Field(1, ge=1)
     #: where the shards run: local processes, or a Ray cluster (``address``; none: a local cluster)
     backend: Literal["local", "ray"] = "local"
@@ -315,7 +316,8 @@ class SimConfig(_Strict):
 
 
 class RegionConfig(_Strict):
-    """``region``: the certified invariant region (SPEC §13; :func:`isps_torch.certified_region`).
+    """``region``: the certified invariant region (``docs/theory.md#the-certified-invariant-region``;
+    :func:`isps_torch.certified_region`).
 
     ``input_deviation`` is the ``Delta`` the region must allow beside a time variation of ``sim.v_hat``
     (default: 0.1 when ``sim.families`` has ``region_input``, whose ``||Delta||`` it caps, else 0).

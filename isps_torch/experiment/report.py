@@ -1,5 +1,6 @@
-"""The report of a run (issue 14): ``metrics.json`` (SPEC §11), the figures, and the TensorBoard summaries,
-from the stages' results. The reproduction report of the case studies is :mod:`.reproduce`.
+"""The report of a run (issue 14): ``metrics.json`` (``docs/reference/run-folder.md``), the figures, and the
+TensorBoard summaries, from the stages' results. The reproduction report of the case studies is
+:mod:`.reproduce`.
 
 To add a metric, put it in :func:`assemble_metrics` (from a stage result: give the stage's result dataclass
 the field it needs); a figure, in :func:`write_figures`; a TensorBoard scalar or summary, in
@@ -162,7 +163,8 @@ def _coverage_title(s: dict) -> str:
 
 
 def region_figures(ctx: StageContext, stages: StageResults) -> list[Path]:
-    """``figures/region_slices.png`` and ``figures/region_distance.png`` (SPEC §13) when a region exists."""
+    """``figures/region_slices.png`` and ``figures/region_distance.png``
+    (``docs/theory.md#the-certified-invariant-region``) when a region exists."""
     from ..viz.region import plot_region_distance, plot_region_slices
 
     region = region_of(stages)
@@ -203,11 +205,7 @@ def region_figures(ctx: StageContext, stages: StageResults) -> list[Path]:
 
 
 def region_of(stages: StageResults):
-    """The region the run's pairs were drawn and checked against (SPEC §13): the certify stage's, or the one
-    the simulate stage recomputed for a reused run's new input."""
-    sim = stages.simulation
-    if sim is not None and getattr(sim, "region", None) is not None:
-        return sim.region
+    """The region the run's pairs were drawn and checked against: the certify stage's (``docs/theory.md``)."""
     return stages.certify.region
 
 
@@ -322,7 +320,8 @@ def log_tensorboard(ctx: StageContext, stages: StageResults, figures: list[Path]
 def assemble_metrics(
     ctx: StageContext, stages: StageResults, pairs: list[dict], *, config_path: str | None = None
 ) -> dict[str, Any]:
-    """``metrics.json`` (SPEC §11 keys and more) from the stages' results; ``timings_s`` last."""
+    """``metrics.json`` (``docs/reference/run-folder.md`` keys and more) from the stages' results;
+    ``timings_s`` last."""
     cfg, system = ctx.cfg, ctx.system
     b, c, cert = stages.bounds, stages.control, stages.certify.certificate
     f = stages.simulation.falsification

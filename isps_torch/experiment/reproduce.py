@@ -1,4 +1,5 @@
-"""Reproduction report: run the case studies and set the paper's figures (SPEC §10) beside ours (issue 5.6)."""
+"""Reproduction report: run the case studies and set the paper's figures (``docs/case-studies.md``) beside
+ours (issue 5.6)."""
 
 from __future__ import annotations
 
@@ -10,7 +11,7 @@ from .runner import run_experiment
 
 CONFIG_DIR = Path(__file__).resolve().parents[2] / "configs"
 
-#: The figures the paper reports (SPEC §10).
+#: The figures the paper reports (``docs/case-studies.md``).
 PAPER = {
     "maglev": {
         "rho_bar": 3.46e-4,
@@ -89,12 +90,13 @@ def _row_values(m: dict) -> dict:
     }
 
 
-#: The config with designed data (SPEC §14) of each case study.
+#: The config with designed data (``docs/theory.md#data-design``) of each case study.
 DESIGN_CONFIGS = {"maglev": "maglev_design", "manipulator": "manipulator_design"}
 
 
 def _region_exists(m: dict):
-    """Whether the certified region (SPEC §13) exists; ``None`` (shown as "—") when the run has no region."""
+    """Whether the certified region (``docs/theory.md#the-certified-invariant-region``) exists; ``None``
+    (shown as "—") when the run has no region."""
     for key in ("region_detail", "region"):
         region = m.get(key)
         if isinstance(region, dict) and "certified" in region:
@@ -103,7 +105,8 @@ def _region_exists(m: dict):
 
 
 def design_rows(system: str, results: dict, paper: dict) -> list[str]:
-    """The row set with designed data (SPEC §14): the designed config beside the auto config (uniform data)."""
+    """The row set with designed data (``docs/theory.md#data-design``): the designed config beside the auto
+    config (uniform data)."""
     name = DESIGN_CONFIGS[system]
     run_dir, rd = results[name]
     _, ra = results[f"{system}_auto"]
@@ -118,7 +121,7 @@ def design_rows(system: str, results: dict, paper: dict) -> list[str]:
         ("MC probability interval", paper["mc"], ra["mc"], rd["mc"]),
         ("k", "—", ra["k"], rd["k"]),
         ("c (corrected, √(c̃/k))", "—", ra["c_corrected"], rd["c_corrected"]),
-        ("certified region exists (SPEC §13)", "—", ra.get("region"), rd.get("region")),
+        ("certified region exists (docs/theory.md)", "—", ra.get("region"), rd.get("region")),
     ]
     lines = [
         "",
@@ -132,20 +135,22 @@ def design_rows(system: str, results: dict, paper: dict) -> list[str]:
     return lines
 
 
-#: The config with a certified invariant region (SPEC §13) of each case study, set beside the auto config.
+#: The config with a certified invariant region (``docs/theory.md#the-certified-invariant-region``) of each
+#: case study, set beside the auto config.
 REGION_CONFIGS = {"maglev": "maglev_auto", "manipulator": "manipulator_region"}
 
 FORWARD_INVARIANCE = (
     "The paper assumes (§2, after its notation) that the box X is forward invariant; for both case studies it "
     "is not (sampled pairs leave X, the manipulator's velocity box at once), and outside X the error bounds, "
     "the Lipschitz constants and so the certificate say nothing. The certified region R = {x : ||phi(x) - "
-    "zeta*|| <= r} (SPEC §13) is a subset of X that provably stays in X under the controller, given the error "
+    "zeta*|| <= r} (docs/theory.md) is a subset of X that provably stays in X under the controller, given the error "
     "bounds: its pairs are the ones the certificate covers, and every count below must be 0."
 )
 
 
 def region_rows(system: str, results: dict) -> list[str]:
-    """The certified-region rows (SPEC §13): the auto config and the region config of ``system``."""
+    """The certified-region rows (``docs/theory.md#the-certified-invariant-region``): the auto config and the
+    region config of ``system``."""
     names = list(dict.fromkeys([f"{system}_auto", REGION_CONFIGS[system]]))
     regions = [
         (n, (results[n][1].get("region_detail") or {}), results[n][1].get("region_counts") or {})
@@ -157,7 +162,7 @@ def region_rows(system: str, results: dict) -> list[str]:
 
     lines = [
         "",
-        f"### {system}: certified invariant region (SPEC §13)",
+        f"### {system}: certified invariant region (docs/theory.md)",
         "",
         FORWARD_INVARIANCE,
         "",
@@ -237,7 +242,7 @@ WHY = {
     "rho_bar": "the paper's training inputs and (for maglev) the f_2 kernel are unknown; ours are seeded uniform samples",
     "mc": "different training data and Monte Carlo samples; the paper's interval is one realization too",
     "eta_tilde_rho_bar": "depends on the Hölder constant L of f, which the paper does not give (ours is estimated from samples)",
-    "c": "the paper's c = 3 c̃/(e k) rests on a wrong comparison step (SPEC §8); k also depends on our Lipschitz estimates",
+    "c": "the paper's c = 3 c̃/(e k) rests on a wrong comparison step (docs/theory.md); k also depends on our Lipschitz estimates",
     "final_closeness": "time horizon and step differ; the paper's value is read at its own final time",
 }
 
@@ -267,7 +272,7 @@ def reproduce(
     lines = ["# Reproduction of the paper's case studies", ""]
     lines.append(
         "Generated by `isps-torch reproduce" + (" --quick" if quick else "") + "`. "
-        "The paper leaves parameters unstated (SPEC §10), so agreement is in kind, not to the digit."
+        "The paper leaves parameters unstated (docs/case-studies.md), so agreement is in kind, not to the digit."
     )
     for system in ("maglev", "manipulator"):
         lines += [
@@ -292,6 +297,11 @@ def reproduce(
 
 def _table_rows(p: dict, rp: dict, ra: dict) -> list[tuple]:
     """The rows ``(quantity, paper, ours with the paper config, ours with the auto config, why)``."""
+    return _bound_rows(p, rp, ra) + _certificate_rows(p, rp, ra)
+
+
+def _bound_rows(p: dict, rp: dict, ra: dict) -> list[tuple]:
+    """The rows of the error bounds (``rho_bar``, the bound, the Monte Carlo interval, the deterministic one)."""
     rows = [
         ("ρ̄ (max posterior std, norm)", p["rho_bar"], rp["rho_bar"], ra["rho_bar"], WHY["rho_bar"]),
         (
@@ -313,7 +323,12 @@ def _table_rows(p: dict, rp: dict, ra: dict) -> list[tuple]:
                 WHY["eta_tilde_rho_bar"],
             )
         )
-    rows += [
+    return rows
+
+
+def _certificate_rows(p: dict, rp: dict, ra: dict) -> list[tuple]:
+    """The rows of the gains, the certificate, and the paper's pair in simulation."""
+    return [
         (
             "gains λ",
             "—",
@@ -329,7 +344,13 @@ def _table_rows(p: dict, rp: dict, ra: dict) -> list[tuple]:
             "k = 0 means the paper's gains sit on the theorem's boundary",
         ),
         ("c (paper's formula 3c̃/(ek))", p["c"], rp["c_paper"], ra["c_paper"], WHY["c"]),
-        ("c (corrected, √(c̃/k))", "—", rp["c_corrected"], ra["c_corrected"], "SPEC §8"),
+        (
+            "c (corrected, √(c̃/k))",
+            "—",
+            rp["c_corrected"],
+            ra["c_corrected"],
+            "docs/theory.md",
+        ),
         (
             "final closeness, the paper's pair",
             p["final_closeness"],
@@ -349,7 +370,6 @@ def _table_rows(p: dict, rp: dict, ra: dict) -> list[tuple]:
             "—",
             rp["violations"],
             ra["violations"],
-            "the paper's printed bound is not a bound (SPEC §8)",
+            "the paper's printed bound is not a bound (docs/theory.md)",
         ),
     ]
-    return rows

@@ -1,4 +1,5 @@
-"""Run folders with atomic files and an explicit completion marker (SPEC §11, reliability).
+"""Run folders with atomic files and an explicit completion marker (``docs/reference/run-folder.md``,
+reliability).
 
 (Why one module of ~680 lines: it is self-contained — numpy and the standard library only, no package
 imports — so that a process can load it by path without importing torch; the kill tests in
@@ -151,8 +152,8 @@ def to_strict_json(obj: Any) -> Any:
 
     Numpy and torch scalars and arrays become Python numbers and (nested) lists, dataclass instances become
     dicts, paths become strings, enums their values, tuples and sets lists, and mapping keys strings. Every
-    non-finite float (NaN, +inf, -inf) becomes ``None`` (JSON ``null``): SPEC §11 wants an infinite or
-    undefined value reported as ``null``, never as ``NaN`` or ``Infinity``.
+    non-finite float (NaN, +inf, -inf) becomes ``None`` (JSON ``null``): ``docs/reference/run-folder.md``
+    wants an infinite or undefined value reported as ``null``, never as ``NaN`` or ``Infinity``.
 
     Args:
         obj: any nesting of the types above.
@@ -445,7 +446,7 @@ class RunFolder:
         ...}`` is written at once.
 
         Args:
-            output_dir: the parent folder (SPEC's ``output.dir``, default ``runs``).
+            output_dir: the parent folder (the config's ``output.dir``, default ``runs``).
             name: the run name (a single folder name).
             max_tries: give up after this many taken names.
 
@@ -603,7 +604,7 @@ class RunFolder:
         :func:`integrity_record` of the folder as it is now); a ``dict`` passed in gets the same entry.
 
         Args:
-            metrics: the run's metrics (SPEC §11 keys); NaN/±inf become ``null``.
+            metrics: the run's metrics (``docs/reference/run-folder.md`` keys); NaN/±inf become ``null``.
             inputs: files outside the folder the records depend on (``{"system.factory": path}`` or
                 ``(path, sha256)``), hashed into the record as well.
 
@@ -823,6 +824,36 @@ def running_process(path: str | os.PathLike) -> int | None:
     return pid if _pid_alive(pid, ticks if isinstance(ticks, int) else None) else None
 
 
+def _folder_files(root: Path) -> tuple[list[str], list[str]]:
+    """The folder's files and its leftover temporary files (``*.tmp`` of interrupted writes), sorted."""
+    files: list[str] = []
+    temps: list[str] = []
+    for dirpath, _dirnames, filenames in os.walk(root):
+        for fname in filenames:
+            rel = (Path(dirpath) / fname).relative_to(root).as_posix()
+            (temps if _is_temp_name(fname) else files).append(rel)
+    return sorted(files), sorted(temps)
+
+
+def _run_state(complete: bool, problems, raw_state, status: dict, pid, error):
+    """``(state, error)`` of :func:`inspect_run` from what ``metrics.json`` and ``run_status.json`` say."""
+    if complete:
+        return "complete", error
+    if problems:
+        return "damaged", error
+    if raw_state == "failed":
+        return "failed", error
+    if raw_state == "running":
+        same_host = status.get("host") in (None, socket.gethostname())
+        ticks = status.get("pid_start_ticks") if isinstance(status.get("pid_start_ticks"), int) else None
+        if pid is not None and same_host and not _pid_alive(pid, ticks):
+            return "incomplete (killed)", error
+        return "running", error
+    if raw_state == "complete":
+        error = error or "run_status.json says complete but metrics.json is missing or unreadable"
+    return "incomplete", error
+
+
 def inspect_run(path: str | os.PathLike) -> RunInfo:
     """Inspect a run folder: is it complete, how did its run end, what files does it hold.
 
@@ -849,15 +880,7 @@ def inspect_run(path: str | os.PathLike) -> RunInfo:
     if not root.is_dir():
         raise NotADirectoryError(f"{root} is not a run folder (not a directory)")
 
-    files: list[str] = []
-    temps: list[str] = []
-    for dirpath, _dirnames, filenames in os.walk(root):
-        for fname in filenames:
-            rel = (Path(dirpath) / fname).relative_to(root).as_posix()
-            (temps if _is_temp_name(fname) else files).append(rel)
-    files.sort()
-    temps.sort()
-
+    files, temps = _folder_files(root)
     metrics = _read_json(root / METRICS_FILE)
     complete = isinstance(metrics, dict)
     problems: list[str] = []
@@ -871,25 +894,7 @@ def inspect_run(path: str | os.PathLike) -> RunInfo:
     raw_state = status.get("state") if isinstance(status.get("state"), str) else None
     pid = status.get("pid") if isinstance(status.get("pid"), int) else None
     error = status.get("error") if isinstance(status.get("error"), str) else None
-
-    if complete:
-        state = "complete"
-    elif problems:
-        state = "damaged"
-    elif raw_state == "failed":
-        state = "failed"
-    elif raw_state == "running":
-        same_host = status.get("host") in (None, socket.gethostname())
-        ticks = status.get("pid_start_ticks") if isinstance(status.get("pid_start_ticks"), int) else None
-        if pid is not None and same_host and not _pid_alive(pid, ticks):
-            state = "incomplete (killed)"
-        else:
-            state = "running"
-    else:
-        state = "incomplete"
-        if raw_state == "complete":
-            error = error or "run_status.json says complete but metrics.json is missing or unreadable"
-
+    state, error = _run_state(complete, problems, raw_state, status, pid, error)
     return RunInfo(
         path=root,
         complete=complete,

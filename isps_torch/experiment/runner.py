@@ -1,7 +1,7 @@
 """The main job: one config through the paper's data path (issue 5), as a pipeline of stages (issue 14).
 
 system → data → GP → bounds → controller → certificate → simulation → report, leaving a run folder
-(SPEC §11) whose ``metrics.json`` is written last and atomically. Each stage lives in
+(``docs/reference/run-folder.md``) whose ``metrics.json`` is written last and atomically. Each stage lives in
 :mod:`isps_torch.experiment.stages` (one module per stage, results as frozen dataclasses); the report is
 :mod:`isps_torch.experiment.report`. :func:`run_experiment` below is the whole path.
 """
@@ -22,6 +22,7 @@ from ..systems import check_input_gain
 from .config import ExperimentConfig, absolute_input_paths, config_to_dict
 from .report import report
 from .run_folder import RunFolder
+from .shards import integrate_sharded
 from .stages import (
     STREAMS,
     StageContext,
@@ -71,7 +72,7 @@ def run_experiment(
     log: Callable[[str], None] | None = None,
     config_path: str | None = None,
 ) -> RunResult:
-    """Run the whole data path for ``cfg`` and write the run folder (SPEC §11)."""
+    """Run the whole data path for ``cfg`` and write the run folder (``docs/reference/run-folder.md``)."""
     log = log or stderr_log
     # One intra-op thread by default: the closed loop is many small ops, for which torch's thread pool costs
     # more than it gains (and is ruinous on a loaded machine); set `threads` for large batches.
@@ -87,12 +88,12 @@ def run_experiment(
     with run:
         run.write_yaml("config.yaml", config_to_dict(cfg))
         with stage_context(cfg, system, run, progress=progress, log=log) as ctx:
-            data = collect(ctx)  # SPEC §4 -> dataset.npz
-            models = fit_models(ctx, data)  # §5 -> model/gp_f<i>.pt
-            bounds = bound_errors(ctx, models)  # §6: rho_bar, Monte Carlo, optional bounds
-            control = synthesize_controller(ctx, models)  # §7: gains, Lipschitz table, conditions
-            certified = certify(ctx, bounds, control)  # §8: k, c~, both bounds (§13: the region)
-            simulation = simulate(ctx, control, certified)  # §9: draw, integrate, falsify -> closeness.npz
+            data = collect(ctx)  # ``docs/concepts.md#data`` -> dataset.npz
+            models = fit_models(ctx, data)  # -> model/gp_f<i>.pt
+            bounds = bound_errors(ctx, models)  # rho_bar, Monte Carlo, optional bounds
+            control = synthesize_controller(ctx, models)  # gains, Lipschitz table, conditions
+            certified = certify(ctx, bounds, control)  # k, c~, both bounds, the region
+            simulation = simulate(ctx, control, certified)  # draw, integrate, falsify -> closeness.npz
             stages = StageResults(data, models, bounds, control, certified, simulation)
             metrics = report(ctx, stages, config_path=config_path)  # figures, TensorBoard
         run.finalize(metrics, inputs=input_files(cfg))  # metrics.json, last, with the records' SHA-256
@@ -116,6 +117,7 @@ def stage_context(
             log=log,
             progress=progress,
             tb=tb,
+            integrate_sharded=integrate_sharded,
         )
     finally:
         if tb is not None:

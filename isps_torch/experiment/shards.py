@@ -1,4 +1,4 @@
-"""Sharded pairs: one run's pairs simulated in parallel shards (SPEC §15; issue 13).
+"""Sharded pairs: one run's pairs simulated in parallel shards (``docs/how-to.md#sweeps``; issue 13).
 
 ``sim.workers: N`` (``isps-torch run --workers N``) splits step (b) of the simulate stage
 (:func:`~isps_torch.experiment.stages.simulate.integrate_pairs`) over ``N`` workers, after the data, the GPs, the
@@ -9,8 +9,8 @@ bounds, the controller and the certificate were computed once:
    :data:`MAX_SHARD_PAIRS` pairs, so that a worker's memory is bounded by the shard, not by the run);
 2. each worker rebuilds the plant and the controller from the run's persisted stage state
    (``config.yaml``, ``model/gp_f<i>.pt``, ``stages/models.json`` and ``control.json`` through
-   :func:`~isps_torch.experiment.reuse.load_models` and
-   :func:`~isps_torch.experiment.stages.control.control_from_record`: nothing is refitted or re-estimated),
+   :func:`~isps_torch.experiment.run_records.load_models` and
+   :func:`~isps_torch.experiment.stages.synthesize.control_from_record`: nothing is refitted or re-estimated),
    once per worker, after checking those files (and the factory file) against the SHA-256 that come with its
    task (a mismatch fails the shard, naming the file), and integrates its shards with the same
    ``integrate_pairs``; the certified region is the parent's, sent with each shard (never rebuilt or
@@ -48,11 +48,13 @@ import torch
 
 from ._workers import BackendError, cores, make_pool
 from .run_folder import RunFolderError, integrity_record, verify_integrity
+from .run_records import factory_sha256, load_config_of, load_models, read_record
 from .stages.certify import region_record
 from .stages.common import STAGES_DIR, StageContext
 from .stages.results import DrawnPairs, PairOutcomes
 from .stages.simulate import recorded_extra
-from .stages.system import input_files
+from .stages.synthesize import control_from_record
+from .stages.system import build_system, input_files
 
 __all__ = ["MAX_SHARD_PAIRS", "ShardError", "execute_shard", "integrate_sharded", "shard_bounds"]
 
@@ -135,8 +137,8 @@ def integrate_sharded(
         drawn: every pair of the run (step (a)); ``drawn.n_config`` leading pairs have their states recorded.
         workers: parallel workers (``sim.workers``); each pins ``cfg.threads`` (default 1) torch threads.
         backend: ``"local"`` processes or ``"ray"``. address: the Ray cluster (``None``: a local one).
-        region: the certified region whose absolute bound the trajectories are tracked against (SPEC §13),
-            sent to the workers as its record; ``None``: not tracked.
+        region: the certified region whose absolute bound the trajectories are tracked against
+            (``docs/theory.md``), sent to the workers as its record; ``None``: not tracked.
         certified_set, tube_key: the tube-certified set whose tubes are tracked (sent as its record, rebuilt
             cheaply by the workers) and the ``(P, 2)`` input deviation of each trajectory's tube.
 
@@ -146,6 +148,68 @@ def integrate_sharded(
     Raises:
         ShardError: a shard failed or was killed. BackendError: Ray missing or out of reach.
     """
+    run_dir = _checked_run_dir(ctx)
+    bounds = shard_bounds(len(drawn.pairs), workers, chunk_size=ctx.cfg.sim.chunk_size)
+    threads = ctx.cfg.threads or 1
+    _announce(ctx, run_dir, len(drawn.pairs), len(bounds), workers, threads, backend)
+    # the pairs whose states are recorded, in the unsharded run's order (config pairs, then region figures')
+    extra_region, extra_other = recorded_extra(drawn)
+    record = [*range(drawn.n_config), *extra_region, *extra_other]
+    common = _common_task(ctx, run_dir, threads, region, certified_set)
+    faults = _faults()
+    tasks = [
+        _shard_task(k, a, b, drawn, record, tube_key, common, faults.get(k))
+        for k, (a, b) in enumerate(bounds)
+    ]
+    gather = _Gather(len(drawn.pairs), len(record))
+    pool = make_pool(
+        backend, workers, threads, execute=execute_shard, address=address, log_dir=run_dir / "logs"
+    )
+    with _ShardProgress(ctx.progress, len(drawn.pairs), workers, len(tasks)) as bar:
+
+        def on_done(task: dict, result: dict) -> None:
+            if result.get("status") != "complete":
+                raise ShardError(
+                    f"shard {task['index']} (pairs {task['start']}..{task['stop'] - 1}) failed: "
+                    f"{result.get('error') or 'no result'}"
+                )
+            gather.add(task, result)
+            bar.advance(task, task["stop"] - task["start"])
+
+        pool.run(tasks, lambda task, pid: None, on_done, bar.on_progress)
+    return gather.outcomes()
+
+
+def _announce(ctx: StageContext, run_dir: Path, pairs: int, shards: int, workers: int, threads: int, backend):
+    """The log lines of a sharded simulation (with a warning when local workers oversubscribe the cores)."""
+    if backend == "local" and workers * threads > cores():
+        ctx.log(
+            f"warning: sim.workers {workers} x threads {threads} exceeds the {cores()} cores of this machine: "
+            "the shards compete for them"
+        )
+    ctx.log(
+        f"simulating {pairs} pairs in {shards} shards on {workers} {backend} workers "
+        f"(each rebuilds the controller from {run_dir.name}/{STAGES_DIR})"
+    )
+
+
+def _common_task(ctx: StageContext, run_dir: Path, threads: int, region, certified_set) -> dict:
+    """What every shard's task holds: the run folder, the parent's region and certified set (as records), the
+    ``sim`` section, the device, the threads, and the SHA-256 of the files a worker reads."""
+    return {
+        "run_dir": str(run_dir),
+        "region": region_record(region) if region is not None and region.certified else None,
+        "certified_set": certified_set.to_dict() if certified_set is not None else None,
+        "sim": ctx.cfg.sim.model_dump(mode="json"),
+        "device": str(ctx.device),
+        "threads": threads,
+        # what the workers will read, hashed now: a file that changes before a worker reads it fails its shard
+        "integrity": integrity_record(run_dir, inputs=input_files(ctx.cfg), patterns=_WORKER_FILES),
+    }
+
+
+def _checked_run_dir(ctx: StageContext) -> Path:
+    """The run folder the workers rebuild the controller from, with the stage records they read."""
     if ctx.run is None:
         raise ShardError(
             "sharded pairs (sim.workers > 1) need the run folder: the workers rebuild the controller from it"
@@ -154,89 +218,62 @@ def integrate_sharded(
     missing = [r for r in _RECORDS if not (run_dir / STAGES_DIR / f"{r}.json").is_file()]
     if missing:
         raise ShardError(f"{run_dir}: no stage record(s) {missing} for the shard workers to load")
-    pairs, P = drawn.pairs, len(drawn.pairs)
-    bounds = shard_bounds(P, workers, chunk_size=ctx.cfg.sim.chunk_size)
-    threads = ctx.cfg.threads or 1
-    if backend == "local" and workers * threads > cores():
-        ctx.log(
-            f"warning: sim.workers {workers} x threads {threads} exceeds the {cores()} cores of this machine: "
-            "the shards compete for them"
-        )
-    ctx.log(
-        f"simulating {P} pairs in {len(bounds)} shards on {workers} {backend} workers "
-        f"(each rebuilds the controller from {run_dir.name}/{STAGES_DIR})"
-    )
-    faults = _faults()
-    sim_section = ctx.cfg.sim.model_dump(mode="json")
-    # the pairs whose states are recorded, in the unsharded run's order (config pairs, then region figures')
-    extra_region, extra_other = recorded_extra(drawn)
-    record = [*range(drawn.n_config), *extra_region, *extra_other]
-    region_rec = region_record(region) if region is not None and region.certified else None
-    tube_rec = certified_set.to_dict() if certified_set is not None else None
-    # what the workers will read, hashed now: a file that changes before a worker reads it fails its shard
-    integrity = integrity_record(run_dir, inputs=input_files(ctx.cfg), patterns=_WORKER_FILES)
-    tasks = []
-    for k, (a, b) in enumerate(bounds):
-        sub = pairs.subset(slice(a, b))
-        mine = [(j, i - a) for j, i in enumerate(record) if a <= i < b]
-        tasks.append(
-            {
-                "kind": "shard",
-                "index": k,
-                "run_dir": str(run_dir),
-                "start": a,
-                "stop": b,
-                "x": sub.x.detach().cpu().numpy(),
-                "x_prime": sub.x_prime.detach().cpu().numpy(),
-                "v_hat": sub.v_hat.detach().cpu().numpy(),
-                "v_hat_prime": sub.v_hat_prime.detach().cpu().numpy(),
-                "record": [local for _, local in mine],
-                "record_pos": [j for j, _ in mine],
-                "region": region_rec,
-                "certified_set": tube_rec,
-                "tube_key": None if tube_key is None else tube_key[a:b].numpy(),
-                "sim": sim_section,
-                "device": str(ctx.device),
-                "threads": threads,
-                "fault": faults.get(k),
-                "integrity": integrity,
-            }
-        )
-    gather = _Gather(P, len(record))
-    bar = None
-    if ctx.progress:
-        from .._progress import progress_bar as tqdm
+    return run_dir
 
-        bar = tqdm(total=P, unit="pair", desc=f"pairs ({workers} workers)", leave=False)
 
-    shown = [0] * len(tasks)  # pairs of each shard shown as done on the bar (whole pairs)
+def _shard_task(
+    k: int, a: int, b: int, drawn: DrawnPairs, record: list[int], tube_key, common: dict, fault: str | None
+) -> dict:
+    """The task of shard ``k``: pairs ``[a, b)`` as arrays, which of them are recorded, and ``common``."""
+    sub = drawn.pairs.subset(slice(a, b))
+    mine = [(j, i - a) for j, i in enumerate(record) if a <= i < b]
+    task = {
+        "kind": "shard",
+        "index": k,
+        "run_dir": common["run_dir"],
+        "start": a,
+        "stop": b,
+        "x": sub.x.detach().cpu().numpy(),
+        "x_prime": sub.x_prime.detach().cpu().numpy(),
+        "v_hat": sub.v_hat.detach().cpu().numpy(),
+        "v_hat_prime": sub.v_hat_prime.detach().cpu().numpy(),
+        "record": [local for _, local in mine],
+        "record_pos": [j for j, _ in mine],
+        "region": common["region"],
+        "certified_set": common["certified_set"],
+        "tube_key": None if tube_key is None else tube_key[a:b].numpy(),
+    }
+    keys = ("sim", "device", "threads")
+    return {**task, **{key: common[key] for key in keys}, "fault": fault, "integrity": common["integrity"]}
 
-    def advance(task: dict, done: int) -> None:
+
+class _ShardProgress:
+    """One progress bar over all pairs (``None`` without ``progress``), moved by whole pairs per shard."""
+
+    def __init__(self, progress: bool, num_pairs: int, workers: int, num_tasks: int) -> None:
+        self.bar = None
+        if progress:
+            from .._progress import progress_bar as tqdm
+
+            self.bar = tqdm(total=num_pairs, unit="pair", desc=f"pairs ({workers} workers)", leave=False)
+        self.shown = [0] * num_tasks  # pairs of each shard shown as done on the bar (whole pairs)
+
+    def __enter__(self) -> _ShardProgress:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self.bar is not None:
+            self.bar.close()
+
+    def advance(self, task: dict, done: int) -> None:
         k = task["index"]
-        if bar is not None and done > shown[k]:
-            bar.update(done - shown[k])
-            shown[k] = done
+        if self.bar is not None and done > self.shown[k]:
+            self.bar.update(done - self.shown[k])
+            self.shown[k] = done
 
-    def on_progress(task: dict, state: dict) -> None:  # a local worker's bar over its shard's steps
+    def on_progress(self, task: dict, state: dict) -> None:  # a local worker's bar over its shard's steps
         if task is not None and state.get("total"):
-            advance(task, int((task["stop"] - task["start"]) * min(1.0, state["n"] / state["total"])))
-
-    def on_done(task: dict, result: dict) -> None:
-        if result.get("status") != "complete":
-            raise ShardError(
-                f"shard {task['index']} (pairs {task['start']}..{task['stop'] - 1}) failed: "
-                f"{result.get('error') or 'no result'}"
-            )
-        gather.add(task, result)
-        advance(task, task["stop"] - task["start"])
-
-    pool = make_pool(backend, workers, threads, address=address, log_dir=run_dir / "logs")
-    try:
-        pool.run(tasks, lambda task, pid: None, on_done, on_progress)
-    finally:
-        if bar is not None:
-            bar.close()
-    return gather.outcomes()
+            self.advance(task, int((task["stop"] - task["start"]) * min(1.0, state["n"] / state["total"])))
 
 
 class _Gather:
@@ -297,7 +334,7 @@ def _load(run_dir: str, device: str, integrity: Mapping[str, Any] | None = None)
 
     Only the models and the control record are read: the certified region comes with the task (the parent's,
     ``task["region"]``), so a worker never rebuilds or recomputes it (a reused run with another ``sim.v_hat``
-    would otherwise recompute it in every worker, as :func:`~isps_torch.experiment.reuse.load_stages` does).
+    would otherwise recompute it in every worker, as :func:`~isps_torch.experiment.load.load_stages` would).
     With ``integrity`` (the task's SHA-256 of :data:`_WORKER_FILES` and the factory), the files are checked
     before they are read.
 
@@ -306,10 +343,6 @@ def _load(run_dir: str, device: str, integrity: Mapping[str, Any] | None = None)
     """
     key = (run_dir, device)
     if key not in _LOADED:
-        from .reuse import _read_json, factory_sha256, load_config_of, load_models
-        from .stages import build_system
-        from .stages.control import control_from_record
-
         _LOADED.clear()  # one run at a time: a long-lived worker never accumulates controllers
         folder = Path(run_dir)
         if integrity is not None:
@@ -322,7 +355,7 @@ def _load(run_dir: str, device: str, integrity: Mapping[str, Any] | None = None)
         cfg = load_config_of(folder)
         system = build_system(cfg, factory_sha256=factory_sha256(cfg, integrity, folder))
         ctx = StageContext(cfg=cfg, system=system, log=lambda msg: None, progress=False)
-        rec = {name: _read_json(folder / STAGES_DIR / f"{name}.json") for name in _RECORDS}
+        rec = {name: read_record(folder / STAGES_DIR / f"{name}.json") for name in _RECORDS}
         control = control_from_record(ctx, load_models(ctx, folder, rec["models"]), rec["control"])
         _LOADED[key] = (system, control.controller.to(torch.device(device)))
     return _LOADED[key]
@@ -335,9 +368,9 @@ def execute_shard(task: Mapping[str, Any]) -> dict:
     "wall_s"}``, or ``{"status": "failed", "error", "traceback"}``.
     """
     from .._progress import has_sink
-    from ..sim.pairs import PairSet
     from .config import SimConfig
-    from .stages.simulate import integrate_pairs, v_hat_function
+    from .stages.inputs import v_hat_function
+    from .stages.simulate import integrate_pairs
 
     t0 = time.perf_counter()
     try:
@@ -350,30 +383,12 @@ def execute_shard(task: Mapping[str, Any]) -> dict:
         system, controller = _load(task["run_dir"], task["device"], task.get("integrity"))
         sc = SimConfig.model_validate(task["sim"])
         v_fn, _ = v_hat_function(sc, device)
-        x = torch.tensor(np.asarray(task["x"]))
-        pairs = PairSet(
-            x=x,
-            x_prime=torch.tensor(np.asarray(task["x_prime"])),
-            v_hat=torch.tensor(np.asarray(task["v_hat"])),
-            v_hat_prime=torch.tensor(np.asarray(task["v_hat_prime"])),
-            family=torch.zeros(x.shape[0], dtype=torch.int64),
-        )
-        region = None
-        if task.get("region") is not None:
-            from ..region import CertifiedRegion
-
-            region = CertifiedRegion.from_dict(task["region"], controller=controller)
-        cset = key = None
-        if task.get("certified_set") is not None:
-            from ..tube import CertifiedSet
-
-            cset = CertifiedSet.from_dict(task["certified_set"], controller)
-            key = torch.tensor(np.asarray(task["tube_key"]))
+        region, cset, key = _task_references(task, controller)
         out = integrate_pairs(
             sc,
             system,
             controller,
-            pairs,
+            _task_pairs(task),
             v_fn,
             record=list(task["record"]),
             device=device,
@@ -393,3 +408,33 @@ def execute_shard(task: Mapping[str, Any]) -> dict:
         }
     result["wall_s"] = round(time.perf_counter() - t0, 4)
     return result
+
+
+def _task_pairs(task: Mapping[str, Any]):
+    """The shard's :class:`~isps_torch.sim.pairs.PairSet` from its task's arrays (families are not needed)."""
+    from ..sim.pairs import PairSet
+
+    x = torch.tensor(np.asarray(task["x"]))
+    return PairSet(
+        x=x,
+        x_prime=torch.tensor(np.asarray(task["x_prime"])),
+        v_hat=torch.tensor(np.asarray(task["v_hat"])),
+        v_hat_prime=torch.tensor(np.asarray(task["v_hat_prime"])),
+        family=torch.zeros(x.shape[0], dtype=torch.int64),
+    )
+
+
+def _task_references(task: Mapping[str, Any], controller):
+    """``(region, certified set, tube keys)`` the shard's trajectories are tracked against (from the task's
+    records, the parent's; ``None`` where the run has none)."""
+    region = cset = key = None
+    if task.get("region") is not None:
+        from ..region import CertifiedRegion
+
+        region = CertifiedRegion.from_dict(task["region"], controller=controller)
+    if task.get("certified_set") is not None:
+        from ..tube import CertifiedSet
+
+        cset = CertifiedSet.from_dict(task["certified_set"], controller)
+        key = torch.tensor(np.asarray(task["tube_key"]))
+    return region, cset, key

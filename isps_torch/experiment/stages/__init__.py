@@ -1,4 +1,4 @@
-"""The run as a pipeline of stages that follow the data path (issue 14; SPEC §4–§9).
+"""The run as a pipeline of stages that follow the data path (issue 14; ``docs/concepts.md``).
 
 Each stage is ``stage(ctx, *previous results) -> frozen result`` and writes its own files into the run folder
 (``ctx.run``; nothing when it is ``None``):
@@ -6,27 +6,26 @@ Each stage is ``stage(ctx, *previous results) -> frozen result`` and writes its 
 ==========================  =================================  ====================  ==========================
 stage                       function                           result                files
 ==========================  =================================  ====================  ==========================
-collect data (§4)           :func:`collect`                    :class:`DataResult`     ``dataset.npz``
-fit models (§5)             :func:`fit_models`                 :class:`ModelsResult`   ``model/gp_f<i>.pt``,
+collect data                :func:`collect`                    :class:`DataResult`     ``dataset.npz``
+fit models                  :func:`fit_models`                 :class:`ModelsResult`   ``model/gp_f<i>.pt``,
                                                                                      ``stages/models.json``
-bound errors (§6)           :func:`bound_errors`               :class:`BoundsResult`   ``stages/bounds.json``
-synthesize controller (§7)  :func:`synthesize_controller`      :class:`ControlResult`  ``stages/control.json``
-certify (§8, §13)           :func:`certify`                    :class:`CertifyResult`  ``stages/certify.json``
-simulate pairs (§9)         :func:`simulate` = (a)             :class:`SimulationResult` ``closeness.npz``
+bound errors                :func:`bound_errors`               :class:`BoundsResult`   ``stages/bounds.json``
+synthesize controller       :func:`synthesize_controller`      :class:`ControlResult`  ``stages/control.json``
+certify                     :func:`certify`                    :class:`CertifyResult`  ``stages/certify.json``
+simulate pairs              :func:`simulate` = (a)             :class:`SimulationResult` ``closeness.npz``
                             :func:`draw_pairs`, (b)
                             :func:`integrate_pairs`, (c)
                             :func:`falsify`
 ==========================  =================================  ====================  ==========================
 
 The report (metrics, figures, TensorBoard) is :mod:`isps_torch.experiment.report`; reusing a finished run's
-stages without refitting is :mod:`isps_torch.experiment.reuse`.
+stages without refitting is :mod:`isps_torch.experiment.load`.
 """
 
-from .bounds import bound_errors
 from .certify import certify
+from .collect_data import collect
 from .common import STREAMS, StageContext, stream_generator
-from .control import synthesize_controller
-from .data import collect
+from .error_bounds import bound_errors
 from .models import fit_models
 from .results import (
     BoundsResult,
@@ -41,6 +40,7 @@ from .results import (
     StageResults,
 )
 from .simulate import draw_pairs, falsify, gather_outcomes, integrate_pairs, simulate
+from .synthesize import synthesize_controller
 from .system import build_system, check_against_system
 
 __all__ = [

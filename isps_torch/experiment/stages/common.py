@@ -54,6 +54,8 @@ class StageContext:
         timings: ``{phase: seconds}``, filled by :meth:`timed` (mutable on purpose: it is the run's clock).
         tb: the TensorBoard logger, or ``None`` (``output.tensorboard: false``).
         started: ``time.perf_counter()`` at the start of the run (for ``timings_s.total``).
+        integrate_sharded: step (b) of the simulate stage over shards on workers (``sim.workers > 1``), passed
+            in by the entry points (:func:`isps_torch.experiment.shards.integrate_sharded`); ``None``: none.
     """
 
     cfg: ExperimentConfig
@@ -65,6 +67,7 @@ class StageContext:
     timings: dict[str, float] = field(default_factory=dict)
     tb: Any = None
     started: float = field(default_factory=time.perf_counter)
+    integrate_sharded: Callable[..., Any] | None = None
 
     @contextmanager
     def timed(self, key: str) -> Iterator[None]:
@@ -82,13 +85,16 @@ class StageContext:
 
 
 def json_float(x) -> float | None:
-    """``float(x)``, or ``None`` for ``None``/NaN/inf (strict JSON, SPEC §11)."""
+    """``float(x)``, or ``None`` for ``None``/NaN/inf (strict JSON, ``docs/reference/run-folder.md``)."""
     if x is None:
         return None
     x = float(x)
     return x if math.isfinite(x) else None
 
 
-def inf_if_none(x) -> float:
-    """The inverse of :func:`json_float` for values that were infinite: ``None`` -> ``inf``."""
+def inf_if_none(x) -> Any:
+    """The inverse of :func:`json_float` for values that were infinite: ``None`` -> ``inf`` (a nested list
+    becomes nested tuples)."""
+    if isinstance(x, list):
+        return tuple(inf_if_none(v) for v in x)
     return math.inf if x is None else float(x)

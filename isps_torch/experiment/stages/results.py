@@ -1,4 +1,4 @@
-"""The frozen results of the stages, in the order of the data path (SPEC §3–§9).
+"""The frozen results of the stages, in the order of the data path (``docs/concepts.md``).
 
 Each stage returns one of these; later stages and the report read them, never the stage's locals. Results
 that ``load_run`` rebuilds from a finished run folder are marked so; everything in them comes back equal
@@ -26,7 +26,8 @@ from ...systems import InputGainCheck
 
 @dataclass(frozen=True)
 class DataResult:
-    """Collect data (SPEC §4). ``dataset`` is ``None`` when no model is learned (nothing unknown).
+    """Collect data (``docs/concepts.md#data``). ``dataset`` is ``None`` when no model is learned (nothing
+    unknown).
 
     Files: ``dataset.npz``. Rebuilt by ``load_run`` from ``dataset.npz`` as arrays only (``dataset`` is
     ``None`` there: a reused run fits nothing).
@@ -34,13 +35,14 @@ class DataResult:
 
     dataset: DriftDataset | None
     arrays: Mapping[str, Any]
-    #: designed sources (SPEC §14): ``metrics.json["data_design"]`` (per subsystem the design and its ``N``)
+    #: designed sources (``docs/theory.md#data-design``): ``metrics.json["data_design"]`` (per subsystem the
+    #: design and its ``N``)
     design: Mapping[str, Any] | None = None
 
 
 @dataclass(frozen=True)
 class ModelsResult:
-    """Fit models (SPEC §5).
+    """Fit models (``docs/concepts.md#gp-models``).
 
     Attributes:
         drift_models: ``mu_i`` per subsystem (``h`` entries): a GP posterior, the true ``f_i`` (known
@@ -62,7 +64,7 @@ class ModelsResult:
 
 @dataclass(frozen=True)
 class BoundsResult:
-    """Bound errors (SPEC §6).
+    """Bound errors (``docs/concepts.md#error-bounds``).
 
     Attributes:
         rho_bar: per subsystem ``{"norm", "values", "argmax"}`` of ``max rho`` over ``N_i``, ``None`` where
@@ -92,7 +94,7 @@ class BoundsResult:
 
 @dataclass(frozen=True)
 class ControlResult:
-    """Synthesize the controller (SPEC §7, §8 first two items).
+    """Synthesize the controller (``docs/concepts.md#controller``).
 
     Attributes:
         gains: ``(lambda_1, ..., lambda_h)`` (automatic where the config says ``auto``/``null``).
@@ -145,12 +147,13 @@ class CertifiedSetResult:
 
 @dataclass(frozen=True)
 class CertifyResult:
-    """Certify (SPEC §8; §13 for the region; the certified set by tubes).
+    """Certify (``docs/theory.md``: Theorem 4.1, the certified invariant region, the certified set by tubes).
 
     Attributes:
         certificate: ``k``, ``c~``, both bounds (paper, corrected).
-        region: the certified invariant region (SPEC §13), ``None`` until it is computed (slot filled in
-            :func:`~isps_torch.experiment.stages.certify.certify` by ``compute_region``).
+        region: the certified invariant region (``docs/theory.md#the-certified-invariant-region``), ``None``
+            until it is computed (slot filled in :func:`~isps_torch.experiment.stages.certify.certify` by
+            ``compute_region``).
         certified_set: the tube-certified set (:class:`CertifiedSetResult`), ``None`` when
             ``certify.enabled`` is false.
 
@@ -165,7 +168,14 @@ class CertifyResult:
 
 @dataclass(frozen=True)
 class DrawnPairs:
-    """Simulate, step (a): every pair of the run, drawn before any sharding (SPEC §9).
+    """Simulate, step (a): every pair of the run, drawn before any sharding (``docs/concepts.md#simulation``).
+
+    The four pair containers, in the order the data flows: a :class:`~isps_torch.sim.pairs.PairSet` is the
+    initial states and input offsets of some pairs (what :mod:`isps_torch.sim` integrates, all of a run's or
+    one shard's); :class:`DrawnPairs` is a run's ``PairSet`` with what the stage adds (how many pairs come from
+    the config, the common input ``v_hat(t)``); a :class:`~isps_torch.sim.PairSimulation` is what
+    ``simulate_pairs`` returns for one ``PairSet`` on the device; :class:`PairOutcomes` is that result on the
+    CPU, in the arrays that shards return and are gathered into (its ``simulation`` is ``None`` then).
 
     Attributes:
         pairs: the config's pairs first, then the sampled ones; ``v_hat``/``v_hat_prime`` hold the per-pair
@@ -182,7 +192,9 @@ class DrawnPairs:
 
 @dataclass(frozen=True)
 class PairOutcomes:
-    """Simulate, step (b): the raw per-pair results of integrating a :class:`DrawnPairs` (or a shard).
+    """Simulate, step (b): the raw per-pair results of integrating a :class:`DrawnPairs` (or a shard): the
+    :class:`~isps_torch.sim.PairSimulation`'s arrays on the CPU, gatherable across shards (see
+    :class:`DrawnPairs` for the four pair containers).
 
     Attributes (``T`` grid times, ``P`` pairs, on the CPU):
         t: ``(T,)``; closeness: ``(T, P)`` (NaN once a trajectory is frozen); d0, dv_inf: ``(P,)``.
@@ -193,9 +205,9 @@ class PairOutcomes:
         simulation: the :class:`~isps_torch.sim.PairSimulation` when made in one piece (``None`` when
             gathered from shards).
         ref_distance: ``(T_s, 2, P)`` ``||phi(xi(t)) - zeta*||`` of both trajectories on the recorded-state grid,
-            when a certified region was tracked (SPEC §13), else ``None``; ref_exceed_step: ``(2, P)`` int64
-            first step above the region's absolute bound (``-1``: never); ref_max_ratio: ``(2, P)`` the
-            largest ``||phi - zeta*|| / bound``.
+            when a certified region was tracked (``docs/theory.md#the-certified-invariant-region``), else
+            ``None``; ref_exceed_step: ``(2, P)`` int64 first step above the region's absolute bound (``-1``:
+            never); ref_max_ratio: ``(2, P)`` the largest ``||phi - zeta*|| / bound``.
     """
 
     t: Tensor
@@ -222,7 +234,8 @@ class PairOutcomes:
 
 @dataclass(frozen=True)
 class Falsification:
-    """Simulate, step (c): the certificate's bounds against the simulated closeness (SPEC §8, §9).
+    """Simulate, step (c): the certificate's bounds against the simulated closeness
+    (``docs/concepts.md#simulation``).
 
     Attributes:
         status: ``(P,)`` statuses, with pairs whose ``phi`` failed counted non-finite.
@@ -233,8 +246,9 @@ class Falsification:
         keep: indices of the saved grid (``sim.save_every``).
         violations: ``metrics.json["violations"]`` (with ``by_family``).
         families: the family label of each pair.
-        region: the counts over the region pairs (SPEC §13): ``pairs``, ``exits``, ``nonfinite``,
-            ``absolute_violations``, ``corrected_violations`` (``None`` without a region or region pairs).
+        region: the counts over the region pairs (``docs/theory.md#the-certified-invariant-region``):
+            ``pairs``, ``exits``, ``nonfinite``, ``absolute_violations``, ``corrected_violations`` (``None``
+            without a region or region pairs).
     """
 
     status: Tensor
@@ -255,16 +269,12 @@ class Falsification:
 
 @dataclass(frozen=True)
 class SimulationResult:
-    """Simulate pairs: steps (a), (b), (c). Files: ``closeness.npz``.
-
-    ``region``: the certified region the pairs were drawn and checked against (SPEC §13), when it differs from
-    ``CertifyResult.region`` (recomputed for a reused run's new ``sim.v_hat``), else ``None``.
-    """
+    """Simulate pairs: steps (a), (b), (c). Files: ``closeness.npz``. The pairs were drawn and checked
+    against ``CertifyResult.region`` (a reused run with a new input runs the certify stage again)."""
 
     drawn: DrawnPairs
     outcomes: PairOutcomes
     falsification: Falsification
-    region: object | None = None
 
 
 @dataclass(frozen=True)

@@ -1,4 +1,5 @@
-"""Stage 6, simulate pairs (SPEC §9) in three steps with clear boundaries -> ``closeness.npz``:
+"""Stage 6, simulate pairs (``docs/concepts.md#simulation``) in three steps with clear boundaries ->
+``closeness.npz``:
 
 (a) :func:`draw_pairs` draws *every* pair of the run (the config's pairs, then the sampled families) from the
     ``pairs`` stream, before anything is split; a new family (e.g. ``region``) is drawn here;
@@ -11,8 +12,6 @@
 
 from __future__ import annotations
 
-import dataclasses
-import math
 from collections.abc import Callable, Sequence
 
 import numpy as np
@@ -33,17 +32,14 @@ from ...sim.pairs import (
 from ...sim.rk4 import save_indices
 from ...tube import CertifiedSetError
 from ..config import SimConfig
-from .certify import current_region, region_inputs
 from .common import F64, StageContext, stream_generator
+from .inputs import region_inputs, v_hat_function
 from .results import CertifyResult, ControlResult, DrawnPairs, Falsification, PairOutcomes, SimulationResult
 
 
 def simulate(ctx: StageContext, control: ControlResult, certified: CertifyResult) -> SimulationResult:
     """Steps (a), (b), (c) on the run's device; writes ``closeness.npz``."""
-    region = current_region(ctx, control, certified.region)  # recomputed if sim.v_hat changed (a reused run)
-    recomputed = region is not certified.region
-    if recomputed:
-        certified = dataclasses.replace(certified, region=region)
+    region = certified.region
     with ctx.timed("pairs"):
         drawn = draw_pairs(ctx, certified)
     # Fitting, bounds and gains ran on the CPU; the hot loop runs on the configured device.
@@ -56,10 +52,12 @@ def simulate(ctx: StageContext, control: ControlResult, certified: CertifyResult
         f"dt = {sc.dt}"
     )
     with ctx.timed("simulation"):
-        if sc.workers > 1 and len(drawn.pairs) > 1:  # SPEC §15: shards on sc.workers workers, gathered
-            from ..shards import integrate_sharded
-
-            outcomes = integrate_sharded(
+        if sc.workers > 1 and len(drawn.pairs) > 1:  # shards on sc.workers workers, gathered
+            if ctx.integrate_sharded is None:
+                raise ValueError(
+                    "sim.workers > 1 needs a sharded integrator in the stage context (ctx.integrate_sharded)"
+                )
+            outcomes = ctx.integrate_sharded(
                 ctx, drawn, workers=sc.workers, backend=sc.backend, address=sc.address, region=region,
                 certified_set=cset, tube_key=key,
             )  # fmt: skip
@@ -76,36 +74,16 @@ def simulate(ctx: StageContext, control: ControlResult, certified: CertifyResult
             ctx.cfg.sim, certified.certificate, drawn, outcomes, region=region, tubes=key is not None
         )
         write_closeness(ctx, drawn, outcomes, fals)
-    return SimulationResult(
-        drawn=drawn, outcomes=outcomes, falsification=fals, region=region if recomputed else None
-    )
+    return SimulationResult(drawn=drawn, outcomes=outcomes, falsification=fals)
 
 
 # ------------------------------------------------------------------------------------------ (a) draw
-def v_hat_function(sc: SimConfig, device) -> tuple[Callable[[Tensor], Tensor], bool]:
-    """``v_hat(t)`` (n,) from ``sim.v_hat``, and whether it varies in time."""
-    vc = sc.v_hat
-    if isinstance(vc, list):
-        const = torch.tensor(vc, dtype=F64, device=device)
-        return (lambda t: const), False
-    const = torch.tensor(vc.constant, dtype=F64, device=device)
-    if vc.amplitude is None or vc.frequency == 0:
-        return (lambda t: const), False
-    amp = torch.tensor(vc.amplitude, dtype=F64, device=device)
-    w, ph = 2 * math.pi * vc.frequency, vc.phase
-
-    def v(t):
-        return const + amp * torch.sin(w * torch.as_tensor(t, dtype=F64, device=device) + ph)
-
-    return v, True
-
-
 def draw_pairs(ctx: StageContext, certified: CertifyResult | None = None) -> DrawnPairs:
     """Every pair of the run: ``sim.initial_states`` first, then ``sim.pairs`` sampled in ``sim.families``.
 
     ``certified`` carries what a family may need from the certify stage (``certified.region`` for the
-    ``region`` family, SPEC §13); the existing families draw from the ``pairs`` stream exactly as before.
-    """
+    ``region`` family, ``docs/theory.md#the-certified-invariant-region``); the existing families draw from the
+    ``pairs`` stream exactly as before."""
     sc, system = ctx.cfg.sim, ctx.system
     zero = torch.zeros(system.n, dtype=F64)
     explicit = config_pairs(sc.initial_states, zero) if sc.initial_states else None
@@ -119,7 +97,7 @@ def draw_pairs(ctx: StageContext, certified: CertifyResult | None = None) -> Dra
         )
         families = tuple(f for f in families if f not in REGION_FAMILIES)
         wanted = []
-    if wanted:  # SPEC §13: drawn after the families listed before them, from the same stream
+    if wanted:  # the region families: drawn after the families listed before them, from the same stream
         if region is None:
             raise RegionError(
                 f"sim.families {wanted} sample the certified invariant region, which was not computed "
@@ -221,7 +199,8 @@ def integrate_pairs(
         record: the pairs (indices into ``pairs``, or a count of leading pairs) whose states are recorded.
         device: where to integrate. progress: a progress bar over the steps.
         region: a certified :class:`~isps_torch.region.CertifiedRegion`: also track ``||phi - zeta*||`` of every
-            trajectory against its absolute bound (SPEC §13; ``PairOutcomes.ref_*``).
+            trajectory against its absolute bound (``docs/theory.md#the-certified-invariant-region``;
+            ``PairOutcomes.ref_*``).
         certified_set: a :class:`~isps_torch.tube.CertifiedSet`: also track ``||phi - zeta_bar(t)||`` of every
             trajectory against its tube (``PairOutcomes.tube_*``), with ``tube_key`` ``(P, 2)`` the input
             deviation of each trajectory's tube.
@@ -327,7 +306,7 @@ def falsify(
     finite = status != int(TrajectoryStatus.NON_FINITE)
     viol_paper, viol_corr = exceeds(clos, b_paper), exceeds(clos, b_corr)
     violations = {
-        # SPEC §8/§11: over all pairs (and all times) whose closeness is defined, i.e. every finite pair
+        # docs/theory.md: over all pairs (and all times) whose closeness is defined, i.e. every finite pair
         "paper": int((viol_paper & finite).sum()),
         "corrected": int((viol_corr & finite).sum()),
         "pairs_counted": int(finite.sum()),
@@ -353,8 +332,9 @@ def falsify(
 
 
 def recorded_extra(drawn: DrawnPairs, per_group: int = 8) -> tuple[list[int], list[int]]:
-    """Pairs whose states are recorded beside the config's, for the region figures (SPEC §13): the first
-    ``per_group`` region pairs and the first ``per_group`` other sampled pairs (none without region pairs)."""
+    """Pairs whose states are recorded beside the config's, for the region figures
+    (``docs/theory.md#the-certified-invariant-region``): the first ``per_group`` region pairs and the first
+    ``per_group`` other sampled pairs (none without region pairs)."""
     labels = drawn.pairs.family_labels
     region = [p for p, f in enumerate(labels) if f in REGION_FAMILIES][:per_group]
     if not region:
@@ -364,17 +344,17 @@ def recorded_extra(drawn: DrawnPairs, per_group: int = 8) -> tuple[list[int], li
 
 
 def region_mask(families: Sequence[str]) -> Tensor:
-    """``(P,)`` bool: the pairs of the region families (SPEC §13)."""
+    """``(P,)`` bool: the pairs of the region families (``docs/theory.md#the-certified-invariant-region``)."""
     return torch.tensor([f in REGION_FAMILIES for f in families], dtype=torch.bool)
 
 
 def region_counts(families: Sequence[str], status: Tensor, out: PairOutcomes, viol_corr: Tensor) -> dict:
-    """Falsification of the region over its pairs (SPEC §13; each must be 0 when the claims hold):
-    ``exits`` (a trajectory was outside ``X`` at some step, non-finite states included), ``nonfinite``,
-    ``absolute_violations`` (``||phi - zeta*||`` above the absolute bound at some step, either trajectory;
-    ``None`` when it was not tracked, e.g. by `gather_outcomes` of untracked parts; sharded runs track it),
-    ``corrected_violations`` (closeness above the
-    certificate's corrected bound, over the finite region pairs)."""
+    """Falsification of the region over its pairs (``docs/theory.md#the-certified-invariant-region``; each
+    must be 0 when the claims hold): ``exits`` (a trajectory was outside ``X`` at some step, non-finite states
+    included), ``nonfinite``, ``absolute_violations`` (``||phi - zeta*||`` above the absolute bound at some
+    step, either trajectory; ``None`` when it was not tracked, e.g. by `gather_outcomes` of untracked parts;
+    sharded runs track it), ``corrected_violations`` (closeness above the certificate's corrected bound, over
+    the finite region pairs)."""
     m = region_mask(families)
     finite = status != int(TrajectoryStatus.NON_FINITE)
     absolute = None
@@ -437,7 +417,8 @@ def status_labels(status: Tensor) -> np.ndarray:
 
 
 def write_closeness(ctx: StageContext, drawn: DrawnPairs, out: PairOutcomes, f: Falsification) -> None:
-    """``closeness.npz`` (SPEC §11) on the saved grid (``sim.save_every``), with the per-pair results."""
+    """``closeness.npz`` (``docs/reference/run-folder.md``) on the saved grid (``sim.save_every``), with the
+    per-pair results."""
     if ctx.run is None:
         return
     keep = f.keep

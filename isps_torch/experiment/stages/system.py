@@ -82,7 +82,20 @@ def check_against_system(
     Raises:
         ConfigError: every problem found, one line each, naming the key.
     """
-    h, n, d = system.h, system.n, system.d
+    errors = _sim_errors(cfg, system)
+    if data_file and cfg.data.source == "file" and cfg.data.path is not None:
+        try:
+            load_measurements(cfg.data.path, system)  # the whole file, before anything is written
+        except DataError as exc:
+            errors.append(str(exc))
+    errors += _model_errors(cfg, system) + _gp_errors(cfg, system) + _run_errors(cfg)
+    if errors:
+        raise ConfigError("invalid config for system " + repr(system.name) + ":\n  " + "\n  ".join(errors))
+
+
+def _sim_errors(cfg: ExperimentConfig, system: StrictFeedbackSystem) -> list[str]:
+    """``sim.v_hat`` and ``sim.initial_states`` against the system's dimensions and box."""
+    n, d = system.n, system.d
     errors = []
     base = cfg.sim.v_hat.constant if not isinstance(cfg.sim.v_hat, list) else cfg.sim.v_hat
     if len(base) != n:
@@ -104,11 +117,13 @@ def check_against_system(
                 )
             elif not bool(system.contains(torch.tensor(state, dtype=F64))):
                 errors.append(f"sim.initial_states[{p}][{q}]: {state} is outside the box X")
-    if data_file and cfg.data.source == "file" and cfg.data.path is not None:
-        try:
-            load_measurements(cfg.data.path, system)  # the whole file, before anything is written
-        except DataError as exc:
-            errors.append(str(exc))
+    return errors
+
+
+def _model_errors(cfg: ExperimentConfig, system: StrictFeedbackSystem) -> list[str]:
+    """``controller.gains`` and ``bounds.error_bound`` against the ``h`` subsystems."""
+    h = system.h
+    errors = []
     if cfg.controller.gains != "auto" and len(cfg.controller.gains) != h:
         errors.append(f"controller.gains: expected h = {h} values, got {len(cfg.controller.gains)}")
     eb = cfg.bounds.error_bound
@@ -118,6 +133,13 @@ def check_against_system(
         for i in eb:
             if not 1 <= i <= h or not system.unknown[i - 1]:
                 errors.append(f"bounds.error_bound.{i}: subsystem {i} is not an unknown subsystem")
+    return errors
+
+
+def _gp_errors(cfg: ExperimentConfig, system: StrictFeedbackSystem) -> list[str]:
+    """``gp.*`` and ``model`` against the system's unknown subsystems and outputs."""
+    h, n = system.h, system.n
+    errors = []
     for i, hp in cfg.gp.hyperparameters.items():
         if not 1 <= i <= h or not system.unknown[i - 1]:
             errors.append(
@@ -143,6 +165,12 @@ def check_against_system(
                 )
     if cfg.model == "gp" and not any(system.unknown):
         errors.append("model: 'gp' but the system has no unknown drift (use model: exact)")
+    return errors
+
+
+def _run_errors(cfg: ExperimentConfig) -> list[str]:
+    """The horizon (``sim.dt``, ``sim.t_final``, ``sim.save_every``), the device and the shard backend."""
+    errors = []
     try:
         steps = num_steps(cfg.sim.t_final, cfg.sim.dt)
     except ValueError as exc:
@@ -152,12 +180,11 @@ def check_against_system(
         errors.append(f"sim.save_every: {cfg.sim.save_every} exceeds the {steps} steps of the horizon")
     if cfg.device.startswith("cuda") and not torch.cuda.is_available():
         errors.append(f"device: {cfg.device!r} requested but CUDA is not available")
-    if cfg.sim.workers > 1 and cfg.sim.backend == "ray":  # sharded pairs on Ray (SPEC §15): say it now
+    if cfg.sim.workers > 1 and cfg.sim.backend == "ray":  # sharded pairs on Ray: say it now
         import importlib.util
 
         if importlib.util.find_spec("ray") is None:
             errors.append('sim.backend: "ray" needs Ray, an optional extra: pip install -e ".[ray]"')
     if cfg.sim.address is not None and cfg.sim.backend != "ray":
         errors.append("sim.address: is the Ray cluster of sim.backend: ray (the backend is local)")
-    if errors:
-        raise ConfigError("invalid config for system " + repr(system.name) + ":\n  " + "\n  ".join(errors))
+    return errors

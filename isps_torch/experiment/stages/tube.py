@@ -21,6 +21,7 @@ import torch
 from ...sim import TrajectoryStatus, simulate_pairs
 from ...tube import CertifiedSet, StateCertificate, TubeSettings
 from .common import F64, StageContext, stream_generator
+from .inputs import region_inputs, v_hat_function
 from .results import BoundsResult, CertifiedSetResult, ControlResult
 
 #: The run-folder file of the certified set.
@@ -37,9 +38,7 @@ TUBE_FIGURE_TRAJECTORIES = 4
 def set_inputs(cfg) -> tuple[list[float], float, float]:
     """``(v_hat_0, Delta, Delta_pairs)`` of the certified sets: ``Delta`` the time variation of ``sim.v_hat``
     (``||amplitude||``), ``Delta_pairs`` the largest ``||Delta||`` of input-perturbed pairs (the region's,
-    :func:`~isps_torch.experiment.stages.certify.region_inputs`)."""
-    from .certify import region_inputs
-
+    :func:`~isps_torch.experiment.stages.inputs.region_inputs`)."""
     v0, delta, pairs_dev = region_inputs(cfg)
     return v0, max(delta - pairs_dev, 0.0), pairs_dev
 
@@ -110,8 +109,6 @@ def reference_stay_set(ctx: StageContext, control: ControlResult, ref: torch.Ten
     """Simulate the reference states with the true plant (the config's ``sim.dt``, ``sim.t_final`` and
     input): ``(stayed (S,) bool, recorded trajectories, seconds)``; a trajectory is frozen when it leaves
     ``X`` (``stop_on_exit``), so ``stayed`` is "never outside ``X`` and always finite"."""
-    from .simulate import v_hat_function
-
     S, R = len(cert), ref.shape[0]
     stayed = torch.zeros(S, dtype=torch.bool)
     empty = {"tube_t": torch.zeros(0, dtype=F64), "tube_states": torch.zeros(0, 0, ctx.system.d, dtype=F64),

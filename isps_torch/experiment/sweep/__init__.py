@@ -1,4 +1,5 @@
-"""Sweeps: the product of config axes, each run a task on local processes or a Ray cluster (SPEC §15; issue 13).
+"""Sweeps: the product of config axes, each run a task on local processes or a Ray cluster
+(``docs/how-to.md#sweeps``; issue 13).
 
 ``isps-torch sweep CONFIG --axis KEY=V1,V2,... [--axis ...]`` expands a base config (with ``--set`` overrides)
 and axes of values into runs, the product of the axes in the order given (the last axis varies fastest). Each
@@ -47,7 +48,7 @@ sleep, so that a test can kill it), or ``raise`` an error, right after its run f
 Layout (issue 14): :mod:`.axes` (:class:`Axis`, :func:`parse_axis`, :class:`SweepError`), :mod:`.plan`
 (:func:`plan_sweep`), :mod:`.tasks` (one run as a task, :func:`execute_task`, fault injection), :mod:`.folder`
 (claiming and locking the sweep folder, the records, ``sweep.json``), :mod:`.outputs` (headline metrics,
-``sweep.csv``, figures, hparams), :mod:`.runner` (:func:`run_sweep`) and :mod:`.cli` (``isps-torch sweep``).
+``sweep.csv``, figures, hparams), :mod:`.execute` (:func:`run_sweep`) and :mod:`.cli` (``isps-torch sweep``).
 Every name, the private ones that tests and workers use included, is importable from this package.
 """
 
@@ -61,6 +62,8 @@ from .axes import _make_axis as _make_axis
 from .axes import _split_top_level as _split_top_level
 from .cli import add_sweep_parser as add_sweep_parser
 from .cli import cli_sweep as cli_sweep
+from .execute import SweepResult, run_sweep
+from .execute import _progress_line as _progress_line
 from .folder import _FORMAT as _FORMAT
 from .folder import CSV_FILE as CSV_FILE
 from .folder import LOCK_FILE as LOCK_FILE
@@ -88,8 +91,6 @@ from .plan import _check_system as _check_system
 from .plan import _load_run_config as _load_run_config
 from .plan import _run_name as _run_name
 from .plan import _slug as _slug
-from .runner import SweepResult, run_sweep
-from .runner import _progress_line as _progress_line
 from .tasks import FAULT_ENV as FAULT_ENV
 from .tasks import _faults_from_env as _faults_from_env
 from .tasks import _inject_fault as _inject_fault

@@ -4,8 +4,9 @@ from __future__ import annotations
 
 import sys
 
+from .._workers import POOLS
 from ..config import ConfigError
-from .runner import run_sweep
+from .execute import run_sweep
 
 __all__ = ["add_sweep_parser", "cli_sweep"]
 
@@ -37,7 +38,7 @@ def add_sweep_parser(sub) -> None:
     )
     s.add_argument(
         "--backend",
-        choices=("local", "ray"),
+        choices=tuple(POOLS),
         default="local",
         help="local processes (default) or a Ray cluster",
     )

@@ -16,6 +16,7 @@ from typing import Any
 from ..run_folder import (
     METRICS_FILE,
     STATUS_FILE,
+    _now,
     _pid_alive,
     atomic_write,
     inspect_run,
@@ -91,12 +92,6 @@ def _find_run_dirs(sweep_dir: Path, name: str) -> list[Path]:
         return int(tail[1:]) if tail[1:].isdigit() else 1
 
     return sorted(out, key=order)
-
-
-def _now() -> str:
-    import datetime as _dt
-
-    return _dt.datetime.now(_dt.timezone.utc).astimezone().isoformat(timespec="seconds")
 
 
 def _rel(path: str | None, root: Path) -> str | None:

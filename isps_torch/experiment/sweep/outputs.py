@@ -18,7 +18,8 @@ __all__ = ["headline_metrics"]
 
 
 def headline_metrics(metrics: Mapping[str, Any]) -> dict:
-    """The sweep's summary of one run's ``metrics.json`` (SPEC §11 keys; ``None`` where absent or undefined).
+    """The sweep's summary of one run's ``metrics.json`` (``docs/reference/run-folder.md`` keys; ``None``
+    where absent or undefined).
 
     ``k``, ``c_corrected``, ``c_tilde``, ``certified``, ``rho_bar`` and ``error_bound`` (per subsystem, ``None``
     where known), the Monte Carlo interval (``mc_lower``, ``mc_upper``, ``mc_confidence``), the violation

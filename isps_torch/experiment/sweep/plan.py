@@ -128,21 +128,7 @@ def plan_sweep(
     built: dict[str, Any] = {}
     seen: dict[str, SweepRun] = {}  # each run's validated config (without its name) -> the run
     for index, combo in enumerate(itertools.product(*[range(len(a.values)) for a in ax])):
-        values = [a.values[j] for a, j in zip(ax, combo, strict=True)]
-        sets = tuple(f"{a.key}={a.texts[j]}" for a, j in zip(ax, combo, strict=True))
-        name = _run_name(base_cfg.name, index, ax, values)
-        where = ", ".join(sets) or "(no axes)"
-        try:
-            cfg = _load_run_config(text, path, [*overrides, *sets, f"name={name}"])
-            if check_systems:
-                _check_system(cfg, built)
-        except ConfigError as exc:
-            raise SweepError(f"sweep run {index} ({where}): {_axis_hint(exc, ax)}{exc}") from None
-        except Exception as exc:  # e.g. a user factory that fails: a bad config all the same
-            raise SweepError(f"sweep run {index} ({where}): {type(exc).__name__}: {exc}") from None
-        run = SweepRun(
-            index=index, name=name, values=dict(zip([a.key for a in ax], values, strict=True)), sets=sets
-        )
+        run, cfg = _planned_run(text, path, overrides, ax, base_cfg.name, index, combo, built, check_systems)
         same = _identity(cfg)
         if same in seen:
             raise SweepError(_same_run(seen[same], run, ax))
@@ -157,6 +143,27 @@ def plan_sweep(
         base_name=base_cfg.name,
         output_dir=base_cfg.output.dir,
     )
+
+
+def _planned_run(text, path, overrides, ax, base_name, index, combo, built, check_systems):
+    """Run ``index`` of the product (``combo``: one value index per axis) and its validated config; a config
+    that does not validate is a :class:`SweepError` naming the axis values."""
+    values = [a.values[j] for a, j in zip(ax, combo, strict=True)]
+    sets = tuple(f"{a.key}={a.texts[j]}" for a, j in zip(ax, combo, strict=True))
+    name = _run_name(base_name, index, ax, values)
+    where = ", ".join(sets) or "(no axes)"
+    try:
+        cfg = _load_run_config(text, path, [*overrides, *sets, f"name={name}"])
+        if check_systems:
+            _check_system(cfg, built)
+    except ConfigError as exc:
+        raise SweepError(f"sweep run {index} ({where}): {_axis_hint(exc, ax)}{exc}") from None
+    except Exception as exc:  # e.g. a user factory that fails: a bad config all the same
+        raise SweepError(f"sweep run {index} ({where}): {type(exc).__name__}: {exc}") from None
+    run = SweepRun(
+        index=index, name=name, values=dict(zip([a.key for a in ax], values, strict=True)), sets=sets
+    )
+    return run, cfg
 
 
 def _identity(cfg) -> str:
@@ -191,7 +198,7 @@ def _axis_hint(exc: Exception, axes: Sequence[Axis]) -> str:
 
 def _check_system(cfg, cache: dict) -> None:
     from ...systems import SystemFactoryError
-    from ..runner import build_system, check_against_system
+    from ..stages.system import build_system, check_against_system
 
     key = json.dumps(cfg.system.model_dump(mode="json"), sort_keys=True)
     try:

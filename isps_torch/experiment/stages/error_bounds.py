@@ -1,5 +1,6 @@
-"""Stage 3, bound errors (SPEC §6): ``rho_bar``, the Monte Carlo bound (or its inverse), and the optional
-deterministic (Lemmas 3.4–3.5) and RKHS (Lemma 3.2) bounds -> ``stages/bounds.json``.
+"""Stage 3, bound errors (``docs/concepts.md#error-bounds``): ``rho_bar``, the Monte Carlo bound (or its
+inverse), and the optional deterministic (Lemmas 3.4–3.5) and RKHS (Lemma 3.2) bounds ->
+``stages/bounds.json``.
 
 ``rho_bar`` and the optional bounds are computed for the fitted GPs in ``models.gps``; the deterministic and
 RKHS bounds need the kernel of a :class:`~isps_torch.gp.DriftGP` (Cholesky, signal variance, lengthscales): for
@@ -58,7 +59,8 @@ def bound_errors(ctx: StageContext, models: ModelsResult) -> BoundsResult:
 
 
 def rho_bars(ctx: StageContext, models: ModelsResult) -> tuple[list[dict | None], dict[int, float]]:
-    """``rho_bar_{i,j} = max_{N_i} rho_{i,j}`` for each fitted subsystem (global search, SPEC §6)."""
+    """``rho_bar_{i,j} = max_{N_i} rho_{i,j}`` for each fitted subsystem (global search,
+    ``docs/concepts.md#error-bounds``)."""
     system, rc = ctx.system, ctx.cfg.bounds.rho_bar
     rho_bar: list[dict | None] = [None] * system.h
     rho_norm: dict[int, float] = {}

@@ -11,12 +11,12 @@ from pathlib import Path
 from typing import Any
 
 from .. import _workers
-from ..run_folder import _proc_start_ticks
+from ..run_folder import _now, _proc_start_ticks
 from .axes import Axis, SweepError
-from .folder import _FORMAT, _find_run_dirs, _now, _open_new, _open_resumed, _Records, _rel, _sync_records
+from .folder import _FORMAT, _find_run_dirs, _open_new, _open_resumed, _Records, _rel, _sync_records
 from .outputs import _write_figures, _write_hparams
 from .plan import SweepPlan, plan_sweep
-from .tasks import _faults_from_env, _task_dict
+from .tasks import _faults_from_env, _task_dict, execute_task
 
 __all__ = ["SweepResult", "run_sweep"]
 
@@ -62,7 +62,8 @@ def run_sweep(
     oversubscribe: bool = False,
     log: Callable[[str], None] | None = None,
 ) -> SweepResult:
-    """Run a sweep (SPEC §15): validate every run, run them on ``backend``, write the sweep folder.
+    """Run a sweep (``docs/how-to.md#sweeps``): validate every run, run them on ``backend``, write the sweep
+    folder.
 
     Args:
         config: the base config file.
@@ -90,42 +91,54 @@ def run_sweep(
     plan = plan_sweep(config, axes, overrides=overrides)
     cores = _workers.cores()
     workers_eff = _effective_workers(plan, backend, workers, threads, address, cores, oversubscribe)
-    engine: Any = None  # local: made once the folder is known
-    if backend != "local":
-        engine = _workers.RayPool(workers_eff, threads, address)
+    # a Ray pool is made before the folder is claimed (a Ray that is missing fails first); local: once it is
+    engine = None if backend == "local" else _pool(backend, workers_eff, threads, address=address)
     if resume:
         sweep_dir, fd, records, started = _open_resumed(plan, out)
     else:
         sweep_dir, fd, records, started = _open_new(plan, out, log)
     try:
-        _sync_records(sweep_dir, plan, records)
-        todo = [r for r in plan.runs if records[r.index]["status"] != "complete"]
-        meta = _meta(
-            plan, started, backend=backend, address=address, workers=workers_eff, threads=threads, cores=cores
-        )
-        book = _Records(sweep_dir, plan.axes, records, meta)
-        book.save()
-        log(
-            f"sweep folder: {sweep_dir}\nsweep: {len(plan.runs)} runs ({len(todo)} to run) on {backend} "
-            f"with {workers_eff or 'the cluster'} worker(s) x {threads} thread(s)"
-        )
-        tasks = [_task_dict(plan, r, sweep_dir, threads, faults.get(r.index)) for r in todo]
-        if engine is None:
-            engine = _workers.LocalPool(workers_eff, threads, sweep_dir / "logs")
+        options = dict(backend=backend, address=address, workers=workers_eff, threads=threads, cores=cores)
+        book, tasks = _prepare(plan, sweep_dir, records, _meta(plan, started, **options), faults, log)
+        engine = engine or _pool(backend, workers_eff, threads, log_dir=sweep_dir / "logs")
         _run_tasks(engine, tasks, book, log)
-        meta["finished"] = _now()
-        book.save()
-        figures = _write_figures(sweep_dir, plan.axes, book.ordered(), log)
-        _write_hparams(sweep_dir, plan.axes, book.ordered(), log)
+        figures = _write_outputs(book, plan, log)
     finally:
         with contextlib.suppress(OSError):
             os.close(fd)
     return _finish(book, tasks, figures, log)
 
 
+def _pool(backend: str, workers: int | None, threads: int, **where: Any):
+    """The pool of ``backend`` that runs the sweep's tasks (:func:`~.tasks.execute_task`)."""
+    return _workers.make_pool(backend, workers, threads, execute=execute_task, **where)
+
+
+def _write_outputs(book: _Records, plan: SweepPlan, log: Callable[[str], None]) -> list[Path]:
+    """The sweep's end: ``sweep.json`` with its finish time, the figures per axis, the hparams."""
+    book.meta["finished"] = _now()
+    book.save()
+    figures = _write_figures(book.sweep_dir, plan.axes, book.ordered(), log)
+    _write_hparams(book.sweep_dir, plan.axes, book.ordered(), log)
+    return figures
+
+
+def _prepare(plan: SweepPlan, sweep_dir: Path, records: dict, meta: dict, faults: Mapping, log):
+    """The sweep's records saved (every run of the plan, the sweep's options) and the tasks still to run."""
+    _sync_records(sweep_dir, plan, records)
+    todo = [r for r in plan.runs if records[r.index]["status"] != "complete"]
+    book = _Records(sweep_dir, plan.axes, records, meta)
+    book.save()
+    log(
+        f"sweep folder: {sweep_dir}\nsweep: {len(plan.runs)} runs ({len(todo)} to run) on {meta['backend']} "
+        f"with {meta['workers'] or 'the cluster'} worker(s) x {meta['threads']} thread(s)"
+    )
+    return book, [_task_dict(plan, r, sweep_dir, meta["threads"], faults.get(r.index)) for r in todo]
+
+
 def _check_options(backend: str, workers: int | None, threads: int, address: str | None) -> None:
     """The options that need no plan: a bad one is a :class:`SweepError` before anything is read."""
-    if backend not in ("local", "ray"):
+    if backend not in _workers.POOLS:
         raise SweepError(f"--backend must be 'local' or 'ray', got {backend!r}")
     if threads < 1:
         raise SweepError(f"--threads must be >= 1, got {threads}")

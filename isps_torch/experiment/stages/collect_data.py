@@ -1,8 +1,9 @@
-"""Stage 1, collect data (SPEC §4): the training data of each unknown ``f_i`` -> ``dataset.npz``.
+"""Stage 1, collect data (``docs/concepts.md#data``): the training data of each unknown ``f_i`` ->
+``dataset.npz``.
 
 A new ``data.source`` is dispatched in :func:`isps_torch.data.collect_data`; a source that needs GP
-hyperparameters or a fit of its own (e.g. a variance-driven design, SPEC §14) is called here instead, with the
-``data`` stream's generator, and must return a :class:`~isps_torch.data.DriftDataset`.
+hyperparameters or a fit of its own (e.g. a variance-driven design, ``docs/theory.md#data-design``) is called
+here instead, with the ``data`` stream's generator, and must return a :class:`~isps_torch.data.DriftDataset`.
 """
 
 from __future__ import annotations
@@ -46,9 +47,10 @@ def collect(ctx: StageContext) -> DataResult:
 
 
 def design_arguments(ctx: StageContext) -> dict[str, Any]:
-    """The extra arguments of the designed sources (SPEC §14): ``gp.hyperparameters`` where fixed, the
-    ``data.design`` options with the ``gp`` section's fitting options for the pilot fit and refits, the seed and
-    the progress bars. Empty for the other sources (``uniform`` etc. are called exactly as before)."""
+    """The extra arguments of the designed sources (``docs/theory.md#data-design``): ``gp.hyperparameters``
+    where fixed, the ``data.design`` options with the ``gp`` section's fitting options for the pilot fit and
+    refits, the seed and the progress bars. Empty for the other sources (``uniform`` etc. are called exactly
+    as before)."""
     cfg = ctx.cfg
     if cfg.data.source not in DESIGNED_SOURCES:
         return {}

@@ -1,17 +1,16 @@
-"""Stage 4, synthesize the controller (SPEC §7, §8): gains (automatic where asked), the Lipschitz table
-``L_{psi_j xi_k}``, the theorem's gain conditions, and whether ``G`` is invertible on ``X`` (sampled minimum
-singular value) -> ``stages/control.json``."""
+"""Stage 4, synthesize the controller (``docs/concepts.md#controller``): gains (automatic where asked), the
+Lipschitz table ``L_{psi_j xi_k}``, the theorem's gain conditions, and whether ``G`` is invertible on ``X``
+(sampled minimum singular value) -> ``stages/control.json``."""
 
 from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from typing import Any
 
 from ...control import BacksteppingController, auto_gains, check_gain_conditions, estimate_psi_lipschitz
 from ...control.lipschitz import PsiLipschitz
 from ...systems import InputGainCheck, check_input_gain
-from .common import StageContext
+from .common import StageContext, inf_if_none
 from .results import ControlResult, ModelsResult
 
 
@@ -77,15 +76,9 @@ def control_record(c: ControlResult) -> dict:
     return out
 
 
-def _inf_for_none(t: Any) -> Any:
-    if isinstance(t, list):
-        return tuple(_inf_for_none(v) for v in t)
-    return math.inf if t is None else float(t)
-
-
 def lipschitz_from_dict(d: dict) -> PsiLipschitz:
     """The inverse of :meth:`PsiLipschitz.to_dict` (``null`` entries were non-finite: read as ``inf``)."""
-    tables = {k: _inf_for_none(d[k]) for k in ("L", "raw", "sampled")}
+    tables = {k: inf_if_none(d[k]) for k in ("L", "raw", "sampled")}
     for j, (row, raw) in enumerate(zip(tables["L"], tables["raw"], strict=True), start=1):
         if len(row) != j or len(raw) != j:
             raise ValueError(f"lipschitz.L row {j} must have {j} entries, got {len(row)}")

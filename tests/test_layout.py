@@ -1,0 +1,175 @@
+"""The package's layout as a one-way stack (``docs/contributing.md``): no import cycle anywhere in
+``isps_torch``, counting function-local imports and package ``__init__`` imports; in ``experiment/``, no lower
+layer importing a higher one; no function in ``experiment/`` over 60 lines.
+
+The import graph is built from the source with :mod:`ast` (nothing is imported): ``from .x import y`` is an
+edge to the module ``x.y`` where that is a module, else to ``x``; ``import a.b`` is an edge to ``a.b``.
+"""
+
+from __future__ import annotations
+
+import ast
+from pathlib import Path
+
+import pytest
+
+PACKAGE = Path(__file__).resolve().parents[1] / "isps_torch"
+
+#: The layers of ``isps_torch.experiment``, lowest first: a module may import its own layer and lower ones.
+#: A name ending in ``.*`` stands for the package and every module under it.
+EXPERIMENT_LAYERS: tuple[tuple[str, tuple[str, ...]], ...] = (
+    ("records", ("experiment", "experiment.config", "experiment.run_folder")),
+    ("stages", ("experiment.stages.*", "experiment.run_records", "experiment.report")),
+    ("execution", ("experiment._workers", "experiment.shards")),
+    ("runs", ("experiment.runner", "experiment.load", "experiment.reuse")),
+    ("campaigns", ("experiment.sweep.*", "experiment.reproduce")),
+    ("cli", ("cli",)),
+)
+#: The longest a function of ``experiment/`` may be (lines, decorators excluded, docstring included).
+MAX_FUNCTION_LINES = 60
+
+
+def _modules() -> dict[str, tuple[Path, bool]]:
+    """``{dotted name: (file, is a package __init__)}`` of every module of the package."""
+    out = {}
+    for path in sorted(PACKAGE.rglob("*.py")):
+        parts = list(path.relative_to(PACKAGE.parent).with_suffix("").parts)
+        is_pkg = parts[-1] == "__init__"
+        if is_pkg:
+            parts = parts[:-1]
+        out[".".join(parts)] = (path, is_pkg)
+    return out
+
+
+def _known(name: str, modules) -> str | None:
+    """``name``, or its closest enclosing module of the package (``None``: not in the package)."""
+    while name not in modules and "." in name:
+        name = name.rsplit(".", 1)[0]
+    return name if name in modules else None
+
+
+def _edges(name: str, path: Path, is_pkg: bool, modules) -> set[str]:
+    """The package modules that ``name`` imports (anywhere in its body, function-local imports included)."""
+    targets: set[str] = set()
+    for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"), filename=str(path))):
+        if isinstance(node, ast.Import):
+            targets.update(a.name for a in node.names)
+        elif isinstance(node, ast.ImportFrom):
+            if node.level:
+                base = name.split(".") if is_pkg else name.split(".")[:-1]
+                base = base[: len(base) - (node.level - 1)]
+                module = ".".join([*base, *([node.module] if node.module else [])])
+            else:
+                module = node.module or ""
+            for alias in node.names:
+                sub = f"{module}.{alias.name}"
+                targets.add(sub if sub in modules else module)
+    found = {_known(t, modules) for t in targets if t.split(".")[0] == PACKAGE.name}
+    return {m for m in found if m is not None and m != name}
+
+
+@pytest.fixture(scope="module")
+def graph() -> dict[str, set[str]]:
+    modules = _modules()
+    return {name: _edges(name, path, is_pkg, modules) for name, (path, is_pkg) in modules.items()}
+
+
+def _cycles(graph: dict[str, set[str]]) -> list[list[str]]:
+    """The strongly connected components of more than one module (Tarjan, iterative)."""
+    index: dict[str, int] = {}
+    low: dict[str, int] = {}
+    stack: list[str] = []
+    on_stack: set[str] = set()
+    out: list[list[str]] = []
+    counter = 0
+    for root in sorted(graph):
+        if root in index:
+            continue
+        work = [(root, iter(sorted(graph[root])))]
+        index[root] = low[root] = counter
+        counter += 1
+        stack.append(root)
+        on_stack.add(root)
+        while work:
+            v, children = work[-1]
+            child = next(children, None)
+            if child is not None:
+                if child not in index:
+                    index[child] = low[child] = counter
+                    counter += 1
+                    stack.append(child)
+                    on_stack.add(child)
+                    work.append((child, iter(sorted(graph[child]))))
+                elif child in on_stack:
+                    low[v] = min(low[v], index[child])
+                continue
+            work.pop()
+            if work:
+                low[work[-1][0]] = min(low[work[-1][0]], low[v])
+            if low[v] == index[v]:
+                component = []
+                while True:
+                    w = stack.pop()
+                    on_stack.discard(w)
+                    component.append(w)
+                    if w == v:
+                        break
+                if len(component) > 1:
+                    out.append(sorted(component))
+    return out
+
+
+def test_cycle_finder_finds_a_cycle():
+    assert _cycles({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}) == [["a", "b", "c"]]
+    assert _cycles({"a": {"b"}, "b": set()}) == []
+
+
+def test_no_import_cycle(graph):
+    cycles = _cycles(graph)
+    assert not cycles, "import cycles (function-local imports counted):\n" + "\n".join(
+        " <-> ".join(c) for c in cycles
+    )
+
+
+def _layer_of(module: str) -> int | None:
+    rel = module.removeprefix(f"{PACKAGE.name}.")
+    for level, (_, names) in enumerate(EXPERIMENT_LAYERS):
+        for pattern in names:
+            if rel == pattern or (
+                pattern.endswith(".*") and (rel == pattern[:-2] or rel.startswith(pattern[:-1]))
+            ):
+                return level
+    return None
+
+
+def test_every_experiment_module_has_a_layer(graph):
+    loose = [m for m in graph if m.startswith(f"{PACKAGE.name}.experiment") and _layer_of(m) is None]
+    assert not loose, f"modules of experiment/ in no layer of EXPERIMENT_LAYERS: {loose}"
+
+
+def test_lower_layers_never_import_higher_ones(graph):
+    wrong = []
+    for module, imported in sorted(graph.items()):
+        level = _layer_of(module)
+        if level is None:
+            continue
+        for target in sorted(imported):
+            other = _layer_of(target)
+            if other is not None and other > level:
+                wrong.append(
+                    f"{module} ({EXPERIMENT_LAYERS[level][0]}) imports {target} ({EXPERIMENT_LAYERS[other][0]})"
+                )
+    assert not wrong, "a lower layer imports a higher one:\n" + "\n".join(wrong)
+
+
+def test_no_long_function_in_experiment():
+    long = []
+    for path in sorted((PACKAGE / "experiment").rglob("*.py")):
+        for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+            if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                lines = node.end_lineno - node.lineno + 1
+                if lines > MAX_FUNCTION_LINES:
+                    long.append(
+                        f"{path.relative_to(PACKAGE.parent)}:{node.lineno} {node.name}: {lines} lines"
+                    )
+    assert not long, f"functions over {MAX_FUNCTION_LINES} lines:\n" + "\n".join(long)
