@@ -31,7 +31,7 @@ def _build_parser() -> argparse.ArgumentParser:
     )
     r.add_argument("--no-progress", action="store_true", help="no progress bars")
     r.add_argument("--debug", action="store_true", help="show the traceback of an unexpected error")
-    from .experiment._workers import add_shard_arguments
+    from .experiment.shards import add_shard_arguments
 
     add_shard_arguments(r)  # --workers N [--backend ray] [--address ADDR]: sharded pairs
     i = sub.add_parser("inspect", help="say whether a run folder is complete, and summarize it")
@@ -200,7 +200,7 @@ def main(argv: list[str] | None = None) -> int:
             progress = not args.no_progress
             result = simulate_run(args.run_dir, args.overrides, out_dir=args.out, progress=progress)
         else:
-            from .experiment._workers import shard_overrides
+            from .experiment.shards import shard_overrides
 
             cfg = load_config(
                 args.config,

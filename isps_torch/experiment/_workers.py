@@ -429,32 +429,3 @@ def cores() -> int:
         return len(os.sched_getaffinity(0))
     except AttributeError:  # not Linux
         return os.cpu_count() or 1
-
-
-# ------------------------------------------------------------------------------------------------ CLI
-def add_shard_arguments(parser) -> None:
-    """``--workers``, ``--backend``, ``--address`` of ``isps-torch run`` / ``simulate`` (sharded pairs)."""
-    parser.add_argument(
-        "--workers",
-        type=int,
-        default=None,
-        help="simulate the pairs in shards on N workers (sets sim.workers; 1: in this process)",
-    )
-    parser.add_argument(
-        "--backend", choices=tuple(POOLS), default=None, help="where the shards run (sets sim.backend)"
-    )
-    parser.add_argument("--address", default=None, help="Ray cluster address for --backend ray (sim.address)")
-
-
-def shard_overrides(args) -> list[str]:
-    """The ``--set`` overrides that ``--workers/--backend/--address`` stand for."""
-    import json
-
-    out = []
-    if getattr(args, "workers", None) is not None:
-        out.append(f"sim.workers={args.workers}")
-    if getattr(args, "backend", None) is not None:
-        out.append(f"sim.backend={args.backend}")
-    if getattr(args, "address", None) is not None:
-        out.append(f"sim.address={json.dumps(args.address)}")
-    return out

@@ -46,7 +46,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from ._workers import BackendError, cores, make_pool
+from ._workers import POOLS, BackendError, cores, make_pool
 from .run_folder import RunFolderError, integrity_record, verify_integrity
 from .run_records import factory_sha256, load_config_of, load_models, read_record
 from .stages.certify import region_record
@@ -56,7 +56,15 @@ from .stages.simulate import recorded_extra
 from .stages.synthesize import control_from_record
 from .stages.system import build_system, input_files
 
-__all__ = ["MAX_SHARD_PAIRS", "ShardError", "execute_shard", "integrate_sharded", "shard_bounds"]
+__all__ = [
+    "MAX_SHARD_PAIRS",
+    "ShardError",
+    "add_shard_arguments",
+    "execute_shard",
+    "integrate_sharded",
+    "shard_bounds",
+    "shard_overrides",
+]
 
 #: The most pairs in one shard (bounds a worker's memory: its closeness is ``(T, shard)`` float64).
 MAX_SHARD_PAIRS = 10_000
@@ -438,3 +446,32 @@ def _task_references(task: Mapping[str, Any], controller):
         cset = CertifiedSet.from_dict(task["certified_set"], controller)
         key = torch.tensor(np.asarray(task["tube_key"]))
     return region, cset, key
+
+
+# ------------------------------------------------------------------------------------------------ CLI
+def add_shard_arguments(parser) -> None:
+    """``--workers``, ``--backend``, ``--address`` of ``isps-torch run`` / ``simulate`` (sharded pairs)."""
+    parser.add_argument(
+        "--workers",
+        type=int,
+        default=None,
+        help="simulate the pairs in shards on N workers (sets sim.workers; 1: in this process)",
+    )
+    parser.add_argument(
+        "--backend", choices=tuple(POOLS), default=None, help="where the shards run (sets sim.backend)"
+    )
+    parser.add_argument("--address", default=None, help="Ray cluster address for --backend ray (sim.address)")
+
+
+def shard_overrides(args) -> list[str]:
+    """The ``--set`` overrides that ``--workers/--backend/--address`` stand for."""
+    import json
+
+    out = []
+    if getattr(args, "workers", None) is not None:
+        out.append(f"sim.workers={args.workers}")
+    if getattr(args, "backend", None) is not None:
+        out.append(f"sim.backend={args.backend}")
+    if getattr(args, "address", None) is not None:
+        out.append(f"sim.address={json.dumps(args.address)}")
+    return out
