@@ -47,6 +47,7 @@ nav:
           - Experiment: reference/api/experiment.md
           - Visualisation: reference/api/visualisation.md
   - Benchmarks: benchmarks.md
+  - Contributing: contributing.md
 
 theme:
   name: material

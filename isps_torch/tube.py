@@ -269,7 +269,7 @@ class _Chunk:
         can never get there (``terminal``)."""
         radius = cs.radius
         norm = torch.linalg.vector_norm(self.eps[active], dim=-1)
-        if radius is None:
+        if radius is None or not cs.ball_invariant:
             self.decide(active, "terminal", margin=torch.full_like(norm, -math.inf))
             return
         slack = radius - norm * (1 + cs.settings.rtol)
@@ -448,6 +448,8 @@ class CertifiedSet:
         if region.d != d:
             raise ValueError(f"the region has d = {region.d}, the controller d = {d}")
         self.region = region if region.controller is not None else region.with_controller(controller)
+        #: whether the terminal ball is invariant under this set's error bounds (its states certified at T = 0)
+        self.ball_invariant = False
         self.why_none = self._why_none()
 
     # ------------------------------------------------------------------ the tube radii
@@ -478,6 +480,7 @@ class CertifiedSet:
                 f"the ball's radius {r.radius:.4g} is below r_inf = {r_inf:.4g} of these error bounds: it is not "
                 "invariant under them (recompute the region with the same error bounds)"
             )
+        self.ball_invariant = True
         if self.tube_limit >= r.radius:
             return (
                 f"the tube's limit {self.tube_limit:.4g} is not below the region's radius {r.radius:.4g}: no "

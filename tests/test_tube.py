@@ -258,14 +258,27 @@ def test_no_region_rejects_every_state_outside_the_ball_with_the_reason():
     assert bool((cert.margin == -math.inf).all())  # no ball at all: -inf, never NaN
     with pytest.raises(CertifiedSetError, match="certified fraction of X is about 0"):
         cs.sample(10, torch.Generator().manual_seed(0))
-    # a ball smaller than the tube's limit: only states already in it are certified
+    # a ball below r_inf of the set's error bounds is not invariant under them: nothing is certified
     good = certified_region(ctrl, None, [0.0, 0.01, 0.01], table, v_hat=V_HAT)
     tiny = dataclasses.replace(good, radius=1e-5)
     cs = CertifiedSet(ctrl, error_bounds=[0.0, 0.01, 0.01], lipschitz=table, v_hat=V_HAT, region=tiny)
-    assert "tube's limit" in cs.why_none
+    assert "not invariant" in cs.why_none and not cs.ball_invariant
     x_star = torch.tensor([good.x_star], dtype=F64)
     c = cs.certify(torch.cat([x_star, torch.full((2, 3), 0.5, dtype=F64)]))
-    assert c.reason == ["certified", "terminal", "terminal"] and float(c.terminal_time[0]) == 0.0
+    assert c.reason == ["terminal"] * 3
+    # an invariant ball smaller than the tube's limit (possible with an input deviation): only the ball's states
+    cs = CertifiedSet(
+        ctrl,
+        error_bounds=[0.0, 1e-9, 1e-9],
+        lipschitz=table,
+        v_hat=V_HAT,
+        region=dataclasses.replace(good, radius=1e-6),
+    )
+    assert (
+        cs.ball_invariant and cs.why_none is None
+    )  # r_inf (1e-9 scale) <= 1e-6 and the tube's limit below it
+    c = cs.certify(torch.cat([x_star, torch.full((1, 3), 0.5, dtype=F64)]))
+    assert c.reason[0] == "certified" and float(c.terminal_time[0]) == 0.0
 
 
 def test_bad_input_names_what_is_wrong():

@@ -111,7 +111,8 @@ class SystemConfig(_Strict):
 
 
 class DesignConfig(_Strict):
-    """``data.design``: options of the designed sources (SPEC §14; :class:`isps_torch.design.DesignSettings`).
+    """``data.design``: options of the designed sources (``docs/theory.md#data-design``;
+    :class:`isps_torch.design.DesignSettings`).
 
     ``pilot`` and ``batches`` apply to ``greedy_variance`` with fitted hyperparameters (the refits use the
     ``gp`` section's ``restarts``, ``max_iter`` and ``learn_noise``); the rest tune the greedy maximization.
@@ -128,9 +129,7 @@ class DesignConfig(_Strict):
 
 
 class DataConfig(_Strict):
-    """``data``: where the training data comes from (the source, its size, noise and design)."""
-
-    #: where the training data come from (SPEC §4, §14; see the Theory page, data design)
+    #: where the training data come from (``docs/theory.md#data-design``)
     source: Literal["uniform", "trajectory", "file", "sobol", "grid", "greedy_variance"] = "uniform"
     samples: Int | None = Field(None, ge=1)  # default 200; for a file: every row
     #: ``rho_f``: the std of the measurement noise ``w`` (and the GP's fixed noise unless gp.learn_noise)
@@ -331,7 +330,8 @@ class SimConfig(_Strict):
 
 
 class RegionConfig(_Strict):
-    """``region``: the certified invariant region (SPEC §13; :func:`isps_torch.certified_region`).
+    """``region``: the certified invariant region (``docs/theory.md#the-certified-invariant-region``;
+    :func:`isps_torch.certified_region`).
 
     ``input_deviation`` is the ``Delta`` the region must allow beside a time variation of ``sim.v_hat``
     (default: 0.1 when ``sim.families`` has ``region_input``, whose ``||Delta||`` it caps, else 0).

@@ -22,6 +22,7 @@ from ..systems import check_input_gain
 from .config import ExperimentConfig, absolute_input_paths, config_to_dict
 from .report import report
 from .run_folder import RunFolder
+from .shards import integrate_sharded
 from .stages import (
     STREAMS,
     StageContext,
@@ -106,12 +107,12 @@ def run_experiment(
     with run:
         run.write_yaml("config.yaml", config_to_dict(cfg))
         with stage_context(cfg, system, run, progress=progress, log=log) as ctx:
-            data = collect(ctx)  # paper Assumption 3.3 -> dataset.npz
-            models = fit_models(ctx, data)  # §5 -> model/gp_f<i>.pt
-            bounds = bound_errors(ctx, models)  # §6: rho_bar, Monte Carlo, optional bounds
-            control = synthesize_controller(ctx, models)  # §7: gains, Lipschitz table, conditions
-            certified = certify(ctx, bounds, control)  # §8: k, c~, both bounds (§13: the region)
-            simulation = simulate(ctx, control, certified)  # §9: draw, integrate, falsify -> closeness.npz
+            data = collect(ctx)  # ``docs/concepts.md#data`` -> dataset.npz
+            models = fit_models(ctx, data)  # -> model/gp_f<i>.pt
+            bounds = bound_errors(ctx, models)  # rho_bar, Monte Carlo, optional bounds
+            control = synthesize_controller(ctx, models)  # gains, Lipschitz table, conditions
+            certified = certify(ctx, bounds, control)  # k, c~, both bounds, the region
+            simulation = simulate(ctx, control, certified)  # draw, integrate, falsify -> closeness.npz
             stages = StageResults(data, models, bounds, control, certified, simulation)
             metrics = report(ctx, stages, config_path=config_path)  # figures, TensorBoard
         run.finalize(metrics, inputs=input_files(cfg))  # metrics.json, last, with the records' SHA-256
@@ -135,6 +136,7 @@ def stage_context(
             log=log,
             progress=progress,
             tb=tb,
+            integrate_sharded=integrate_sharded,
         )
     finally:
         if tb is not None:
