@@ -20,10 +20,32 @@ from .bounds import (
     monte_carlo_probability,
     rkhs_eta,
 )
-from .certificate import Certificate, compute_certificate
+from .certify import (
+    Certificate,
+    CertifiedRegion,
+    CertifiedSet,
+    CertifiedSetError,
+    RegionError,
+    StateCertificate,
+    TubeSettings,
+    certified_region,
+    certified_set,
+    certify_states,
+    compute_certificate,
+    phi_inverse,
+)
 from .control import BacksteppingController, auto_gains, check_gain_conditions, estimate_psi_lipschitz
-from .data import DriftDataset, SubsystemData, build_dataset, collect_data
-from .design import Design, DesignSettings, greedy_variance_design, grid_design, sobol_design
+from .data import (
+    Design,
+    DesignSettings,
+    DriftDataset,
+    SubsystemData,
+    build_dataset,
+    collect_data,
+    greedy_variance_design,
+    grid_design,
+    sobol_design,
+)
 from .experiment.config import ConfigError, ExperimentConfig, load_config
 from .experiment.reuse import LoadedRun, load_run, simulate_run
 from .experiment.run_folder import RunFolder, inspect_run
@@ -38,18 +60,9 @@ from .gp.multitask import (
     fit_multitask_gp,
     load_drift_gp,
 )
-from .region import CertifiedRegion, RegionError, certified_region, phi_inverse
 from .sim import RK4, RK4Solution, TimeGridError, odeint_rk4, sample_pairs, simulate_pairs
 from .sim.status import TrajectoryStatus
 from .systems import StrictFeedbackSystem, build_from_factory, maglev_system, manipulator_system
-from .tube import (
-    CertifiedSet,
-    CertifiedSetError,
-    StateCertificate,
-    TubeSettings,
-    certified_set,
-    certify_states,
-)
 from .viz import TensorBoardLogger
 
 __all__ = [
@@ -62,7 +75,7 @@ __all__ = [
     "build_dataset",
     "DriftDataset",
     "SubsystemData",
-    # data design (SPEC §14)
+    # data design (docs/theory.md, "Data design")
     "greedy_variance_design",
     "grid_design",
     "sobol_design",
@@ -95,7 +108,7 @@ __all__ = [
     "auto_gains",
     "Certificate",
     "compute_certificate",
-    # certified invariant region (SPEC §13)
+    # certified invariant region (docs/theory.md)
     "CertifiedRegion",
     "RegionError",
     "certified_region",

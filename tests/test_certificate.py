@@ -10,7 +10,7 @@ import torch
 from problems import linear_chain
 
 from isps_torch import odeint_rk4
-from isps_torch.certificate import Certificate, compute_certificate, decay_rates, practical_constant
+from isps_torch.certify.certificate import Certificate, compute_certificate, decay_rates, practical_constant
 from isps_torch.control import BacksteppingController, auto_gains
 
 DT = torch.float64

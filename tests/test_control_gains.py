@@ -9,7 +9,7 @@ import torch
 from problems import linear_chain
 
 from isps_torch import StrictFeedbackSystem, maglev_system, manipulator_system
-from isps_torch.certificate import compute_certificate
+from isps_torch.certify.certificate import compute_certificate
 from isps_torch.control import (
     BacksteppingController,
     auto_gains,

@@ -13,7 +13,7 @@ from torch import Tensor
 from isps_torch import maglev_system, manipulator_system
 from isps_torch.bounds.rho_bar import max_posterior_std
 from isps_torch.data import DataError, collect_data
-from isps_torch.design import (
+from isps_torch.data.design import (
     Design,
     DesignError,
     DesignSettings,

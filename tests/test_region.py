@@ -21,7 +21,7 @@ import torch
 from problems import linear_chain, linear_chain_psi_matrices, nonlinear_chain, zeta_matrix
 
 import isps_torch as ip
-from isps_torch.region import (
+from isps_torch.certify.region import (
     CertifiedRegion,
     RegionError,
     certified_region,
@@ -422,7 +422,7 @@ def test_estimate_without_a_grid_and_h_1(gen):
 def test_underestimated_lipschitz_phi_is_not_passed_off_as_a_bound(monkeypatch):
     """A true lower bound on r_X never exceeds the distance of a boundary point found; with L_phi grossly
     underestimated the grid 'bound' would, and the region must then not be certified on it."""
-    import isps_torch.region as region_mod
+    import isps_torch.certify.region as region_mod
 
     gains = [2.0, 2.5]
     _, _, ctrl, _, table = _linear_setup(2, 1, gains)
@@ -432,3 +432,21 @@ def test_underestimated_lipschitz_phi_is_not_passed_off_as_a_bound(monkeypatch):
     reg = certified_region(ctrl, gains, [None, 0.01], table, v_hat=[1.0], grid_cells=2)
     _no_nan(reg)
     assert not reg.certified and "underestimated" in reg.why_none
+
+
+def test_region_settings_are_validated_once_and_equal_the_keyword_arguments():
+    """``settings=`` and the keyword arguments give the same region; a bad value or name is refused."""
+    from isps_torch.certify.region import RegionSettings
+
+    gains = [2.0, 2.5]
+    _, _, ctrl, _, table = _linear_setup(2, 1, gains)
+    kw = dict(face_points=256, volume_samples=500, seed=3)
+    by_kw = certified_region(ctrl, gains, [None, 0.01], table, v_hat=[1.0], **kw)
+    by_settings = certified_region(ctrl, gains, [None, 0.01], table, v_hat=[1.0], settings=RegionSettings(**kw))
+    assert by_kw.to_dict() == by_settings.to_dict()
+    assert RegionSettings.of(RegionSettings(seed=3), volume_samples=7) == RegionSettings(seed=3, volume_samples=7)
+    for bad in ({"radius_fraction": 1.0}, {"face_points": 0}, {"volume_confidence": 1.5}, {"seed": 0.5}):
+        with pytest.raises(ValueError, match=next(iter(bad))):
+            RegionSettings(**bad)
+    with pytest.raises(TypeError, match="unknown region settings"):
+        certified_region(ctrl, gains, [None, 0.01], table, v_hat=[1.0], face_point=3)

@@ -1,4 +1,4 @@
-"""The certified set by tubes (isps_torch.tube; issue 23): closed forms first.
+"""The certified set by tubes (isps_torch.certify.tube; issue 23): closed forms first.
 
 * The tube radii: the norm tube in closed form, the block tube against the comparison ODE solved by ``expm``,
   and both bounds against a closed loop with an injected disturbance ``||w_i|| <= W_i`` (never exceeded; a larger
@@ -24,10 +24,10 @@ import torch
 from problems import linear_chain, linear_chain_psi_matrices
 
 import isps_torch as ip
-from isps_torch.region import certified_region, zeta_equilibrium
+from isps_torch.certify.region import certified_region, zeta_equilibrium
+from isps_torch.certify.tube import REASONS, CertifiedSet, CertifiedSetError, TubeSettings, certify_states
 from isps_torch.sim import simulate_pairs
 from isps_torch.sim.pairs import CERTIFIED_FAMILIES, SAMPLED_FAMILIES, sample_pairs
-from isps_torch.tube import REASONS, CertifiedSet, CertifiedSetError, TubeSettings, certify_states
 
 F64 = torch.float64
 GAINS = [2.0, 3.0, 4.0]

@@ -15,12 +15,12 @@ import pytest
 import torch
 from test_experiment_e2e import SMALL
 
+from isps_torch.certify.tube import CertifiedSet
 from isps_torch.experiment import reuse
 from isps_torch.experiment.config import load_config
 from isps_torch.experiment.report import CERTIFIED_SET_KEYS
 from isps_torch.experiment.runner import run_experiment
 from isps_torch.experiment.stages import tube as tube_stage
-from isps_torch.tube import CertifiedSet
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 FAMILIES = "sim.families=[uniform,certified,certified_near,certified_input]"

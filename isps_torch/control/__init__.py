@@ -1,4 +1,5 @@
-"""The backstepping controller of Theorem 4.1, its Lipschitz constants and its gain conditions (SPEC §7–8).
+"""The backstepping controller of Theorem 4.1, its Lipschitz constants and its gain conditions (paper Section 4;
+``docs/theory.md``, "Theorem 4.1 in our notation").
 
 * :class:`BacksteppingController` — ``psi_i``, ``zeta = phi(x)`` and ``u`` for any ``h, n``.
 * :func:`estimate_psi_lipschitz` — ``L_{psi_j xi_k} >= sup_X ||d psi_j / d xi_k||_2`` (:class:`PsiLipschitz`).
@@ -7,7 +8,16 @@
 """
 
 from .backstepping import BacksteppingController
-from .gains import AutoGains, GainCheck, GainCondition, auto_gains, check_gain_conditions, stage_threshold
+from .gains import (
+    AutoGains,
+    GainCheck,
+    GainCondition,
+    LipschitzLike,
+    auto_gains,
+    check_gain_conditions,
+    lipschitz_table,
+    stage_threshold,
+)
 from .lipschitz import PsiLipschitz, estimate_psi_lipschitz, psi_jacobians
 
 __all__ = [
@@ -19,6 +29,8 @@ __all__ = [
     "GainCheck",
     "check_gain_conditions",
     "stage_threshold",
+    "LipschitzLike",
+    "lipschitz_table",
     "AutoGains",
     "auto_gains",
 ]

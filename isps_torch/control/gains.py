@@ -1,4 +1,5 @@
-"""The gain conditions of Theorem 4.1 (SPEC §8) and an automatic choice of gains that meets them.
+"""The gain conditions of Theorem 4.1 (docs/theory.md, "Theorem 4.1 in our notation") and an automatic
+choice of gains that meets them.
 
 .. math::
     \\lambda_1 > 1,\\qquad
@@ -22,7 +23,15 @@ from .lipschitz import PsiLipschitz, estimate_psi_lipschitz
 LipschitzLike = PsiLipschitz | Sequence[Sequence[float]]
 
 
-def _lipschitz_table(lipschitz: LipschitzLike, h: int) -> tuple[tuple[float, ...], ...]:
+def lipschitz_table(lipschitz: LipschitzLike, h: int) -> tuple[tuple[float, ...], ...]:
+    """The Lipschitz constants ``L_{psi_j xi_k}`` (``j = 1..h-1``, ``k = 1..j``) as a checked triangular table.
+
+    ``lipschitz`` is a :class:`~isps_torch.control.PsiLipschitz` or its rows; row ``j`` must hold ``j``
+    non-negative values (``+inf`` allowed). The certificate, the region and the tubes read the constants here.
+
+    Raises:
+        ValueError: a wrong number of rows or of values in a row, or a negative or NaN value.
+    """
     table = (
         lipschitz.L
         if isinstance(lipschitz, PsiLipschitz)
@@ -135,7 +144,7 @@ def check_gain_conditions(gains: Sequence[float], lipschitz: LipschitzLike) -> G
     h = len(gains)
     if h < 1:
         raise ValueError("gains must hold at least lambda_1")
-    table = _lipschitz_table(lipschitz, h)
+    table = lipschitz_table(lipschitz, h)
     conds = []
     for i, g in enumerate(gains, start=1):
         thr = stage_threshold(i, h, table)
@@ -173,6 +182,30 @@ class AutoGains:
             "relative": self.relative,
             "given": list(self.given),
         }
+
+
+def _given_gains(
+    h: int, first: float | Sequence[float] | None, fixed: Sequence[float | None] | None
+) -> list[float | None]:
+    """The ``h`` gains of :func:`auto_gains` kept as given (``None``: to choose), from ``first`` or ``fixed``."""
+    if first is not None and fixed is not None:
+        raise ValueError("give either first (leading gains) or fixed (h entries, None = choose), not both")
+    if first is not None:
+        lead = [float(first)] if isinstance(first, (int, float)) else [float(g) for g in first]
+        if len(lead) > h:
+            raise ValueError(f"first holds {len(lead)} gains but the system has h = {h} stages")
+        given: list[float | None] = lead + [None] * (h - len(lead))
+    elif fixed is not None:
+        given = [None if g is None else float(g) for g in fixed]
+        if len(given) != h:
+            raise ValueError(
+                f"fixed must hold h = {h} entries (a gain, or None to choose it), got {len(given)}"
+            )
+    else:
+        given = [None] * h
+    if any(g is not None and not (math.isfinite(g) and g > 0) for g in given):
+        raise ValueError(f"given gains must be positive and finite, got {given}")
+    return given
 
 
 def auto_gains(
@@ -222,23 +255,7 @@ def auto_gains(
     if not (math.isfinite(margin) and margin > 0):
         raise ValueError(f"margin must be positive and finite, got {margin}")
     h = system.h
-    if first is not None and fixed is not None:
-        raise ValueError("give either first (leading gains) or fixed (h entries, None = choose), not both")
-    if first is not None:
-        lead = [float(first)] if isinstance(first, (int, float)) else [float(g) for g in first]
-        if len(lead) > h:
-            raise ValueError(f"first holds {len(lead)} gains but the system has h = {h} stages")
-        given: list[float | None] = lead + [None] * (h - len(lead))
-    elif fixed is not None:
-        given = [None if g is None else float(g) for g in fixed]
-        if len(given) != h:
-            raise ValueError(
-                f"fixed must hold h = {h} entries (a gain, or None to choose it), got {len(given)}"
-            )
-    else:
-        given = [None] * h
-    if any(g is not None and not (math.isfinite(g) and g > 0) for g in given):
-        raise ValueError(f"given gains must be positive and finite, got {given}")
+    given = _given_gains(h, first, fixed)
     gains: list[float] = []
     rows: list[PsiLipschitz] = []
     table: list[tuple[float, ...]] = []
@@ -270,20 +287,11 @@ def auto_gains(
             table.append(est.L[0])
     if rows:
         lipschitz = PsiLipschitz.from_rows(rows)
-    else:
+    else:  # h = 1: no psi, an empty table
         lipschitz = PsiLipschitz(
-            L=(),
-            raw=(),
-            sampled=(),
-            argmax=(),
-            margin=float(lipschitz_margin),
-            h=h,
-            n=system.n,
-            samples=0,
-            ascent_steps=int(ascent_steps),
-            ascent_starts=int(ascent_starts),
-            seed=int(seed),
-        )
+            L=(), raw=(), sampled=(), argmax=(), margin=float(lipschitz_margin), h=h, n=system.n, samples=0,
+            ascent_steps=int(ascent_steps), ascent_starts=int(ascent_starts), seed=int(seed),
+        )  # fmt: skip
     check = check_gain_conditions(gains, lipschitz)
     return AutoGains(
         gains=tuple(gains),

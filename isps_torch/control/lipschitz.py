@@ -1,11 +1,13 @@
-"""Bounds ``L_{psi_j xi_k} >= sup_X ||d psi_j / d xi_k||_2`` on the virtual controls' Jacobians (SPEC §8).
+"""Bounds ``L_{psi_j xi_k} >= sup_X ||d psi_j / d xi_k||_2`` on the virtual controls' Jacobians
+(docs/theory.md, "Theorem 4.1 in our notation").
 
 Theorem 4.1 needs, for ``j = 1..h-1`` and ``k = 1..j``,
 
 .. math::
     L_{\\psi_j\\xi_k} \\ge \\sup_{x \\in X} \\big\\| \\partial\\psi_j / \\partial\\xi_k (x) \\big\\|_2
 
-(the spectral norm of an ``n x n`` block, SPEC §2). The supremum is estimated, not proved: a dense sample of
+(the spectral norm of an ``n x n`` block, docs/theory.md, "The setting"). The supremum is estimated, not
+proved: a dense sample of
 ``X`` (a scrambled Sobol sequence plus the corners of the box), then projected gradient ascent on the spectral
 norm from the best sampled points of each block, and finally a stated relative margin,
 ``L = (1 + margin) * max found``. The Jacobians are exact (autograd through the controller's recursion),
@@ -205,6 +207,43 @@ def _design_points(lo: Tensor, hi: Tensor, samples: int, seed: int, max_corners:
     return lo.cpu() + (hi - lo).cpu() * u
 
 
+def _sampled_norms(
+    controller: BacksteppingController, points: Tensor, rows: list[int], chunk_size: int
+) -> tuple[dict[int, Tensor], Tensor]:
+    """Dense sampling: ``{j: (num, j)}`` the spectral norms of every block ``d psi_j / d xi_k`` at every point
+    (``+inf`` where not finite) and ``(num,)`` which points had a non-finite norm."""
+    n, num = controller.n, points.shape[0]
+    norms: dict[int, list[Tensor]] = {j: [] for j in rows}
+    for start in range(0, num, chunk_size):
+        jac = psi_jacobians(controller, points[start : start + chunk_size], rows)
+        for j in rows:
+            norms[j].append(_block_norms(jac[j], j, n))
+    nonfinite_mask = torch.zeros(num, dtype=torch.bool, device=points.device)
+    table: dict[int, Tensor] = {}
+    for j in rows:
+        t = torch.cat(norms[j], dim=0)  # (num, j)
+        bad = ~torch.isfinite(t)
+        nonfinite_mask |= bad.any(dim=-1)
+        table[j] = torch.where(bad, torch.full_like(t, math.inf), t)
+    return table, nonfinite_mask
+
+
+def _ascent_starts(
+    table: dict[int, Tensor], points: Tensor, rows: list[int], ascent_starts: int
+) -> tuple[list[Tensor], list[tuple[int, int]]]:
+    """The ``ascent_starts`` best points of each block with a finite maximum, and the block ``(j, k)`` of each."""
+    starts, owner = [], []
+    for j in rows:
+        for k in range(j):
+            col = table[j][:, k]
+            if not torch.isfinite(col.max()):
+                continue
+            top = torch.topk(col, min(ascent_starts, points.shape[0])).indices
+            starts.append(points[top])
+            owner.extend([(j, k)] * top.numel())
+    return starts, owner
+
+
 def estimate_psi_lipschitz(
     controller: BacksteppingController,
     *,
@@ -257,19 +296,7 @@ def estimate_psi_lipschitz(
     points = _design_points(lo, hi, samples, seed, max_corners).to(device)
     num = points.shape[0]
 
-    # --- dense sampling: spectral norms of every block at every point
-    norms: dict[int, list[Tensor]] = {j: [] for j in rows}
-    for start in range(0, num, chunk_size):
-        jac = psi_jacobians(controller, points[start : start + chunk_size], rows)
-        for j in rows:
-            norms[j].append(_block_norms(jac[j], j, n))
-    nonfinite_mask = torch.zeros(num, dtype=torch.bool, device=device)
-    table: dict[int, Tensor] = {}
-    for j in rows:
-        t = torch.cat(norms[j], dim=0)  # (num, j)
-        bad = ~torch.isfinite(t)
-        nonfinite_mask |= bad.any(dim=-1)
-        table[j] = torch.where(bad, torch.full_like(t, math.inf), t)
+    table, nonfinite_mask = _sampled_norms(controller, points, rows, chunk_size)
 
     best_val = {j: table[j].max(dim=0).values.clone() for j in rows}
     best_arg = {j: points[table[j].argmax(dim=0)].clone() for j in rows}
@@ -277,15 +304,7 @@ def estimate_psi_lipschitz(
 
     # --- projected gradient ascent from the best points of each block, all starts in one batch
     if ascent_steps > 0:
-        starts, owner = [], []
-        for j in rows:
-            for k in range(j):
-                col = table[j][:, k]
-                if not torch.isfinite(col.max()):
-                    continue
-                top = torch.topk(col, min(ascent_starts, num)).indices
-                starts.append(points[top])
-                owner.extend([(j, k)] * top.numel())
+        starts, owner = _ascent_starts(table, points, rows, ascent_starts)
         if starts:
             _ascend(controller, torch.cat(starts), owner, lo, hi, ascent_steps, best_val, best_arg)
 

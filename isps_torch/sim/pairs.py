@@ -1,4 +1,5 @@
-"""Trajectory pairs ``(x, x')`` with their inputs ``(v_hat, v_hat')`` for the δ-ISpS check (SPEC §9).
+"""Trajectory pairs ``(x, x')`` with their inputs ``(v_hat, v_hat')`` for the δ-ISpS check
+(docs/concepts.md, "Simulation").
 
 Three sampled families, and the config's explicit pairs:
 
@@ -13,8 +14,9 @@ Three sampled families, and the config's explicit pairs:
   random direction.
 * ``"config"``: the config's list of ``[x, x']`` (:func:`config_pairs`).
 
-Three more families sample the certified invariant region ``R = {x : ||phi(x) - zeta*|| <= r}`` of SPEC §13
-(:class:`~isps_torch.region.CertifiedRegion`, given as ``region=``): ``epsilon`` uniform in the ball of radius
+Three more families sample the certified invariant region ``R = {x : ||phi(x) - zeta*|| <= r}``
+(docs/theory.md, "The certified invariant region")
+(:class:`~isps_torch.certify.region.CertifiedRegion`, given as ``region=``): ``epsilon`` uniform in the ball of radius
 ``r`` (direction uniform, norm ``r U^{1/d}``), ``x = phi^{-1}(zeta* + epsilon)``:
 
 * ``"region"``: ``x`` and ``x'`` independent in ``R``; ``v_hat' = v_hat``.
@@ -27,9 +29,9 @@ Three more families sample the certified invariant region ``R = {x : ||phi(x) - 
 
 They are drawn after the families listed before them, from the same generator: adding a region family after
 the others never changes the others' draws. Asking for them without a certified region raises
-:class:`~isps_torch.region.RegionError` with the reason.
+:class:`~isps_torch.certify.region.RegionError` with the reason.
 
-Three more sample the tube-certified set (:class:`~isps_torch.tube.CertifiedSet`, given as
+Three more sample the tube-certified set (:class:`~isps_torch.certify.tube.CertifiedSet`, given as
 ``certified_set=``): states uniform in ``X`` kept when certified (rejection), so both states of every pair are
 certified, each with its own input:
 
@@ -70,7 +72,8 @@ PAIR_FAMILIES: tuple[str, ...] = (
 )
 #: The default sampled families (all of ``X``).
 SAMPLED_FAMILIES: tuple[str, ...] = ("uniform", "near", "input")
-#: The families sampled in the certified invariant region (SPEC §13); they need ``region=``.
+#: The families sampled in the certified invariant region (docs/theory.md, "The certified invariant region");
+#: they need ``region=``.
 REGION_FAMILIES: tuple[str, ...] = ("region", "region_near", "region_input")
 #: The families sampled in the tube-certified set; they need ``certified_set=`` (and ``certified_input_set=``).
 CERTIFIED_FAMILIES: tuple[str, ...] = ("certified", "certified_near", "certified_input")
@@ -267,6 +270,56 @@ def _near(system: StrictFeedbackSystem, x: Tensor, scale, generator) -> Tensor:
     return place_in_box(x, delta, lo, hi)
 
 
+def _check_families(families: Sequence[str]) -> tuple[str, ...]:
+    """``families`` as a tuple: at least one, known, none repeated."""
+    families = tuple(families)
+    if not families:
+        raise ValueError(f"families must name at least one of {SAMPLED_FAMILIES}")
+    known = SAMPLED_FAMILIES + REGION_FAMILIES + CERTIFIED_FAMILIES
+    bad = [f for f in families if f not in known]
+    if bad:
+        raise ValueError(f"unknown pair families {bad}; expected a subset of {known}")
+    if len(set(families)) != len(families):
+        raise ValueError(f"families must not repeat a name, got {families}")
+    return families
+
+
+def _as_generator(generator: torch.Generator | int | None) -> torch.Generator | None:
+    """A ``torch.Generator`` for an int seed; a generator or ``None`` as given."""
+    if isinstance(generator, int) and not isinstance(generator, bool):
+        return torch.Generator().manual_seed(generator)
+    if generator is not None and not isinstance(generator, torch.Generator):
+        raise TypeError(
+            f"generator must be a torch.Generator, an int seed or None, got {type(generator).__name__}"
+        )
+    return generator
+
+
+def _box_block(
+    system: StrictFeedbackSystem,
+    name: str,
+    m: int,
+    v: Tensor,
+    generator,
+    near_scale,
+    input_scale,
+    input_state,
+) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """``m`` pairs ``(x, x', v_hat, v_hat')`` of a family sampled in the box: uniform, near or input."""
+    x = system.sample_uniform(m, generator=generator)
+    vm = v.expand(m, -1).clone()
+    vpm = vm.clone()
+    if name == "uniform":
+        xp = system.sample_uniform(m, generator=generator)
+    elif name == "near":
+        xp = _near(system, x, near_scale, generator)
+    else:  # input
+        xp = _near(system, x, near_scale, generator) if input_state == "near" else x.clone()
+        r = _log_uniform(m, input_scale, generator, system.dtype)
+        vpm = vm + r.unsqueeze(-1) * _directions(m, system.n, generator, system.dtype)
+    return x, xp, vm, vpm
+
+
 def sample_pairs(
     system: StrictFeedbackSystem,
     *,
@@ -284,7 +337,7 @@ def sample_pairs(
     certified_input_set=None,
     certified_input_deviation: float | None = None,
 ) -> PairSet:
-    """Sample ``count`` pairs in ``X``, split as evenly as possible across ``families`` (SPEC §9).
+    """Sample ``count`` pairs in ``X``, split as evenly as possible across ``families``.
 
     The pairs come in blocks, one per family in the order given (earlier families get the extra pair when
     ``count`` does not divide evenly).
@@ -300,11 +353,11 @@ def sample_pairs(
         input_scale: ``(low, high)`` range of ``||Delta||`` for input pairs (absolute), log-uniform.
         input_state: ``"same"`` (``x' = x``) or ``"near"`` (``x'`` as a near pair) for input pairs.
         device: where the returned tensors live (sampling is done on the CPU, so draws do not depend on it).
-        region: a certified :class:`~isps_torch.region.CertifiedRegion` with its controller attached (needed by
+        region: a certified :class:`~isps_torch.certify.region.CertifiedRegion` with its controller attached (needed by
             the region families, which map points of the ``zeta``-ball by ``phi^{-1}``).
         region_input_deviation: the largest ``||Delta||`` of ``"region_input"`` pairs (default and cap: the
             region's ``input_deviation``).
-        certified_set: a :class:`~isps_torch.tube.CertifiedSet` (for ``v_hat``): the ``"certified"`` and
+        certified_set: a :class:`~isps_torch.certify.tube.CertifiedSet` (for ``v_hat``): the ``"certified"`` and
             ``"certified_near"`` families draw from it.
         certified_input_set: the certified set of ``"certified_input"`` pairs: computed for an input deviation
             at least ``certified_input_deviation``.
@@ -315,27 +368,13 @@ def sample_pairs(
         A :class:`PairSet` in float64 (the system's dtype).
     """
     count = _check_count(count)
-    families = tuple(families)
-    if not families:
-        raise ValueError(f"families must name at least one of {SAMPLED_FAMILIES}")
-    known = SAMPLED_FAMILIES + REGION_FAMILIES + CERTIFIED_FAMILIES
-    bad = [f for f in families if f not in known]
-    if bad:
-        raise ValueError(f"unknown pair families {bad}; expected a subset of {known}")
-    if len(set(families)) != len(families):
-        raise ValueError(f"families must not repeat a name, got {families}")
+    families = _check_families(families)
     near_scale = _check_scale(near_scale, "near_scale")
     input_scale = _check_scale(input_scale, "input_scale")
     if input_state not in ("same", "near"):
         raise ValueError(f"input_state must be 'same' or 'near', got {input_state!r}")
-    if isinstance(generator, int) and not isinstance(generator, bool):
-        generator = torch.Generator().manual_seed(generator)
-    elif generator is not None and not isinstance(generator, torch.Generator):
-        raise TypeError(
-            f"generator must be a torch.Generator, an int seed or None, got {type(generator).__name__}"
-        )
-    dtype = system.dtype
-    v = _as_vector(v_hat, system.n, "v_hat", dtype)
+    generator = _as_generator(generator)
+    v = _as_vector(v_hat, system.n, "v_hat", system.dtype)
     wanted = [f for f in families if f in REGION_FAMILIES]
     if wanted:
         _check_region(region, wanted, system, region_input_deviation)
@@ -345,63 +384,33 @@ def sample_pairs(
             tubes, system, certified_set, certified_input_set, certified_input_deviation
         )
 
-    xs, xps, vs, vps, codes = [], [], [], [], []
+    blocks = []
     for name, m in zip(families, split_evenly(count, len(families)), strict=True):
         if m == 0:
             continue
         if name in CERTIFIED_FAMILIES:
             cset = certified_input_set if name == "certified_input" else certified_set
-            x, xp, vm, vpm = _certified_block(
+            block = _certified_block(
                 cset, name, m, v, generator, system, near_scale, input_scale, input_state,
                 certified_input_deviation,
             )  # fmt: skip
-            xs.append(x)
-            xps.append(xp)
-            vs.append(vm)
-            vps.append(vpm)
-            codes.append(torch.full((m,), PAIR_FAMILIES.index(name), dtype=torch.int64))
-            continue
-        if name in REGION_FAMILIES:
-            x, xp, vm, vpm = _region_block(
+        elif name in REGION_FAMILIES:
+            block = _region_block(
                 region, name, m, v, generator, near_scale, input_scale, input_state, region_input_deviation
             )
-            xs.append(x)
-            xps.append(xp)
-            vs.append(vm)
-            vps.append(vpm)
-            codes.append(torch.full((m,), PAIR_FAMILIES.index(name), dtype=torch.int64))
-            continue
-        x = system.sample_uniform(m, generator=generator)
-        vm = v.expand(m, -1).clone()
-        vpm = vm.clone()
-        if name == "uniform":
-            xp = system.sample_uniform(m, generator=generator)
-        elif name == "near":
-            xp = _near(system, x, near_scale, generator)
-        else:  # input
-            xp = _near(system, x, near_scale, generator) if input_state == "near" else x.clone()
-            r = _log_uniform(m, input_scale, generator, dtype)
-            vpm = vm + r.unsqueeze(-1) * _directions(m, system.n, generator, dtype)
-        xs.append(x)
-        xps.append(xp)
-        vs.append(vm)
-        vps.append(vpm)
-        codes.append(torch.full((m,), PAIR_FAMILIES.index(name), dtype=torch.int64))
-    return PairSet(
-        x=torch.cat(xs),
-        x_prime=torch.cat(xps),
-        v_hat=torch.cat(vs),
-        v_hat_prime=torch.cat(vps),
-        family=torch.cat(codes),
-    ).to(device)
+        else:
+            block = _box_block(system, name, m, v, generator, near_scale, input_scale, input_state)
+        blocks.append((*block, torch.full((m,), PAIR_FAMILIES.index(name), dtype=torch.int64)))
+    x, xp, vs, vps, codes = (torch.cat(parts) for parts in zip(*blocks, strict=True))
+    return PairSet(x=x, x_prime=xp, v_hat=vs, v_hat_prime=vps, family=codes).to(device)
 
 
 def _check_region(region, wanted, system: StrictFeedbackSystem, deviation: float | None) -> None:
-    from ..region import CertifiedRegion, RegionError
+    from ..certify.region import CertifiedRegion, RegionError
 
     if region is None:
         raise RegionError(
-            f"pair families {wanted} sample the certified invariant region (SPEC §13): pass region= "
+            f"pair families {wanted} sample the certified invariant region: pass region= "
             "(isps_torch.certified_region)"
         )
     if not isinstance(region, CertifiedRegion):
@@ -429,7 +438,7 @@ def _check_region(region, wanted, system: StrictFeedbackSystem, deviation: float
 def _check_certified(tubes, system, cset, cset_input, deviation: float | None) -> float | None:
     """Check the certified sets the ``tubes`` families need; returns the cap on ``||Delta||`` of
     ``certified_input`` pairs."""
-    from ..tube import CertifiedSet
+    from ..certify.tube import CertifiedSet
 
     need = {"certified_set": cset} if set(tubes) & {"certified", "certified_near"} else {}
     if "certified_input" in tubes:
@@ -479,7 +488,7 @@ def _certified_block(cset, name, m, v, generator, system, near_scale, input_scal
 def _certified_near(cset, m: int, generator, system, near_scale, rounds: int = 64) -> tuple[Tensor, Tensor]:
     """``m`` near pairs with both states certified: ``x`` from the set, ``x' = x + delta`` as for ``"near"``,
     the pairs whose ``x'`` is not certified drawn again (both states), at most ``rounds`` times."""
-    from ..tube import CertifiedSetError
+    from ..certify.tube import CertifiedSetError
 
     xs, xps, got = [], [], 0
     for _ in range(rounds):
@@ -515,8 +524,8 @@ def _in_ball(eps: Tensor, delta: Tensor, radius: float) -> Tensor:
 
 
 def _region_block(region, name, m, v, generator, near_scale, input_scale, input_state, deviation):
-    """One block of ``m`` region pairs (SPEC §13): ``x = phi^{-1}(zeta* + epsilon)``, ``epsilon`` in the ball."""
-    from ..region import ball_points, phi_inverse
+    """One block of ``m`` region pairs: ``x = phi^{-1}(zeta* + epsilon)``, ``epsilon`` in the ball."""
+    from ..certify.region import ball_points, phi_inverse
 
     d, r = region.d, float(region.radius)
     dtype = v.dtype
@@ -607,7 +616,7 @@ def config_pairs(
 
 
 def concat_pairs(pair_sets: Sequence[PairSet]) -> PairSet:
-    """Concatenate pair sets in order (e.g. the config's pairs first, then the sampled ones, SPEC §11).
+    """Concatenate pair sets in order (e.g. the config's pairs first, then the sampled ones).
 
     Family codes are re-mapped onto the union of the sets' ``family_names`` (in order of appearance).
     """

@@ -1,4 +1,4 @@
-"""Sweep figures: a run's headline metrics against one numeric axis, seeds as spread (SPEC §15; issue 13)."""
+"""Sweep figures: a run's headline metrics against one numeric axis, seeds as spread (docs/how-to.md, "Sweeps")."""
 
 from __future__ import annotations
 
@@ -26,6 +26,36 @@ def _num(v: Any) -> float | None:
         return None
     v = float(v)
     return v if math.isfinite(v) else None
+
+
+def _plot_panel(
+    ax, col: str, key: str, values, metrics, groups: dict[tuple, list[int]], group_keys
+) -> list[float]:
+    """One metric ``col`` against ``key``: per group a median line, a min–max band and every run as a dot.
+    Returns every value drawn."""
+    import numpy as np
+
+    ys_all: list[float] = []
+    for g, idx in groups.items():
+        label = ", ".join(f"{k}={s}" for k, s in zip(group_keys, g, strict=True)) or None
+        by_x: dict[float, list[float]] = {}
+        for i in idx:
+            y = _num(metrics[i].get(col))
+            if y is not None:
+                by_x.setdefault(float(values[i][key]), []).append(y)
+        if not by_x:
+            continue
+        xs = sorted(by_x)
+        med = [float(np.median(by_x[x])) for x in xs]
+        (line,) = ax.plot(xs, med, marker="o", ms=3, label=label)
+        if any(len(by_x[x]) > 1 for x in xs):
+            ax.fill_between(
+                xs, [min(by_x[x]) for x in xs], [max(by_x[x]) for x in xs], alpha=0.2, color=line.get_color()
+            )
+        for x in xs:
+            ax.scatter([x] * len(by_x[x]), by_x[x], s=8, color=line.get_color(), alpha=0.6)
+            ys_all += by_x[x]
+    return ys_all
 
 
 def plot_sweep_axis(
@@ -59,7 +89,6 @@ def plot_sweep_axis(
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    import numpy as np
 
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -77,30 +106,7 @@ def plot_sweep_axis(
     xs_all = [float(v[key]) for v in values]
     logx = min(xs_all) > 0 and max(xs_all) / min(xs_all) > 100
     for ax, (col, title) in zip(axs.flat, panels, strict=False):
-        ys_all = []
-        for g, idx in groups.items():
-            label = ", ".join(f"{k}={s}" for k, s in zip(group_keys, g, strict=True)) or None
-            by_x: dict[float, list[float]] = {}
-            for i in idx:
-                y = _num(metrics[i].get(col))
-                if y is not None:
-                    by_x.setdefault(float(values[i][key]), []).append(y)
-            if not by_x:
-                continue
-            xs = sorted(by_x)
-            med = [float(np.median(by_x[x])) for x in xs]
-            (line,) = ax.plot(xs, med, marker="o", ms=3, label=label)
-            if any(len(by_x[x]) > 1 for x in xs):
-                ax.fill_between(
-                    xs,
-                    [min(by_x[x]) for x in xs],
-                    [max(by_x[x]) for x in xs],
-                    alpha=0.2,
-                    color=line.get_color(),
-                )
-            for x in xs:
-                ax.scatter([x] * len(by_x[x]), by_x[x], s=8, color=line.get_color(), alpha=0.6)
-                ys_all += by_x[x]
+        ys_all = _plot_panel(ax, col, key, values, metrics, groups, group_keys)
         pos = [y for y in ys_all if y > 0]
         if pos and len(pos) == len(ys_all) and max(pos) / min(pos) > 10:
             ax.set_yscale("log")

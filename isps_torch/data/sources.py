@@ -1,4 +1,4 @@
-"""Training data for the unknown drifts (paper Assumption 3.3 and the text after it; SPEC §4).
+"""Training data for the unknown drifts (paper Assumption 3.3 and the text after it).
 
 Every source yields measured triples ``(x, dx/dt, u)``; :func:`build_dataset` subtracts the known terms
 ``b_i xi_{i+1}`` (and ``G u`` for the last subsystem) so that the targets are ``y_i = f_i(nu_i) + w``.
@@ -14,16 +14,17 @@ Sources:
   names them ``x1..xd, dx1..dxd, u1..un``, in any order). States must lie in ``X``; see
   :func:`load_measurements` for every check.
 
-Designed sources (SPEC §14, :mod:`isps_torch.design`), same measurement model as ``uniform``
+Designed sources (docs/theory.md, "Data design"; :mod:`isps_torch.data.design`), same measurement model as
+``uniform``
 (``y_i = f_i(nu_i) + w``, the known terms subtracted from the true vector field at ``u = 0``):
 
 * ``sobol`` — states from one scrambled, seeded Sobol set of ``X`` (shared by every subsystem, like ``uniform``;
   its projection on ``nu_i`` is a Sobol set of ``N_i``);
 * ``grid`` — for each unknown subsystem, the largest tensor grid of ``N_i`` with at most ``samples`` points,
-  faces included (:func:`~isps_torch.design.grid_design`; the actual ``N`` per subsystem is in
+  faces included (:func:`~isps_torch.data.design.grid_design`; the actual ``N`` per subsystem is in
   ``meta["design"]``);
 * ``greedy_variance`` — for each unknown subsystem, the greedy maximum-variance inputs of ``N_i``
-  (:func:`~isps_torch.design.greedy_variance_design`): directly with fixed hyperparameters; otherwise from a
+  (:func:`~isps_torch.data.design.greedy_variance_design`): directly with fixed hyperparameters; otherwise from a
   pilot Sobol set that is measured and fitted (:func:`~isps_torch.gp.fit_gp`), then in batches with a refit
   between batches.
 
@@ -34,122 +35,20 @@ subsystem.
 
 from __future__ import annotations
 
-import hashlib
-import re
 import time
 from collections.abc import Mapping
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 import torch
 from torch import Tensor
 
+from ..gp.model import GPHyperparameters
+from ..sim.rk4 import rk4_step
+from ..systems.base import StrictFeedbackSystem
+from .dataset import DataError, DriftDataset, SubsystemData, build_dataset
 from .design import DesignError, DesignSettings, greedy_variance_design, grid_design, sobol_design
-from .gp.model import GPHyperparameters
-from .sim.rk4 import rk4_step
-from .systems.base import StrictFeedbackSystem
-
-
-class DataError(ValueError):
-    """Malformed or unusable training data (wrong shape, NaN rows, unknown file type)."""
-
-
-@dataclass(frozen=True)
-class SubsystemData:
-    """Training data ``D_i = {(nu_i^(k), y_i^(k))}`` for one unknown subsystem ``i`` (1-based).
-
-    Attributes:
-        index: the subsystem ``i``.
-        inputs: ``(N, i*n)`` — ``nu_i``.
-        targets: ``(N, n)`` — ``y_i = f_i(nu_i) + w``.
-    """
-
-    index: int
-    inputs: Tensor
-    targets: Tensor
-
-    @property
-    def size(self) -> int:
-        return int(self.inputs.shape[0])
-
-    def sha256(self) -> str:
-        h = hashlib.sha256()
-        for t in (self.inputs, self.targets):
-            h.update(np.ascontiguousarray(t.detach().cpu().numpy()).tobytes())
-        return h.hexdigest()
-
-
-@dataclass(frozen=True)
-class DriftDataset:
-    """Per-subsystem datasets for every unknown ``f_i`` of a system.
-
-    Attributes:
-        subsystems: ``{i: SubsystemData}`` for each unknown ``i``.
-        source: ``"uniform" | "trajectory" | "file" | "sobol" | "grid" | "greedy_variance"``.
-        noise_std: the measurement noise ``rho_f`` that was added (0 for file data: already in the data).
-        states: ``(N, d)`` the measured states (for reference and storage).
-    """
-
-    subsystems: dict[int, SubsystemData]
-    source: str
-    noise_std: float
-    states: Tensor
-    meta: dict = field(default_factory=dict)
-
-    def __getitem__(self, i: int) -> SubsystemData:
-        return self.subsystems[i]
-
-    def arrays(self) -> dict[str, np.ndarray]:
-        """The arrays of ``dataset.npz`` (SPEC §11): ``inputs_<i>`` and ``targets_<i>``, 1-based."""
-        out: dict[str, np.ndarray] = {}
-        for i, sub in sorted(self.subsystems.items()):
-            out[f"inputs_{i}"] = sub.inputs.detach().cpu().numpy()
-            out[f"targets_{i}"] = sub.targets.detach().cpu().numpy()
-        return out
-
-
-def build_dataset(
-    system: StrictFeedbackSystem,
-    states: Tensor,
-    derivatives: Tensor,
-    inputs: Tensor | None = None,
-    *,
-    noise_std: float = 0.0,
-    generator: torch.Generator | None = None,
-    source: str = "custom",
-) -> DriftDataset:
-    """Subtract the known terms from measured derivatives and add noise ``N(0, noise_std^2)``.
-
-    ``y_i = dxi_i/dt - b_i xi_{i+1}`` (``i < h``) and ``y_h = dxi_h/dt - G(nu_h) u``, for each unknown ``i``.
-    """
-    d, n = system.d, system.n
-    states = torch.as_tensor(states, dtype=system.dtype)
-    derivatives = torch.as_tensor(derivatives, dtype=system.dtype)
-    if states.dim() != 2 or states.shape[1] != d:
-        raise DataError(f"states must have shape (N, d={d}), got {tuple(states.shape)}")
-    if derivatives.shape != states.shape:
-        raise DataError(f"derivatives must have shape {tuple(states.shape)}, got {tuple(derivatives.shape)}")
-    if inputs is None:
-        inputs = torch.zeros(states.shape[0], n, dtype=system.dtype)
-    inputs = torch.as_tensor(inputs, dtype=system.dtype)
-    if inputs.shape != (states.shape[0], n):
-        raise DataError(f"inputs must have shape (N={states.shape[0]}, n={n}), got {tuple(inputs.shape)}")
-    if not (noise_std >= 0 and np.isfinite(noise_std)):
-        raise DataError(f"noise_std must be finite and >= 0, got {noise_std}")
-    for label, t in (("states", states), ("derivatives", derivatives), ("inputs", inputs)):
-        bad = (~torch.isfinite(t)).any(dim=-1).nonzero().flatten()
-        if bad.numel():
-            raise DataError(f"{label} has non-finite values in row(s) {(bad[:10] + 1).tolist()} (1-based)")
-    y = derivatives - system.known_terms(states, inputs)
-    if noise_std > 0:
-        y = y + noise_std * torch.randn(y.shape, generator=generator, dtype=y.dtype)
-    subsystems = {
-        i: SubsystemData(i, system.nu(states, i).clone(), system.xi(y, i).clone())
-        for i in range(1, system.h + 1)
-        if system.unknown[i - 1]
-    }
-    return DriftDataset(subsystems=subsystems, source=source, noise_std=float(noise_std), states=states)
+from .files import load_measurements
 
 
 def uniform_dataset(
@@ -234,216 +133,6 @@ def trajectory_dataset(
     )
     ds.meta["tau"] = tau
     return ds
-
-
-#: The largest magnitude of a value in a data file: far beyond any measurement, and far below where the GP's
-#: float64 arithmetic overflows (squares, and quadratic forms ``y^T (K + sigma^2 I)^-1 y`` with ``sigma`` down to
-#: 1e-6, reach ``1.8e308`` from values near ``1e150``).
-MAX_DATA_MAGNITUDE = 1e100
-
-_HEADER_NAME = re.compile(r"^(dxi|dx|xi|x|u)_?(\d+)$", re.IGNORECASE)
-
-
-def _data_label(path: Path) -> str:
-    return f"data.path {str(path)!r}"
-
-
-def _row(k: int, lines: list[int] | None) -> str:
-    """Data row ``k`` (0-based index) as errors name it: 1-based, the header not counted, and its CSV line."""
-    return f"data row {k + 1}" + (f", line {lines[k]}" if lines is not None else "")
-
-
-def _state_name(j: int, n: int) -> str:
-    return f"xi_{j // n + 1}" + (f"[{j % n + 1}]" if n > 1 else "")
-
-
-def _column_names(d: int, n: int) -> list[str]:
-    return (
-        [f"x{k}" for k in range(1, d + 1)]
-        + [f"dx{k}" for k in range(1, d + 1)]
-        + [f"u{k}" for k in range(1, n + 1)]
-    )
-
-
-def _columns_by_header(label: str, lineno: int, names: list[str], width: int, d: int, n: int) -> list[int]:
-    """The column order (states, derivatives, inputs) that a CSV header gives, checked for length and names."""
-    if len(names) != width:
-        raise DataError(
-            f"{label}: line {lineno}: the header has {len(names)} names but the data rows have {width} columns"
-        )
-    expected = _column_names(d, n)
-    kinds = {"x": "x", "xi": "x", "dx": "dx", "dxi": "dx", "u": "u"}
-    position: dict[str, int] = {}
-    for col, raw in enumerate(names):
-        m = _HEADER_NAME.match(raw.strip())
-        name = f"{kinds[m.group(1).lower()]}{int(m.group(2))}" if m else None
-        if name not in expected:
-            raise DataError(
-                f"{label}: line {lineno}: header name {raw!r} is not a column name (the columns are x1..x{d} "
-                f"(states), dx1..dx{d} (derivatives) and optionally u1..u{n} (inputs), in any order)"
-            )
-        if name in position:
-            raise DataError(f"{label}: line {lineno}: header name {raw!r} appears twice")
-        position[name] = col
-    wanted = expected if width == 2 * d + n else expected[: 2 * d]
-    missing = [name for name in wanted if name not in position]
-    if missing:
-        raise DataError(f"{label}: line {lineno}: the header lacks {missing} (it has {names})")
-    return [position[name] for name in wanted]
-
-
-def _read_csv(path: Path, label: str, d: int, n: int) -> tuple[np.ndarray, list[int]]:
-    """The rows of a CSV file (header checked and applied) and the file line of each row."""
-    try:
-        text = path.read_text()
-    except (OSError, UnicodeDecodeError) as exc:
-        raise DataError(f"{label}: cannot read it as text: {exc}") from None
-    rows: list[list[float]] = []
-    lines: list[int] = []
-    header: tuple[int, list[str]] | None = None
-    for lineno, line in enumerate(text.splitlines(), start=1):
-        if not line.strip():
-            continue
-        cells = [c.strip() for c in line.split(",")]
-        try:
-            values = [float(c) for c in cells]
-        except ValueError:
-            if header is None and not rows:
-                header = (lineno, cells)  # one header row, before the data
-                continue
-            raise DataError(
-                f"{label}: {_row(len(rows), [*lines, lineno])}: not a number in {line!r}"
-            ) from None
-        where = _row(len(rows), [*lines, lineno])
-        if len(values) not in (2 * d, 2 * d + n):
-            raise DataError(
-                f"{label}: {where}: expected {2 * d} columns (states, derivatives) or {2 * d + n} (with inputs) "
-                f"for d={d}, n={n}; got {len(values)}"
-            )
-        if rows and len(values) != len(rows[0]):
-            raise DataError(f"{label}: {where}: {len(values)} columns, earlier rows had {len(rows[0])}")
-        rows.append(values)
-        lines.append(lineno)
-    if not rows:
-        raise DataError(f"{label} holds no data rows")
-    table = np.asarray(rows, dtype=np.float64)
-    if header is not None:
-        table = table[:, _columns_by_header(label, header[0], header[1], table.shape[1], d, n)]
-    if table.shape[1] == 2 * d:
-        table = np.concatenate([table, np.zeros((table.shape[0], n))], axis=1)
-    return table, lines
-
-
-def _read_npz(path: Path, label: str, d: int, n: int) -> np.ndarray:
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            arrays = {k: z[k] for k in z.files}
-    except Exception as exc:  # noqa: BLE001 - any unreadable file is a DataError naming it
-        raise DataError(f"cannot read {label} as .npz: {exc}") from exc
-    for key in ("states", "derivatives"):
-        if key not in arrays:
-            raise DataError(f"{label} lacks the array {key!r} (has {sorted(arrays)})")
-    states, derivs = arrays["states"], arrays["derivatives"]
-    inputs = arrays.get("inputs")
-    if states.ndim != 2 or states.shape[1] != d:
-        raise DataError(f"{label}: states must have shape (N, {d}), got {states.shape}")
-    if derivs.shape != states.shape:
-        raise DataError(f"{label}: derivatives must have shape {states.shape}, got {derivs.shape}")
-    if inputs is None:
-        inputs = np.zeros((states.shape[0], n))
-    elif inputs.shape != (states.shape[0], n):
-        raise DataError(f"{label}: inputs must have shape ({states.shape[0]}, {n}), got {inputs.shape}")
-    try:
-        return np.concatenate([states, derivs, inputs], axis=1).astype(np.float64)
-    except (TypeError, ValueError) as exc:
-        raise DataError(f"{label}: the arrays are not numbers: {exc}") from None
-
-
-def _check_table(
-    label: str, system: StrictFeedbackSystem, table: np.ndarray, lines: list[int] | None
-) -> None:
-    """Finite values, magnitudes the GP's float64 arithmetic can square, states in ``X``, finite targets.
-
-    Rows are named the same way by every check (:func:`_row`): 1-based data rows, the header not counted.
-    """
-    d, n = system.d, system.n
-    bad = np.nonzero(~np.isfinite(table).all(axis=1))[0]
-    if bad.size:
-        at = f"; line(s) {[lines[k] for k in bad[:10]]}" if lines is not None else ""
-        raise DataError(f"{label}: non-finite values in data row(s) {(bad[:10] + 1).tolist()} (1-based{at})")
-    names = _column_names(d, n)
-    groups = ["states"] * d + ["derivatives"] * d + ["inputs"] * n
-    big = np.abs(table) > MAX_DATA_MAGNITUDE
-    if big.any():
-        k, j = np.argwhere(big)[0]
-        raise DataError(
-            f"{label}: {_row(k, lines)}: {groups[j]} value {table[k, j]:.6g} (column {names[j]}) is too large for "
-            f"the GP's float64 arithmetic: |value| must be at most {MAX_DATA_MAGNITUDE:.0e}, since squares and "
-            "quadratic forms of larger values overflow float64"
-        )
-    lo, hi = system.lower.numpy(), system.upper.numpy()
-    states = table[:, :d]
-    below, above = states < lo, states > hi
-    outside = below | above
-    if outside.any():
-        k, j = np.argwhere(outside)[0]
-        side = f"< {lo[j]:.6g} (the lower bound)" if below[k, j] else f"> {hi[j]:.6g} (the upper bound)"
-        raise DataError(
-            f"{label}: {_row(k, lines)}: state {states[k].tolist()} is outside the box X: {_state_name(j, n)} = "
-            f"{states[k, j]:.6g} {side}; the GP's error bounds hold on X only (widen system.lower/upper or drop "
-            "the row)"
-        )
-    t = torch.as_tensor(table, dtype=system.dtype)
-    with torch.no_grad():
-        y = (t[:, d : 2 * d] - system.known_terms(t[:, :d], t[:, 2 * d :])).numpy()
-    bad_y = ~np.isfinite(y) | (np.abs(y) > MAX_DATA_MAGNITUDE)
-    if bad_y.any():
-        k, j = np.argwhere(bad_y)[0]
-        raise DataError(
-            f"{label}: {_row(k, lines)}: the target y = dx/dt - (known terms b_i xi_(i+1), G u) of "
-            f"{_state_name(j, n)} is {y[k, j]:.6g}: not finite or beyond {MAX_DATA_MAGNITUDE:.0e} in float64"
-        )
-
-
-def load_measurements(path: str | Path, system: StrictFeedbackSystem) -> tuple[Tensor, Tensor, Tensor]:
-    """Read ``(states, derivatives, inputs)`` from a ``.npz`` or ``.csv`` file, validating shapes and values.
-
-    ``.npz``: arrays ``states`` ``(N, d)``, ``derivatives`` ``(N, d)``, optional ``inputs`` ``(N, n)``. ``.csv``:
-    one row per measurement with ``d`` states, ``d`` derivatives and optionally ``n`` inputs; an optional header
-    row names the columns ``x1..xd``, ``dx1..dxd``, ``u1..un`` (also ``xi1``, ``dxi1``, ``x_1``), in any order:
-    the columns are read by name, and a header of another length or with another name is an error.
-
-    Every value must be finite and at most :data:`MAX_DATA_MAGNITUDE` in magnitude, every state in ``X`` (the
-    GP's error bounds hold there only), and every target ``y_i`` finite. Errors name ``data.path`` and the
-    first bad data row, counted from 1 without the header (and, for a CSV, its line).
-
-    Args:
-        path: the file.
-        system: the plant (dimensions, box, known terms).
-
-    Returns:
-        ``(states (N, d), derivatives (N, d), inputs (N, n))`` in the system's dtype.
-
-    Raises:
-        DataError: a missing or unreadable file, a wrong shape or header, a bad value; the message names the
-            file and the row.
-    """
-    path = Path(path)
-    d, n = system.d, system.n
-    label = _data_label(path)
-    if not path.is_file():
-        raise DataError(f"data file {str(path)!r} does not exist (data.path)")
-    suffix = path.suffix.lower()
-    lines: list[int] | None = None
-    if suffix == ".npz":
-        table = _read_npz(path, label, d, n)
-    elif suffix == ".csv":
-        table, lines = _read_csv(path, label, d, n)
-    else:
-        raise DataError(f"data file {str(path)!r}: unknown type {suffix!r} (use .npz or .csv)")
-    _check_table(label, system, table, lines)
-    t = torch.as_tensor(table, dtype=system.dtype)
-    return t[:, :d], t[:, d : 2 * d], t[:, 2 * d :]
 
 
 def file_dataset(
@@ -579,9 +268,9 @@ def greedy_variance_dataset(
     seed: int = 0,
     progress: bool = False,
 ) -> DriftDataset:
-    """Designed source ``greedy_variance`` (SPEC §14), per unknown subsystem ``i``:
+    """Designed source ``greedy_variance`` (docs/theory.md, "Data design"), per unknown subsystem ``i``:
 
-    * with ``hyperparameters[i]`` (fixed, e.g. the paper's): :func:`~isps_torch.design.greedy_variance_design`
+    * with ``hyperparameters[i]`` (fixed, e.g. the paper's): :func:`~isps_torch.data.design.greedy_variance_design`
       of ``samples`` inputs directly (the variance needs no targets), then one measurement at each;
     * otherwise: a pilot Sobol set of ``design.pilot`` inputs (default ``samples // 4``, at least 2) is measured
       and fitted by :func:`~isps_torch.gp.fit_gp` (``design.restarts``, ``design.max_iter``,
@@ -590,7 +279,7 @@ def greedy_variance_dataset(
 
     ``meta["design"][str(i)]`` records the design (counts, timings, the refits' hyperparameters).
     """
-    from .gp import fit_gp  # the GP package imports nothing from here; kept local for a light import
+    from ..gp import fit_gp  # the GP package imports nothing from here; kept local for a light import
 
     design = design if design is not None else DesignSettings()
     if samples < 1:
@@ -671,7 +360,7 @@ def greedy_variance_dataset(
 
 #: The values of ``data.source``.
 SOURCES = ("uniform", "trajectory", "file", "sobol", "grid", "greedy_variance")
-#: The designed sources (SPEC §14).
+#: The designed sources (docs/theory.md, "Data design").
 DESIGNED_SOURCES = ("sobol", "grid", "greedy_variance")
 
 
@@ -689,7 +378,7 @@ def collect_data(
     seed: int = 0,
     progress: bool = False,
 ) -> DriftDataset:
-    """Dispatch to one of the sources (SPEC §4, §14).
+    """Dispatch to one of the sources (paper Assumption 3.3; docs/theory.md, "Data design").
 
     ``samples`` defaults to 200 for the simulated sources and to every row for a file (a smaller ``samples``
     keeps the file's first rows). ``hyperparameters`` (``{i: GPHyperparameters}``, fixed ones) and ``design``

@@ -1,0 +1,69 @@
+"""Training data for the unknown drifts (paper Assumption 3.3 and the text after it; ``docs/theory.md``,
+"Data design").
+
+* :mod:`~isps_torch.data.dataset` — the containers :class:`SubsystemData`, :class:`DriftDataset` and
+  :func:`build_dataset` (measured triples to targets ``y_i = f_i(nu_i) + w``);
+* :mod:`~isps_torch.data.sources` — the sources by name (:data:`SOURCES`, :func:`collect_data`): uniform,
+  trajectory, file, and the designed ``sobol``, ``grid``, ``greedy_variance``;
+* :mod:`~isps_torch.data.files` — user measurements from ``.npz`` / ``.csv`` (:func:`load_measurements`);
+* :mod:`~isps_torch.data.design` — the input designs (grid, Sobol, greedy maximum variance; :class:`Design`,
+  :class:`DesignSettings`).
+"""
+
+from .dataset import DataError, DriftDataset, SubsystemData, build_dataset
+from .design import (
+    MAX_CORNERS,
+    MAX_EDGE_CANDIDATES,
+    Design,
+    DesignError,
+    DesignSettings,
+    design_candidates,
+    greedy_variance_design,
+    grid_counts,
+    grid_design,
+    posterior_from_design,
+    sobol_design,
+)
+from .files import MAX_DATA_MAGNITUDE, load_measurements
+from .sources import (
+    DESIGNED_SOURCES,
+    SOURCES,
+    collect_data,
+    file_dataset,
+    greedy_variance_dataset,
+    grid_dataset,
+    measure_subsystem,
+    sobol_dataset,
+    trajectory_dataset,
+    uniform_dataset,
+)
+
+__all__ = [
+    "DataError",
+    "DriftDataset",
+    "SubsystemData",
+    "build_dataset",
+    "SOURCES",
+    "DESIGNED_SOURCES",
+    "collect_data",
+    "uniform_dataset",
+    "trajectory_dataset",
+    "file_dataset",
+    "sobol_dataset",
+    "grid_dataset",
+    "greedy_variance_dataset",
+    "measure_subsystem",
+    "MAX_DATA_MAGNITUDE",
+    "load_measurements",
+    "MAX_CORNERS",
+    "MAX_EDGE_CANDIDATES",
+    "Design",
+    "DesignError",
+    "DesignSettings",
+    "design_candidates",
+    "greedy_variance_design",
+    "grid_counts",
+    "grid_design",
+    "posterior_from_design",
+    "sobol_design",
+]
