@@ -915,7 +915,7 @@ def _r_X_bounds(
 
 
 def _rates_failure(
-    k_a: float, w: float, r_inf: float, r_ref: float, basis: str, known: dict, input_deviation: float
+    k_a: float, w: float, r_inf: float, r_ref: float, basis: str, l_phi: float | None, input_deviation: float
 ) -> str | None:
     """Why the rates admit no ball ``r_∞ ≤ r < r_X`` (``k_a ≤ 0``, ``W`` infinite, ``r_X ≤ r_∞``), or ``None``."""
     if not k_a > 0:
@@ -928,7 +928,7 @@ def _rates_failure(
     name = "r_X" if basis == "lower bound" else "r_X (estimate)"
     if r_ref <= 0.0:
         return (
-            f"the lower bound on r_X is 0 (grid too coarse for L_phi = {known.get('L_phi'):.4g}): raise "
+            f"the lower bound on r_X is 0 (grid too coarse for L_phi = {l_phi:.4g}): raise "
             "grid_evaluations (region.grid_evaluations)"
         )
     if r_inf >= r_ref:
@@ -986,6 +986,50 @@ def _volume_fraction(
     return float(vf[0]), float(vf[1])
 
 
+def _initial_fields(
+    controller,
+    s: RegionSettings,
+    zeta_star,
+    x_star,
+    v0,
+    input_deviation: float,
+    rates,
+    box,
+    error_bounds,
+    lipschitz,
+) -> dict:
+    """The fields of a :class:`CertifiedRegion` known before ``r_X`` (the rest empty), filled in by the phases."""
+    k_a, w_i, w, r_inf = rates
+    lo, hi = box
+    return dict(
+        zeta_star=tuple(zeta_star.tolist()),
+        x_star=tuple(x_star.tolist()),
+        v_hat=tuple(v0.tolist()),
+        input_deviation=input_deviation,
+        k_a=k_a,
+        W_i=w_i,
+        W=w,
+        r_inf=r_inf,
+        radius_fraction=float(s.radius_fraction),
+        volume_samples=0,
+        volume_confidence=float(s.volume_confidence),
+        lower=tuple(lo.tolist()),
+        upper=tuple(hi.tolist()),
+        error_bounds=tuple(None if b is None else float(b) for b in error_bounds),
+        lipschitz=tuple(tuple(float(v) for v in row) for row in lipschitz_table(lipschitz, controller.h)),
+        controller=controller,
+        r_X_bound=None,
+        r_X_sampled=None,
+        r_X_argmin=None,
+        L_phi=None,
+        grid_evaluations=0,
+        radius=None,
+        radius_basis="none",
+        volume_fraction=None,
+        G_min_singular_value=None,
+    )
+
+
 # ---------------------------------------------------------------------------------------------- main function
 def certified_region(
     controller: BacksteppingController,
@@ -1030,40 +1074,17 @@ def certified_region(
     with torch.no_grad():
         x_star = phi_inverse(controller, zeta_star.to(lo.device).unsqueeze(0))[0].cpu()
     zs = zeta_star.to(lo.device)
-    fields_ = dict(
-        zeta_star=tuple(zeta_star.tolist()),
-        x_star=tuple(x_star.tolist()),
-        v_hat=tuple(v0.tolist()),
-        input_deviation=float(input_deviation),
-        k_a=k_a,
-        W_i=w_i,
-        W=w,
-        r_inf=r_inf,
-        radius_fraction=float(s.radius_fraction),
-        volume_samples=0,
-        volume_confidence=float(s.volume_confidence),
-        lower=tuple(lo.tolist()),
-        upper=tuple(hi.tolist()),
-        error_bounds=tuple(None if b is None else float(b) for b in error_bounds),
-        lipschitz=tuple(tuple(float(v) for v in row) for row in lipschitz_table(lipschitz, controller.h)),
-        controller=controller,
-        r_X_bound=None,
-        r_X_sampled=None,
-        r_X_argmin=None,
-        L_phi=None,
-        grid_evaluations=0,
-        radius=None,
-        radius_basis="none",
-        volume_fraction=None,
-        G_min_singular_value=None,
-    )
+    fields_ = _initial_fields(
+        controller, s, zeta_star, x_star, v0, float(input_deviation), (k_a, w_i, w, r_inf), (lo, hi),
+        error_bounds, lipschitz,
+    )  # fmt: skip
     why = _equilibrium_failure(x_star, lo, hi)
     r_b = None
     if why is None:
         r_b, why = _r_X_bounds(controller, lo, hi, zs, s, fields_)
     if why is None:
         r_ref, basis = (r_b, "lower bound") if r_b is not None else (fields_["r_X_sampled"], "estimate")
-        why = _rates_failure(k_a, w, r_inf, r_ref, basis, fields_, input_deviation)
+        why = _rates_failure(k_a, w, r_inf, r_ref, basis, fields_["L_phi"], input_deviation)
     if why is None:
         radius = max(r_inf, s.radius_fraction * r_ref)
         gen = torch.Generator().manual_seed(int(s.seed) + 7)
