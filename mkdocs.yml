@@ -3,6 +3,12 @@ site_description: >-
   Learning-based incremental stabilization (delta-ISpS) of strict-feedback systems with exact Gaussian
   processes and backstepping, in PyTorch + GPyTorch.
 repo_name: isps_torch
+# the repository's address (the header's source link); confirm when the repository is published
+repo_url: https://github.com/isps-torch/isps_torch
+edit_uri: ""
+copyright: >-
+  isps_torch implements D. S. Sundarsingh, B. S. Dey and P. Jagtap, "Backstepping Design for Incremental
+  Input-to-State Stabilization of Unknown Systems" (see How to cite on the home page).
 docs_dir: docs
 site_dir: site
 strict: true
@@ -28,7 +34,18 @@ nav:
   - Reference:
       - Configuration: reference/config.md
       - Run folder and metrics.json: reference/run-folder.md
-      - Python API: reference/api.md
+      - Python API:
+          - Overview: reference/api/index.md
+          - Systems: reference/api/systems.md
+          - Data: reference/api/data.md
+          - GP models: reference/api/gp.md
+          - Error bounds: reference/api/bounds.md
+          - Controller: reference/api/control.md
+          - Certificate: reference/api/certificate.md
+          - Region and certified set: reference/api/region.md
+          - Simulation: reference/api/simulation.md
+          - Experiment: reference/api/experiment.md
+          - Visualisation: reference/api/visualisation.md
   - Benchmarks: benchmarks.md
 
 theme:
@@ -61,7 +78,8 @@ markdown_extensions:
 
 extra_javascript:
   - javascripts/mathjax.js
-  - https://cdn.jsdelivr.net/npm/mathjax@3/es5/tex-mml-chtml.js
+  # MathJax from the docs extra (django-static-mathjax), served by docs/hooks/generate.py: no CDN, renders offline
+  - javascripts/mathjax/tex-mml-chtml.js
 
 plugins:
   - search
@@ -92,3 +110,4 @@ plugins:
             filters: ["!^_"]
             merge_init_into_class: true
             heading_level: 2
+            line_length: 100

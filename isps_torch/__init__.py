@@ -3,7 +3,7 @@
 The data path follows the paper: system → data → GP → bounds → controller → certificate → simulation → report.
 This module is the one place a user imports from.
 
-Example:
+Examples:
     >>> import isps_torch as ip
     >>> plant = ip.maglev_system()
     >>> ctrl = ip.BacksteppingController(plant, list(plant.drifts), [1.5, 3.0, 12.0])  # exact-model controller
@@ -20,36 +20,33 @@ from .bounds import (
     monte_carlo_probability,
     rkhs_eta,
 )
-from .certify import (
-    Certificate,
+from .certify.certificate import Certificate, compute_certificate
+from .certify.region import (
     CertifiedRegion,
+    RegionError,
+    SetPoint,
+    certified_region,
+    input_for_set_point,
+    phi_inverse,
+    set_point,
+)
+from .certify.tube import (
     CertifiedSet,
     CertifiedSetError,
-    RegionError,
     StateCertificate,
     TubeSettings,
-    certified_region,
     certified_set,
     certify_states,
-    compute_certificate,
-    phi_inverse,
 )
 from .control import BacksteppingController, auto_gains, check_gain_conditions, estimate_psi_lipschitz
-from .data import (
-    Design,
-    DesignSettings,
-    DriftDataset,
-    SubsystemData,
-    build_dataset,
-    collect_data,
-    greedy_variance_design,
-    grid_design,
-    sobol_design,
-)
+from .data.dataset import DriftDataset, SubsystemData, build_dataset
+from .data.design import Design, DesignSettings, greedy_variance_design, grid_design, sobol_design
+from .data.sources import collect_data
 from .experiment.config import ConfigError, ExperimentConfig, load_config
 from .experiment.reuse import LoadedRun, load_run, simulate_run
 from .experiment.run_folder import RunFolder, inspect_run
 from .experiment.runner import RunResult, run_experiment
+from .experiment.stages.system import config_set_point
 from .experiment.sweep import SweepError, SweepResult, plan_sweep, run_sweep
 from .gp import DriftGP, ExactPosterior, GPHyperparameters, ModelFittingError, fit_gp
 from .gp.multitask import (
@@ -75,7 +72,7 @@ __all__ = [
     "build_dataset",
     "DriftDataset",
     "SubsystemData",
-    # data design (docs/theory.md, "Data design")
+    # data design (Theory: data design)
     "greedy_variance_design",
     "grid_design",
     "sobol_design",
@@ -108,11 +105,15 @@ __all__ = [
     "auto_gains",
     "Certificate",
     "compute_certificate",
-    # certified invariant region (docs/theory.md)
+    # certified invariant region (Theory: certified region)
     "CertifiedRegion",
     "RegionError",
     "certified_region",
     "phi_inverse",
+    "set_point",
+    "input_for_set_point",
+    "config_set_point",
+    "SetPoint",
     # certified set by tubes: each initial state certified by a tube around its linear nominal
     "CertifiedSet",
     "CertifiedSetError",

@@ -11,11 +11,14 @@ from .certify.region import (
     CertifiedRegion,
     RegionError,
     RegionSettings,
+    SetPoint,
     ball_points,
     certified_region,
+    input_for_set_point,
     phi_inverse,
     phi_jacobian,
     region_rates,
+    set_point,
     zeta_equilibrium,
 )
 
@@ -23,11 +26,14 @@ __all__ = [
     "CertifiedRegion",
     "RegionError",
     "RegionSettings",
+    "SetPoint",
     "ball_points",
     "certified_region",
+    "input_for_set_point",
     "phi_inverse",
     "phi_jacobian",
     "region_rates",
+    "set_point",
     "zeta_equilibrium",
 ]
 

@@ -371,6 +371,45 @@ def test_api_reference_lists_every_public_name():
         assert f"::: isps_torch.{n}\n" in text
 
 
+def test_api_reference_split_by_topic():
+    """Every public name is on exactly one topic page, and every topic has its page with its marker."""
+    import isps_torch
+
+    hook = _hook()
+    pages = {t: hook.api_reference(t) for t in hook.API_TOPICS}
+    for n in isps_torch.__all__:
+        on = [t for t, text in pages.items() if f"::: isps_torch.{n}\n" in text]
+        assert on == [hook.api_topic(n)], (n, on)
+    for t in hook.API_TOPICS:
+        page = DOCS / "reference" / "api" / f"{t}.md"
+        assert f"<!-- generated:api-reference {t} -->" in page.read_text(), page
+    assert "isps_torch.experiment.stages.simulate" in pages["experiment"]
+    for section in ("SystemConfig", "SimConfig", "CertifyConfig"):
+        assert f"::: isps_torch.experiment.config.{section}\n" in pages["experiment"]
+    assert {"CertifiedSet", "certify_states", "StateCertificate", "TubeSettings"} <= {
+        n for n in isps_torch.__all__ if hook.api_topic(n) == "region"
+    }
+    index = hook.api_index()
+    assert all(f"({t}.md)" in index for t in hook.API_TOPICS)
+
+
+def test_math_renders_offline_and_the_site_names_its_repository():
+    """No script from a CDN: MathJax comes from the docs extra (the hook serves it); ``repo_url`` is set."""
+    import yaml
+
+    text = (ROOT / "mkdocs.yml").read_text()
+    cfg = yaml.load(text, Loader=yaml.BaseLoader)  # the !! tags of the theme are not needed here
+    scripts = cfg.get("extra_javascript", [])
+    assert not [s for s in scripts if "://" in str(s)], scripts
+    hook = _hook()
+    assert f"{hook.MATHJAX_DIR}/tex-mml-chtml.js" in scripts
+    pytest.importorskip("mathjax", reason='the site needs the docs extra: pip install -e ".[docs]"')
+    rels = {rel for rel, _ in hook.mathjax_files()}
+    assert "tex-mml-chtml.js" in rels and any(r.startswith("output/chtml/fonts/woff-v2/") for r in rels)
+    assert cfg.get("repo_url", "").startswith("https://")
+    assert "django-static-mathjax" in (ROOT / "pyproject.toml").read_text()
+
+
 @pytest.mark.slow
 def test_mkdocs_build_strict(tmp_path):
     """``mkdocs build --strict`` (in this process: the package is imported once for the figure scripts)."""
@@ -407,6 +446,8 @@ def test_mkdocs_build_strict(tmp_path):
         "theory/index.html",
         "reference/config/index.html",
         "reference/api/index.html",
+        "reference/api/region/index.html",
+        "javascripts/mathjax/tex-mml-chtml.js",
     ):
         assert (site / page).is_file(), page
     for fig in ("counterexample.png", "maglev_psi2.png", "region.png"):

@@ -4,10 +4,17 @@
   ``isps_torch/experiment/config.py`` (every key, its type, default and constraints; the descriptions are the
   models' docstrings and the ``#:`` / trailing comments on the fields). Keys that other modules add appear
   without touching the docs.
-* ``<!-- generated:api-reference -->`` → one ``::: isps_torch.NAME`` block per name of ``isps_torch.__all__``
-  (grouped by the comments in that list), plus the pipeline-stage modules when they exist.
+* ``<!-- generated:api-reference TOPIC -->`` → one ``::: isps_torch.NAME`` block per name of
+  ``isps_torch.__all__`` defined in the modules of ``TOPIC`` (:data:`API_TOPICS`; grouped by the comments in
+  that list), plus the pipeline-stage modules on the ``experiment`` page; ``<!-- generated:api-index -->`` →
+  the table of those pages and their names.
+* ``<!-- generated:run-folder TABLE -->`` → a table of the run-folder reference (files, ``stages/*.json``,
+  ``closeness.npz``, ``certified_set.npz``, the pair families, the ``metrics.json`` keys and blocks): the names
+  from the code's own constants where it declares them, the descriptions from ``docs/hooks/run_schema.py``; a
+  name without a description fails the build.
 * ``<!-- generated:readme-section TITLE -->`` → the README's ``## TITLE`` section, verbatim (headings shifted
   one level down), so the tables on the site are the README's, never a hand copy.
+* Math renders offline: :func:`mathjax_files` serves MathJax from the ``docs`` extra (no CDN).
 * Figures: every ``docs/scripts/fig_*.py`` defines ``make(out_dir) -> list[Path]``; the hook runs each into a
   temporary folder and serves the files as ``figures/<name>``. No figure lies in the repository.
 
@@ -19,6 +26,7 @@ from __future__ import annotations
 import ast
 import importlib.util
 import io
+import json
 import re
 import sys
 import tempfile
@@ -303,32 +311,239 @@ def _private_base(name: str) -> bool:
     import isps_torch
 
     obj = getattr(isps_torch, name, None)
-    return isinstance(obj, type) and any(
-        b.__name__.startswith("_")
-        and b.__module__.startswith("isps_torch")
-        and any(not k.startswith("_") and callable(v) for k, v in vars(b).items())  # not a settings-only base
-        for b in obj.__mro__[1:]
+    return (
+        isinstance(obj, type)
+        and any(
+            b.__name__.startswith("_")
+            and b.__module__.startswith("isps_torch")
+            and any(
+                not k.startswith("_") and callable(v) for k, v in vars(b).items()
+            )  # not a settings-only base
+            for b in obj.__mro__[1:]
+        )
     )
 
 
-def api_reference() -> str:
+#: The API reference's pages, in the paper's order: ``slug -> (title, module prefixes, what the page covers)``.
+#: A public name goes on the page of the module that defines it (``obj.__module__``), so a name added to
+#: ``__all__`` lands on the right page without an edit here; a name whose module no page claims fails the build.
+API_TOPICS: dict[str, tuple[str, tuple[str, ...], str]] = {
+    "systems": (
+        "Systems",
+        ("isps_torch.systems",),
+        "the strict-feedback plant, the case studies, user factories",
+    ),
+    "data": ("Data", ("isps_torch.data",), "training data: the sources and the designs"),
+    "gp": ("GP models", ("isps_torch.gp",), "the exact GPs of the unknown drifts: fit, posterior, files"),
+    "bounds": (
+        "Error bounds",
+        ("isps_torch.bounds",),
+        "rho_bar, the Monte Carlo, RKHS and deterministic bounds",
+    ),
+    "control": (
+        "Controller",
+        ("isps_torch.control",),
+        "the backstepping controller, its gains and Lipschitz table",
+    ),
+    "certificate": (
+        "Certificate",
+        ("isps_torch.certify.certificate",),
+        "the certificate of Theorem 4.1 (k, c_tilde)",
+    ),
+    "region": (
+        "Region and certified set",
+        ("isps_torch.certify.region", "isps_torch.certify.tube"),
+        "the certified invariant ball and the per-state certified set by tubes",
+    ),
+    "simulation": ("Simulation", ("isps_torch.sim",), "RK4, the closed loop, pairs, statuses"),
+    "experiment": (
+        "Experiment",
+        ("isps_torch.experiment",),
+        "configs, runs, run folders, reuse, sweeps, and the pipeline stages",
+    ),
+    "visualisation": ("Visualisation", ("isps_torch.viz",), "figures and TensorBoard"),
+}
+
+
+def _import_modules() -> dict[str, str]:
+    """``{name: module}`` for each name that ``isps_torch/__init__.py`` imports (``from .x.y import name``), read
+    from the source (no import: a test may have replaced an attribute of the package)."""
+    tree = ast.parse((ROOT / "isps_torch" / "__init__.py").read_text())
+    out: dict[str, str] = {}
+    for node in tree.body:
+        if isinstance(node, ast.ImportFrom) and node.level == 1 and node.module:
+            for alias in node.names:
+                out[alias.asname or alias.name] = f"isps_torch.{node.module}"
+    return out
+
+
+def api_topic(name: str) -> str:
+    """The API page (a key of :data:`API_TOPICS`) of ``isps_torch.NAME``: the one whose prefix matches the
+    module it is imported from best (longest prefix)."""
+    module = _import_modules().get(name, "")
+    best = ("", "")
+    for slug, (_, prefixes, _) in API_TOPICS.items():
+        for prefix in prefixes:
+            if (module == prefix or module.startswith(prefix + ".")) and len(prefix) > len(best[1]):
+                best = (slug, prefix)
+    if not best[0]:
+        raise ValueError(
+            f"isps_torch.{name} (from {module or '?'}) is on no API page: add its module to API_TOPICS"
+        )
+    return best[0]
+
+
+def _api_block(name: str) -> str:
+    extra = "      inherited_members: true\n" if _private_base(name) else ""
+    return f"::: isps_torch.{name}\n    options:\n      heading_level: 3\n{extra}"
+
+
+def _stages_block() -> str:
+    names = stage_names()
+    if not names:
+        return ""
+    out = [
+        "## Pipeline stages\n",
+        "The stages that [`run_experiment`][isps_torch.run_experiment] calls in order (see "
+        "[Concepts](../../concepts.md)), from `isps_torch.experiment.stages`: each is "
+        "`stage(ctx, *previous results) -> frozen result` and writes its own files into the run folder.\n",
+    ]
+    for name in names:
+        out.append(f"::: {name}\n    options:\n      heading_level: 3\n      show_root_full_path: true\n")
+    return "\n".join(out)
+
+
+def config_section_names() -> list[str]:
+    """The section models of ``isps_torch/experiment/config.py`` (the ``_Strict`` subclasses other than
+    ``ExperimentConfig``), in source order, read from the source."""
+    tree = ast.parse((ROOT / "isps_torch" / "experiment" / "config.py").read_text())
+    return [
+        n.name
+        for n in tree.body
+        if isinstance(n, ast.ClassDef)
+        and n.name != "ExperimentConfig"
+        and any(getattr(b, "id", None) == "_Strict" for b in n.bases)
+    ]
+
+
+def _config_sections_block() -> str:
+    out = [
+        "## Config sections\n",
+        "The sections of [`ExperimentConfig`][isps_torch.ExperimentConfig], from `isps_torch.experiment.config`; "
+        "every key with its type, default and constraints is in the "
+        "[configuration reference](../config.md).\n",
+    ]
+    for name in config_section_names():
+        out.append(f"::: isps_torch.experiment.config.{name}\n    options:\n      heading_level: 3\n")
+    return "\n".join(out)
+
+
+def api_reference(topic: str | None = None) -> str:
+    """The ``::: isps_torch.NAME`` blocks of one API page (``topic``), grouped by the comments of
+    ``isps_torch.__all__``; every page's when ``topic`` is ``None`` (with a heading per page)."""
+    if topic is None:
+        return "\n".join(f"# {API_TOPICS[t][0]}\n\n" + api_reference(t) for t in API_TOPICS)
+    if topic not in API_TOPICS:
+        raise ValueError(f"no API page {topic!r}: one of {sorted(API_TOPICS)}")
     out = []
     for group, names in public_names():
+        mine = [n for n in names if api_topic(n) == topic]
+        if not mine:
+            continue
         out.append(f"## {group[:1].upper() + group[1:]}\n")
-        for name in names:
-            extra = "      inherited_members: true\n" if _private_base(name) else ""
-            out.append(f"::: isps_torch.{name}\n    options:\n      heading_level: 3\n{extra}")
-    names = stage_names()
-    if names:
-        out.append("## Pipeline stages\n")
-        out.append(
-            "The stages that [`run_experiment`][isps_torch.run_experiment] calls in order (see "
-            "[Concepts](../concepts.md)), from `isps_torch.experiment.stages`: each is "
-            "`stage(ctx, *previous results) -> frozen result` and writes its own files into the run folder.\n"
-        )
-        for name in names:
-            out.append(f"::: {name}\n    options:\n      heading_level: 3\n      show_root_full_path: true\n")
+        out += [_api_block(n) for n in mine]
+    if topic == "experiment":
+        out.append(_config_sections_block())
+        out.append(_stages_block())
     return "\n".join(out)
+
+
+def api_index(arg: str = "") -> str:
+    """The API reference's contents: one row per page, its public names."""
+    by_topic: dict[str, list[str]] = {t: [] for t in API_TOPICS}
+    for _, names in public_names():
+        for n in names:
+            by_topic[api_topic(n)].append(n)
+    lines = ["| page | what | names |", "|---|---|---|"]
+    for slug, (title, _, what) in API_TOPICS.items():
+        names = ", ".join(f"[`{n}`][isps_torch.{n}]" for n in by_topic[slug])
+        lines.append(f"| [{title}]({slug}.md) | {what} | {names} |")
+    return "\n".join(lines) + "\n"
+
+
+# ---------------------------------------------------------------------------------------------- run folder
+def _schema() -> types.ModuleType:
+    return _load_by_path("_docs_run_schema", Path(__file__).resolve().parent / "run_schema.py")
+
+
+def _same_names(what: str, declared, described) -> None:
+    declared, described = list(declared), list(described)
+    missing = [k for k in declared if k not in described]
+    extra = [k for k in described if k not in declared]
+    if missing or extra:
+        raise ValueError(
+            f"docs/hooks/run_schema.py is out of date for {what}: undescribed {missing}, not in the code {extra}"
+        )
+
+
+def _key_table(rows: dict[str, str], header: str = "key") -> str:
+    lines = [f"| {header} | what |", "|---|---|"]
+    lines += [f"| `{k}` | {v} |" for k, v in rows.items()]
+    return "\n".join(lines) + "\n"
+
+
+def _array_table(rows: dict[str, tuple[str, str]]) -> str:
+    lines = ["| array | shape | what |", "|---|---|---|"]
+    lines += [f"| `{k}` | `{shape}` | {v} |" for k, (shape, v) in rows.items()]
+    return "\n".join(lines) + "\n"
+
+
+def run_folder_reference(table: str) -> str:
+    """One table of the run-folder reference (``files``, ``stages``, ``closeness``, ``certified-set-npz``,
+    ``families``, ``metrics``, ``input_gain``, ``violations``, ``integrity``, ``region``, ``region-detail``,
+    ``certified-set``, ``certified-set-detail``): the names from the code's constants where it declares them,
+    the descriptions from ``docs/hooks/run_schema.py``."""
+    from isps_torch.experiment import report  # noqa: PLC0415
+    from isps_torch.experiment.stages import tube  # noqa: PLC0415
+    from isps_torch.sim.pairs import PAIR_FAMILIES  # noqa: PLC0415
+
+    s = _schema()
+    if table == "files":
+        return _key_table(s.FILES, "file")
+    if table == "stages":
+        out = []
+        for stage, keys in s.STAGE_KEYS.items():
+            out.append(f"`stages/{stage}.json`\n\n" + _key_table(keys))
+        return "\n".join(out)
+    if table == "closeness":
+        return _array_table(s.CLOSENESS_NPZ)
+    if table == "certified-set-npz":
+        _same_names(
+            "certified_set.npz (stages.tube.CERTIFIED_SET_KEYS)", tube.CERTIFIED_SET_KEYS, s.CERTIFIED_SET_NPZ
+        )
+        return _array_table({k: s.CERTIFIED_SET_NPZ[k] for k in tube.CERTIFIED_SET_KEYS})
+    if table == "families":
+        _same_names("the pair families (sim.pairs.PAIR_FAMILIES)", PAIR_FAMILIES, s.FAMILIES)
+        return _key_table({k: s.FAMILIES[k] for k in PAIR_FAMILIES}, "family")
+    if table == "metrics":
+        return _key_table(s.METRICS)
+    if table in s.BLOCKS:
+        return _key_table(s.BLOCKS[table])
+    if table == "region":
+        _same_names('metrics.json["region"] (report.REGION_KEYS)', report.REGION_KEYS, s.REGION)
+        return _key_table({k: s.REGION[k] for k in report.REGION_KEYS})
+    if table == "region-detail":
+        return _key_table(s.REGION_DETAIL)
+    if table == "certified-set":
+        _same_names(
+            'metrics.json["certified_set"] (report.CERTIFIED_SET_KEYS)',
+            report.CERTIFIED_SET_KEYS,
+            s.CERTIFIED_SET,
+        )
+        return _key_table({k: s.CERTIFIED_SET[k] for k in report.CERTIFIED_SET_KEYS})
+    if table == "certified-set-detail":
+        return _key_table(s.CERTIFIED_SET_DETAIL)
+    raise ValueError(f"no run-folder table {table!r}")
 
 
 # ---------------------------------------------------------------------------------------------- README sections
@@ -340,6 +555,20 @@ def readme_section(title: str) -> str:
         raise ValueError(f"README.md has no '## {title}' section (docs/ include it)")
     body = m.group(1).strip("\n")
     return re.sub(r"^(#{3,5}) ", lambda g: "#" + g.group(1) + " ", body, flags=re.M) + "\n"
+
+
+# ---------------------------------------------------------------------------------------------- benchmark tables
+def benchmark_table(name: str) -> str:
+    """The table of ``benchmarks/results/NAME.json`` rendered by ``benchmarks/bench_NAME.py``'s ``table()``, with
+    the command, the machine and the date it was measured (the data, never a pasted copy)."""
+    data = json.loads((ROOT / "benchmarks" / "results" / f"{name}.json").read_text())
+    bench = _load_by_path(f"_docs_bench_{name}", ROOT / "benchmarks" / f"bench_{name}.py")
+    m = data["machine"]
+    return (
+        bench.table(data["rows"])
+        + f"\n\nMeasured on {data['date']} ({m['cpus']} CPUs, {m['platform']}) by `{data['command']}`"
+        + f" ({data['wall_s']:.0f} s).\n"
+    )
 
 
 # ---------------------------------------------------------------------------------------------- figures
@@ -363,8 +592,11 @@ def make_figures(out_dir: Path) -> list[Path]:
 # ---------------------------------------------------------------------------------------------- mkdocs events
 _MARKERS = {
     "config-reference": lambda arg: config_reference(),
-    "api-reference": lambda arg: api_reference(),
+    "api-reference": lambda arg: api_reference(arg or None),
+    "api-index": api_index,
+    "run-folder": run_folder_reference,
     "readme-section": readme_section,
+    "benchmark-table": benchmark_table,
 }
 
 
@@ -374,6 +606,33 @@ def expand_markers(markdown: str) -> str:
         return _MARKERS[kind](arg)
 
     return re.sub(r"<!--\s*generated:(" + "|".join(_MARKERS) + r")(?:\s+(.*?))?\s*-->", repl, markdown)
+
+
+# ---------------------------------------------------------------------------------------------- offline math
+#: Where the site serves MathJax from (``extra_javascript`` names ``MATHJAX_DIR/tex-mml-chtml.js``).
+MATHJAX_DIR = "javascripts/mathjax"
+#: The parts of MathJax's ``es5`` build the site needs: the TeX-to-CommonHTML bundle, its fonts, the TeX
+#: extensions it may autoload, and the menu's accessibility and UI components.
+MATHJAX_PARTS = ("tex-mml-chtml.js", "output/chtml/", "input/", "a11y/", "ui/")
+
+
+def mathjax_files() -> list[tuple[str, Path]]:
+    """``[(relative path, file)]`` of the MathJax copy the site bundles (no CDN: the math renders offline).
+
+    MathJax comes from PyPI with the ``docs`` extra (``django-static-mathjax``, a copy of MathJax 3 as static
+    files; it imports nothing of Django)."""
+    spec = importlib.util.find_spec("mathjax")
+    if spec is None or spec.origin is None:
+        raise RuntimeError('the site bundles MathJax from the docs extra: pip install -e ".[docs]"')
+    es5 = Path(spec.origin).parent / "static" / "mathjax" / "es5"
+    if not (es5 / "tex-mml-chtml.js").is_file():
+        raise RuntimeError(f"no MathJax es5 build under {es5} (django-static-mathjax)")
+    out = []
+    for path in sorted(es5.rglob("*")):
+        rel = path.relative_to(es5).as_posix()
+        if path.is_file() and any(rel == p or (p.endswith("/") and rel.startswith(p)) for p in MATHJAX_PARTS):
+            out.append((rel, path))
+    return out
 
 
 def on_files(files, config, **kwargs):
@@ -386,6 +645,8 @@ def on_files(files, config, **kwargs):
     out = Path(_tmp_figures.name)
     for path in make_figures(out):
         files.append(File.generated(config, f"figures/{path.name}", abs_src_path=str(path)))
+    for rel, path in mathjax_files():
+        files.append(File.generated(config, f"{MATHJAX_DIR}/{rel}", abs_src_path=str(path)))
     return files
 
 

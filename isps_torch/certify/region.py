@@ -1,8 +1,8 @@
-"""The certified invariant region ``R ⊂ X`` (docs/theory.md, "The certified invariant region"): the paper's forward-invariance
+"""The certified invariant region ``R ⊂ X`` (Theory: certified region): the paper's forward-invariance
 assumption made checkable.
 
 The paper *assumes* (§2, after its notation) that the box ``X`` is forward invariant; outside ``X`` the error
-bounds ``b_i``, the Lipschitz constants and so the certificate say nothing. This module computes a subset of
+bounds ``ē_i``, the Lipschitz constants and so the certificate say nothing. This module computes a subset of
 ``X`` that provably stays in ``X`` under the controller, given the error bounds.
 
 **Absolute ζ dynamics.** With ``e_j = f_j - mu_j`` and ``J_ij = d psi_{i-1} / d xi_j``, along the true closed loop
@@ -19,7 +19,7 @@ bounds ``b_i``, the Lipschitz constants and so the certificate say nothing. This
 .. math::
     \\tfrac{d}{dt}\\|\\varepsilon\\|^2 \\le -k_a\\|\\varepsilon\\|^2 + W^2,\\qquad
     k_a = \\min_i(2\\lambda_i - 1),\\qquad W^2 = \\sum_i W_i^2,\\qquad
-    W_i = b_i + \\sum_{j<i} L_{\\psi_{i-1}\\xi_j} b_j,
+    W_i = \\bar e_i + \\sum_{j<i} L_{\\psi_{i-1}\\xi_j} \\bar e_j,
 
     \\|\\varepsilon(t)\\| \\le \\sqrt{e^{-k_a t}\\|\\varepsilon(0)\\|^2 + W^2(1 - e^{-k_a t})/k_a}
         \\le \\max(\\|\\varepsilon(0)\\|, r_\\infty),\\qquad r_\\infty = W/\\sqrt{k_a}.
@@ -37,7 +37,7 @@ branch-and-bound; only where the face dimension ``d - 1 ≤ 4``). ``L_φ`` is it
 the lower bound is rigorous given ``L_φ``. The radius used is ``r = max(r_∞, radius_fraction · r_X)`` (default
 ``radius_fraction = 0.95``), strictly below the lower bound and at least ``r_∞``.
 
-The region holds with the probability attached to the ``b_i`` (Remark 4.3), like the certificate.
+The region holds with the probability attached to the ``ē_i`` (Remark 4.3), like the certificate.
 """
 
 from __future__ import annotations
@@ -63,8 +63,11 @@ __all__ = [
     "CertifiedRegion",
     "RegionError",
     "RegionSettings",
+    "SetPoint",
     "ball_points",
     "certified_region",
+    "input_for_set_point",
+    "set_point",
     "phi_inverse",
     "phi_jacobian",
     "zeta_equilibrium",
@@ -86,7 +89,7 @@ def _jf(v: float | None) -> float | None:
 # ---------------------------------------------------------------------------------------------- phi and phi^-1
 def phi_inverse(controller: BacksteppingController, zeta: Tensor) -> Tensor:
     """The explicit inverse of the change of coordinates ``ζ = φ(x)``
-    (docs/theory.md, "The certified invariant region").
+    (Theory: certified region).
 
     .. math::
         \\xi_1 = \\zeta_1,\\qquad \\xi_i = \\zeta_i + \\psi_{i-1}(\\xi_1, \\dots, \\xi_{i-1}),\\quad i = 2..h,
@@ -158,7 +161,7 @@ def _zeta_matrix(gains: Sequence[float], couplings: Sequence[float], n: int) -> 
 def zeta_equilibrium(
     gains: Sequence[float], couplings: Sequence[float], v_hat: Tensor | Sequence[float] | float, n: int
 ) -> Tensor:
-    """``ζ* = -A^{-1} E υ̂`` (docs/theory.md, "The certified invariant region"), ``(d,)`` float64, by a linear
+    """``ζ* = -A^{-1} E υ̂`` (Theory: certified region), ``(d,)`` float64, by a linear
     solve."""
     gains = [float(g) for g in gains]
     h = len(gains)
@@ -173,6 +176,139 @@ def zeta_equilibrium(
     return -torch.linalg.solve(a, rhs)
 
 
+@dataclass(frozen=True)
+class SetPoint:
+    """Where the closed loop settles under a constant ``υ̂``: ``ζ* = -A⁻¹Eυ̂`` and ``x* = φ⁻¹(ζ*)``.
+
+    The certified region (and the certified set's terminal ball) is a ball around ``ζ*``; it exists only when
+    ``x*`` lies in the interior of ``X`` (else ``why_none`` says ``x* ∉ int X``). See the how-to "Choosing
+    ``X`` and ``υ̂``" (``docs/how-to.md``).
+
+    Attributes:
+        v_hat: ``υ̂`` ``(n,)``.
+        zeta_star: ``ζ*`` ``(d,)``.
+        x_star: ``x*`` ``(d,)``.
+        lower, upper: the box ``X``.
+        margin: ``min_j min(x*_j - lower_j, upper_j - x*_j)``: positive when ``x*`` is inside ``X``, the
+            distance to the nearest face; negative outside.
+        inside: ``margin > 0`` (``x* ∈ int X``).
+    """
+
+    v_hat: Tensor
+    zeta_star: Tensor
+    x_star: Tensor
+    lower: Tensor
+    upper: Tensor
+    margin: float
+    inside: bool
+
+    def to_dict(self) -> dict:
+        """Strict-JSON friendly lists and floats."""
+        return {
+            "v_hat": self.v_hat.tolist(),
+            "zeta_star": self.zeta_star.tolist(),
+            "x_star": self.x_star.tolist(),
+            "margin": self.margin,
+            "inside": self.inside,
+        }
+
+
+def set_point(
+    controller: BacksteppingController,
+    v_hat: Tensor | Sequence[float] | float,
+    *,
+    lower: Sequence[float] | Tensor | None = None,
+    upper: Sequence[float] | Tensor | None = None,
+) -> SetPoint:
+    """The set point ``x* = φ⁻¹(-A⁻¹Eυ̂)`` of a constant input, and whether it lies inside ``X``.
+
+    ``A`` and ``E`` are those of the nominal ``ζ`` dynamics ``ζ̇ = Aζ + Eυ̂`` of Theorem 4.1 (they depend on
+    the gains ``λ_i`` and the couplings ``b_i`` only); ``φ`` is the controller's change of coordinates, which
+    depends on its models ``μ_i``. A run's own ``x*`` is that of its controller (:func:`~isps_torch.load_run`
+    gives it); an exact-model controller gives the ``x*`` of the true plant.
+
+    Args:
+        controller: the backstepping controller (its gains, its system's couplings and box).
+        v_hat: ``υ̂`` ``(n,)`` (a scalar is broadcast).
+        lower, upper: the box ``X`` (default: the system's).
+
+    Returns:
+        A :class:`SetPoint`.
+
+    Examples:
+        >>> import isps_torch as ip
+        >>> plant = ip.maglev_system()
+        >>> ctrl = ip.BacksteppingController(plant, list(plant.drifts), [1.5, 3.0, 12.0])
+        >>> sp = ip.set_point(ctrl, [200.0])
+        >>> [round(v, 4) for v in sp.x_star.tolist()], sp.inside
+        ([2.963, 0.0, 9.81], True)
+    """
+    if not isinstance(controller, BacksteppingController):
+        raise TypeError(f"controller must be a BacksteppingController, got {type(controller).__name__}")
+    system = controller.system
+    gains = [float(g) for g in controller.gains.tolist()]
+    zeta = zeta_equilibrium(gains, list(system.couplings), v_hat, controller.n)
+    lo = torch.as_tensor(system.lower if lower is None else lower, dtype=F64).flatten().cpu()
+    hi = torch.as_tensor(system.upper if upper is None else upper, dtype=F64).flatten().cpu()
+    with torch.no_grad():
+        x = phi_inverse(controller, zeta.to(device=controller.gains.device, dtype=controller.gains.dtype))
+    x = x.detach().to(device="cpu", dtype=F64)
+    margin = float(torch.minimum(x - lo, hi - x).min())
+    v = torch.as_tensor(v_hat, dtype=F64).flatten().cpu()
+    if v.numel() == 1 and controller.n > 1:
+        v = v.expand(controller.n).clone()
+    return SetPoint(v_hat=v, zeta_star=zeta, x_star=x, lower=lo, upper=hi, margin=margin, inside=margin > 0)
+
+
+def input_for_set_point(
+    controller: BacksteppingController, x_star: Tensor | Sequence[float], *, atol: float = 1e-8
+) -> Tensor:
+    """The constant ``υ̂`` whose set point is ``x_star``, where there is one: ``Eυ̂ = -Aφ(x*)``.
+
+    Only the last block of ``-Aζ*`` can be matched by an input (``E = (0, …, 0, I)ᵀ``): ``x*`` is a set point
+    of some constant input exactly when the first ``h - 1`` blocks of ``Aφ(x*)`` vanish (for maglev with the
+    exact model: ``ξ_2 = 0`` and ``ξ_3 = 2αMg``; any ``ξ_1``). Then ``υ̂`` is unique.
+
+    Args:
+        controller: the backstepping controller.
+        x_star: the desired set point ``(d,)``.
+        atol: the largest ``‖(Aφ(x*))_{1..h-1}‖_∞`` accepted as zero (scaled by ``1 + ‖Aφ(x*)‖_∞``).
+
+    Returns:
+        ``υ̂`` ``(n,)`` float64, with ``set_point(controller, υ̂).x_star ≈ x_star``.
+
+    Raises:
+        RegionError: ``x_star`` is not a set point of any constant input (the message gives the nearest
+            reachable point's residual).
+
+    Examples:
+        >>> import torch, isps_torch as ip
+        >>> plant = ip.maglev_system()
+        >>> ctrl = ip.BacksteppingController(plant, list(plant.drifts), [1.5, 3.0, 12.0])
+        >>> v = ip.input_for_set_point(ctrl, torch.tensor([2.0, 0.0, 9.81], dtype=torch.float64))
+        >>> round(float(v[0]), 6)
+        135.0
+    """
+    if not isinstance(controller, BacksteppingController):
+        raise TypeError(f"controller must be a BacksteppingController, got {type(controller).__name__}")
+    x = torch.as_tensor(x_star, dtype=controller.gains.dtype, device=controller.gains.device).reshape(1, -1)
+    if x.shape[-1] != controller.d:
+        raise ValueError(f"x_star must have d = {controller.d} entries, got {x.shape[-1]}")
+    with torch.no_grad():
+        zeta = controller.transform(x)[0].detach().to(device="cpu", dtype=F64)
+    gains = [float(g) for g in controller.gains.tolist()]
+    a = _zeta_matrix(gains, [float(b) for b in controller.system.couplings], controller.n)
+    az = a @ zeta
+    n, h = controller.n, controller.h
+    residual = float(az[: (h - 1) * n].abs().max()) if h > 1 else 0.0
+    if not residual <= atol * (1.0 + float(az.abs().max())):
+        raise RegionError(
+            f"x_star = {x.flatten().tolist()} is not the set point of any constant input: the first h - 1 blocks "
+            f"of A phi(x*) must vanish, their largest entry is {residual:.3g}"
+        )
+    return -az[(h - 1) * n :]
+
+
 def region_rates(
     gains: Sequence[float],
     lipschitz: LipschitzLike,
@@ -180,10 +316,10 @@ def region_rates(
     *,
     input_deviation: float = 0.0,
 ) -> tuple[float, tuple[float, ...], float, float]:
-    """``(k_a, (W_1..W_h), W, r_∞)`` (docs/theory.md, "The certified invariant region").
+    """``(k_a, (W_1..W_h), W, r_∞)`` (Theory: certified region).
 
     ``k_a = min_i (2λ_i - 1)`` (``2λ_h - 2`` for the last stage when ``input_deviation > 0``),
-    ``W_i = b_i + Σ_{j<i} L_{ψ_{i-1}ξ_j} b_j`` (``b_j = 0`` where ``f_j`` is known), ``W = (Σ W_i² + Δ²)^{1/2}``
+    ``W_i = ē_i + Σ_{j<i} L_{ψ_{i-1}ξ_j} ē_j`` (``ē_j = 0`` where ``f_j`` is known), ``W = (Σ W_i² + Δ²)^{1/2}``
     (``Δ`` included), ``r_∞ = W / √k_a`` (``+inf`` when ``k_a ≤ 0``).
     """
     gains = [float(g) for g in gains]
@@ -217,7 +353,7 @@ def region_rates(
 @dataclass(frozen=True)
 class CertifiedRegion:
     """A certified forward-invariant region ``R = {x : ‖φ(x) - ζ*‖ ≤ radius} ⊂ int X``
-    (docs/theory.md, "The certified invariant region"),
+    (Theory: certified region),
     or why none.
 
     Attributes:
@@ -228,7 +364,7 @@ class CertifiedRegion:
         v_hat: ``υ̂_0`` the region was computed for.
         input_deviation: ``Δ``: the region holds for every input within ``Δ`` of ``υ̂_0`` (time-varying or not).
         k_a: ``min_i(2λ_i - 1)`` (``2λ_h - 2`` in the last stage when ``Δ > 0``).
-        W_i: ``b_i + Σ_{j<i} L_{ψ_{i-1}ξ_j} b_j``.
+        W_i: ``ē_i + Σ_{j<i} L_{ψ_{i-1}ξ_j} ē_j``.
         W: ``(Σ W_i² + Δ²)^{1/2}``.
         r_inf: ``W / √k_a`` (``+inf`` when ``k_a ≤ 0``).
         r_X_bound: the lower bound on ``r_X`` (face grid + ``L_φ``); ``None`` where the face dimension forbids a
@@ -245,7 +381,7 @@ class CertifiedRegion:
         volume_samples, volume_confidence: its settings.
         G_min_singular_value: the smallest ``σ_min(G(x))`` found over samples of ``R`` (an estimate).
         lower, upper: the box ``X``.
-        error_bounds, lipschitz: the ``b_i`` and the ``L_{psi_j xi_k}`` table the region was computed from.
+        error_bounds, lipschitz: the ``ē_i`` and the ``L_{psi_j xi_k}`` table the region was computed from.
         controller: the controller ``φ`` belongs to (not serialised; needed by :meth:`contains` and
             :meth:`sample`; :meth:`with_controller` attaches one to a region read back by :meth:`from_dict`).
     """
@@ -1053,7 +1189,7 @@ def certified_region(
     Args:
         controller: the backstepping controller (``φ`` = its ``transform``; ``G`` = its system's input gain).
         gains: ``[λ_1..λ_h]``, checked against the controller's (``None``: the controller's).
-        error_bounds: per subsystem ``b_i`` (``None``/``0`` where ``f_i`` is known), as for the certificate.
+        error_bounds: per subsystem ``ē_i`` (``None``/``0`` where ``f_i`` is known), as for the certificate.
         lipschitz: the ``L_{ψ_j ξ_k}`` table (or a :class:`~isps_torch.control.PsiLipschitz`).
         lower, upper: the box ``X`` (default: the system's).
         v_hat: ``υ̂_0`` ``(n,)``: the constant input, or the mean of a time-varying one.

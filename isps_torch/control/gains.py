@@ -1,5 +1,4 @@
-"""The gain conditions of Theorem 4.1 (docs/theory.md, "Theorem 4.1 in our notation") and an automatic
-choice of gains that meets them.
+"""The gain conditions of Theorem 4.1 and an automatic choice of gains that meets them.
 
 .. math::
     \\lambda_1 > 1,\\qquad
@@ -29,6 +28,13 @@ def lipschitz_table(lipschitz: LipschitzLike, h: int) -> tuple[tuple[float, ...]
     ``lipschitz`` is a :class:`~isps_torch.control.PsiLipschitz` or its rows; row ``j`` must hold ``j``
     non-negative values (``+inf`` allowed). The certificate, the region and the tubes read the constants here.
 
+    Args:
+        lipschitz: a :class:`~isps_torch.control.PsiLipschitz` or its ``h - 1`` rows.
+        h: the number of stages.
+
+    Returns:
+        The table, row ``j`` holding ``L_{psi_j xi_1..j}`` as floats.
+
     Raises:
         ValueError: a wrong number of rows or of values in a row, or a negative or NaN value.
     """
@@ -53,6 +59,14 @@ def stage_threshold(i: int, h: int, table: Sequence[Sequence[float]]) -> float:
     """The strict lower bound on ``lambda_i`` (1-based): ``base + sum_{j<i} L_{psi_{i-1} xi_j}``.
 
     ``base = 1.5`` for the last stage ``i = h`` (also when ``h = 1``), else ``1``; no sum for ``i = 1``.
+
+    Args:
+        i: the stage, 1-based (``1 <= i <= h``).
+        h: the number of stages.
+        table: the Lipschitz table ``L_{psi_{i-1} xi_j}`` (row ``i - 2`` for stage ``i``).
+
+    Returns:
+        The threshold ``lambda_i`` must exceed.
     """
     base = 1.5 if i == h else 1.0
     return base + (math.fsum(table[i - 2]) if i >= 2 else 0.0)

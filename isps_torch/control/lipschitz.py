@@ -1,12 +1,12 @@
 """Bounds ``L_{psi_j xi_k} >= sup_X ||d psi_j / d xi_k||_2`` on the virtual controls' Jacobians
-(docs/theory.md, "Theorem 4.1 in our notation").
+(Theory: Theorem 4.1 in our notation).
 
 Theorem 4.1 needs, for ``j = 1..h-1`` and ``k = 1..j``,
 
 .. math::
     L_{\\psi_j\\xi_k} \\ge \\sup_{x \\in X} \\big\\| \\partial\\psi_j / \\partial\\xi_k (x) \\big\\|_2
 
-(the spectral norm of an ``n x n`` block, docs/theory.md, "The setting"). The supremum is estimated, not
+(the spectral norm of an ``n x n`` block, Theory: the setting). The supremum is estimated, not
 proved: a dense sample of
 ``X`` (a scrambled Sobol sequence plus the corners of the box), then projected gradient ascent on the spectral
 norm from the best sampled points of each block, and finally a stated relative margin,

@@ -55,6 +55,8 @@ class DriftDataset:
         source: ``"uniform" | "trajectory" | "file" | "sobol" | "grid" | "greedy_variance"``.
         noise_std: the measurement noise ``rho_f`` that was added (0 for file data: already in the data).
         states: ``(N, d)`` the measured states (for reference and storage).
+        meta: what the source records besides: ``tau`` (trajectory), ``path`` (file), ``design`` (the designed
+            sources' summaries per subsystem); may be empty.
     """
 
     subsystems: dict[int, SubsystemData]
@@ -67,7 +69,7 @@ class DriftDataset:
         return self.subsystems[i]
 
     def arrays(self) -> dict[str, np.ndarray]:
-        """The arrays of ``dataset.npz`` (docs/reference/run-folder.md): ``inputs_<i>`` and ``targets_<i>``,
+        """The arrays of ``dataset.npz`` (Run folder reference): ``inputs_<i>`` and ``targets_<i>``,
         1-based."""
         out: dict[str, np.ndarray] = {}
         for i, sub in sorted(self.subsystems.items()):
@@ -89,6 +91,18 @@ def build_dataset(
     """Subtract the known terms from measured derivatives and add noise ``N(0, noise_std^2)``.
 
     ``y_i = dxi_i/dt - b_i xi_{i+1}`` (``i < h``) and ``y_h = dxi_h/dt - G(nu_h) u``, for each unknown ``i``.
+
+    Args:
+        system: the plant (couplings, input gain, unknown subsystems).
+        states: ``(N, d)`` measured states ``xi``.
+        derivatives: ``(N, d)`` measured ``dxi/dt``.
+        inputs: ``(N, m)`` the inputs ``u`` applied (needed when the last subsystem is unknown).
+        noise_std: the standard deviation of the added noise (``0``: none).
+        generator: the noise's random stream.
+        source: the name recorded in the dataset (``DriftDataset.source``).
+
+    Returns:
+        The :class:`DriftDataset` of the unknown subsystems.
     """
     d, n = system.d, system.n
     states = torch.as_tensor(states, dtype=system.dtype)

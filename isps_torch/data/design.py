@@ -1,6 +1,6 @@
 """Data design: where to measure so that ``rho_bar`` is small for a given ``N`` (``docs/theory.md``, "Data design").
 
-Every error bound is ``b_i = ||eta_i|| ||rho_bar_i||`` with ``rho_bar_i`` the largest posterior std over the box
+Every error bound is ``ē_i = ||eta_i|| ||rho_bar_i||`` with ``rho_bar_i`` the largest posterior std over the box
 ``N_i`` (paper §3.2, Lemmas 3.2 and 3.4), and the posterior variance
 
 .. math::
@@ -250,7 +250,14 @@ def grid_design(
 
     The actual number of points (``Design.count``, ``<= count``) is the product of ``Design.grid_counts``.
 
-    Example:
+    Args:
+        lower, upper: the box, ``(d,)`` each.
+        count: the largest number of points.
+        weights: per-axis weights for the counts (e.g. inverse lengthscales); ``None``: equal.
+        key: the name of ``count`` in error messages (e.g. the config key).
+        dtype, device: of the points.
+
+    Examples:
         >>> d = grid_design([0.0, 0.0], [1.0, 2.0], 10)
         >>> d.grid_counts, d.count, float(d.points[:, 1].max())
         ((3, 3), 9, 2.0)
@@ -283,7 +290,17 @@ def sobol_design(
     device: torch.device | str | None = None,
 ) -> Design:
     """``count`` scrambled Sobol points of the box (:class:`torch.quasirandom.SobolEngine`, ``seed``); the same
-    seed gives the same points."""
+    seed gives the same points.
+
+    Args:
+        lower, upper: the box, ``(d,)`` each.
+        count: the number of points.
+        seed: the scrambling seed.
+        dtype, device: of the points.
+
+    Returns:
+        The :class:`Design`.
+    """
     t0 = time.perf_counter()
     lo, hi = _box(lower, upper, dtype, device)
     if count < 1:
@@ -606,7 +623,7 @@ def greedy_variance_design(
         A :class:`Design` with ``points`` ``(count, D)`` and, per point, the summed variance just before it
         was added.
 
-    Example:
+    Examples:
         >>> hp = GPHyperparameters(signal_std=(1.0,), lengthscales=((0.2,),), noise_std=(0.01,))
         >>> d = greedy_variance_design(hp, [0.0], [1.0], 5, candidates=256, ascent_steps=0)
         >>> d.points.shape, bool((d.variance[1:] <= d.variance[:-1] + 1e-12).all())

@@ -14,7 +14,7 @@ Sources:
   names them ``x1..xd, dx1..dxd, u1..un``, in any order). States must lie in ``X``; see
   :func:`load_measurements` for every check.
 
-Designed sources (docs/theory.md, "Data design"; :mod:`isps_torch.data.design`), same measurement model as
+Designed sources (Theory: data design; :mod:`isps_torch.data.design`), same measurement model as
 ``uniform``
 (``y_i = f_i(nu_i) + w``, the known terms subtracted from the true vector field at ``u = 0``):
 
@@ -268,7 +268,7 @@ def greedy_variance_dataset(
     seed: int = 0,
     progress: bool = False,
 ) -> DriftDataset:
-    """Designed source ``greedy_variance`` (docs/theory.md, "Data design"), per unknown subsystem ``i``:
+    """Designed source ``greedy_variance`` (Theory: data design), per unknown subsystem ``i``:
 
     * with ``hyperparameters[i]`` (fixed, e.g. the paper's): :func:`~isps_torch.data.design.greedy_variance_design`
       of ``samples`` inputs directly (the variance needs no targets), then one measurement at each;
@@ -360,7 +360,7 @@ def greedy_variance_dataset(
 
 #: The values of ``data.source``.
 SOURCES = ("uniform", "trajectory", "file", "sobol", "grid", "greedy_variance")
-#: The designed sources (docs/theory.md, "Data design").
+#: The designed sources (Theory: data design).
 DESIGNED_SOURCES = ("sobol", "grid", "greedy_variance")
 
 
@@ -378,13 +378,30 @@ def collect_data(
     seed: int = 0,
     progress: bool = False,
 ) -> DriftDataset:
-    """Dispatch to one of the sources (paper Assumption 3.3; docs/theory.md, "Data design").
+    """Dispatch to one of the sources (paper Assumption 3.3; Theory: data design).
 
     ``samples`` defaults to 200 for the simulated sources and to every row for a file (a smaller ``samples``
     keeps the file's first rows). ``hyperparameters`` (``{i: GPHyperparameters}``, fixed ones) and ``design``
-    (:class:`~isps_torch.design.DesignSettings` or a mapping of its fields) are used by the designed sources
+    (:class:`~isps_torch.data.design.DesignSettings` or a mapping of its fields) are used by the designed sources
     ``grid`` (lengthscales only orient the grid) and ``greedy_variance``; ``seed`` seeds the refits of the
     latter and ``progress`` shows its bars. ``uniform``, ``trajectory`` and ``file`` ignore them.
+
+    Args:
+        system: the plant to sample.
+        source: ``uniform``, ``trajectory``, ``file``, ``grid``, ``sobol`` or ``greedy_variance``.
+        samples: the number of samples (see above).
+        noise_std: the measurement noise added to the targets.
+        path: the data file (``source='file'``).
+        tau: the finite-difference step of the ``trajectory`` source.
+        generator: the random stream of the samples and the noise.
+        hyperparameters: ``{i: GPHyperparameters}`` for the designed sources.
+        design: :class:`~isps_torch.data.design.DesignSettings` (or a mapping of its fields) for
+            ``greedy_variance``.
+        seed: seeds the refits of ``greedy_variance``.
+        progress: show progress bars.
+
+    Returns:
+        The :class:`DriftDataset`.
     """
     if source != "file" and samples is None:
         samples = 200

@@ -1,4 +1,4 @@
-"""Run folders with atomic files and an explicit completion marker (SPEC §11, reliability).
+"""Run folders with atomic files and an explicit completion marker (run-folder reference, reliability).
 
 (Why one module of ~680 lines: it is self-contained — numpy and the standard library only, no package
 imports — so that a process can load it by path without importing torch; the kill tests in
@@ -20,7 +20,7 @@ system's factory file); :func:`verify_integrity` and :func:`inspect_run` check t
 truncated, missing or extra records — integrity, not authentication: whoever can edit a record can edit
 ``metrics.json`` too.
 
-Example:
+Examples:
     >>> with RunFolder.create("runs", "maglev_paper") as run:  # doctest: +SKIP
     ...     run.write_yaml("config.yaml", config)
     ...     run.write_npz("closeness.npz", t=t, closeness=d)
@@ -164,7 +164,7 @@ def to_strict_json(obj: Any) -> Any:
         TypeError: for a value with no JSON representation (complex numbers, arbitrary objects); the message
             gives its location, e.g. ``$.bounds.samples``.
 
-    Example:
+    Examples:
         >>> to_strict_json({"k": float("inf"), "rho": np.array([1.0, np.nan])})
         {'k': None, 'rho': [1.0, None]}
     """
@@ -424,6 +424,10 @@ class RunFolder:
         root: the run folder (``output_dir/name`` or ``output_dir/name_<k>``).
         name: its final folder name (the requested name, or with a ``_<k>`` suffix).
         requested_name: the name asked for.
+
+    Args:
+        root: the run folder (made by :meth:`create`; do not call the constructor directly).
+        requested_name: the name asked for (``root``'s name when ``None``).
     """
 
     def __init__(self, root: str | os.PathLike, *, requested_name: str | None = None) -> None:
@@ -445,7 +449,7 @@ class RunFolder:
         ...}`` is written at once.
 
         Args:
-            output_dir: the parent folder (SPEC's ``output.dir``, default ``runs``).
+            output_dir: the parent folder (the config's ``output.dir``, default ``runs``).
             name: the run name (a single folder name).
             max_tries: give up after this many taken names.
 
@@ -603,7 +607,7 @@ class RunFolder:
         :func:`integrity_record` of the folder as it is now); a ``dict`` passed in gets the same entry.
 
         Args:
-            metrics: the run's metrics (SPEC §11 keys); NaN/±inf become ``null``.
+            metrics: the run's metrics (run-folder reference keys); NaN/±inf become ``null``.
             inputs: files outside the folder the records depend on (``{"system.factory": path}`` or
                 ``(path, sha256)``), hashed into the record as well.
 

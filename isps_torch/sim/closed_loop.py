@@ -1,4 +1,4 @@
-"""Closed-loop simulation of trajectory pairs with statuses (docs/concepts.md, "Simulation").
+"""Closed-loop simulation of trajectory pairs with statuses (Concepts: simulation).
 
 Both trajectories of every pair ``(x, x')`` are integrated as one batch of ``2P`` states with classic RK4
 (:func:`~isps_torch.sim.rk4.rk4_step`) of the closed loop
@@ -8,10 +8,9 @@ Both trajectories of every pair ``(x, x')`` are integrated as one batch of ``2P`
 
 where ``F = system.vector_field`` uses the plant's *true* drifts and ``kappa = controller`` the controller's
 *models* ``mu_i``. Along the way the closeness ``d(t) = ||phi(xi(t)) - phi(xi'(t))||_2`` (``phi`` =
-``controller.transform``, docs/theory.md, "Theorem 4.1 in our notation") is recorded at every step.
+``controller.transform``, Theorem 4.1) is recorded at every step.
 
-Statuses (docs/reference/run-folder.md, "Trajectory statuses"). Every state on the grid (the initial one
-included, step ``0``) is checked:
+Statuses (Concepts: simulation). Every state on the grid (the initial one included, step ``0``) is checked:
 
 * **Leaving the box is recorded, not fatal.** The first step ``k`` at which a trajectory's state is outside
   ``X`` (beyond ``box_atol``) is its ``exit_step``; from then on its status is
@@ -107,6 +106,11 @@ class PairSimulation:
         dt: the step.
         steps: the number of RK4 steps.
         stop_on_exit: whether trajectories were frozen on leaving ``X`` (see :func:`simulate_pairs`).
+        reference_distance, reference_exceed_step, reference_max_ratio: with a certified ``region``: ``(T_s, P,
+            2)`` ``||phi(xi(t)) - zeta*||`` on the recorded-state grid, ``(P, 2)`` the first step above the
+            region's absolute bound (``-1``: never), ``(P, 2)`` the largest ratio to that bound; else ``None``.
+        tube_distance, tube_exceed_step, tube_max_ratio: the same against the tube of the certified set (a
+            :class:`TubeReference`): ``||phi(xi(t)) - zeta_bar(t)||`` and its bound; else ``None``.
     """
 
     t: Tensor
@@ -133,7 +137,7 @@ class PairSimulation:
     dt: float
     steps: int
     stop_on_exit: bool = False
-    #: With ``reference`` (docs/theory.md, "The certified invariant region"):
+    #: With ``reference`` (Theory: certified region):
     #: ``(T_s, P, 2)`` ``||phi(xi(t)) - zeta*||`` of both trajectories on the
     #: recorded-state grid (NaN once frozen); ``None`` without a reference.
     reference_distance: Tensor | None = None
@@ -866,7 +870,7 @@ def simulate_pairs(
         chunk_size: integrate at most this many pairs (``2 * chunk_size`` trajectories) at a time, each chunk
             over the whole horizon, to bound memory; the results do not depend on it. ``None``: one chunk.
         progress: show a tqdm progress bar over the steps.
-        reference: optional ``zeta*`` ``(d,)`` (docs/theory.md, "The certified invariant region"):
+        reference: optional ``zeta*`` ``(d,)`` (Theory: certified region):
             also track ``||phi(xi(t)) - zeta*||`` of every
             trajectory at every step (:attr:`PairSimulation.reference_distance` on the recorded-state grid).
         reference_bound: with ``reference``: ``bound(t, eps0) -> (N,)``, the bound on ``||phi - zeta*||`` at
@@ -880,7 +884,7 @@ def simulate_pairs(
     Returns:
         A :class:`PairSimulation`.
 
-    Example:
+    Examples:
         >>> import torch
         >>> from isps_torch.systems import StrictFeedbackSystem
         >>> sys = StrictFeedbackSystem(n=1, couplings=[], input_gain=1.0, drifts=[lambda nu: -nu],

@@ -1,5 +1,5 @@
 """Trajectory pairs ``(x, x')`` with their inputs ``(v_hat, v_hat')`` for the δ-ISpS check
-(docs/concepts.md, "Simulation").
+(Concepts: simulation).
 
 Three sampled families, and the config's explicit pairs:
 
@@ -15,7 +15,7 @@ Three sampled families, and the config's explicit pairs:
 * ``"config"``: the config's list of ``[x, x']`` (:func:`config_pairs`).
 
 Three more families sample the certified invariant region ``R = {x : ||phi(x) - zeta*|| <= r}``
-(docs/theory.md, "The certified invariant region")
+(Theory: certified region)
 (:class:`~isps_torch.certify.region.CertifiedRegion`, given as ``region=``): ``epsilon`` uniform in the ball of radius
 ``r`` (direction uniform, norm ``r U^{1/d}``), ``x = phi^{-1}(zeta* + epsilon)``:
 
@@ -72,8 +72,7 @@ PAIR_FAMILIES: tuple[str, ...] = (
 )
 #: The default sampled families (all of ``X``).
 SAMPLED_FAMILIES: tuple[str, ...] = ("uniform", "near", "input")
-#: The families sampled in the certified invariant region (docs/theory.md, "The certified invariant region");
-#: they need ``region=``.
+#: The families sampled in the certified invariant region (Theory: certified region); they need ``region=``.
 REGION_FAMILIES: tuple[str, ...] = ("region", "region_near", "region_input")
 #: The families sampled in the tube-certified set; they need ``certified_set=`` (and ``certified_input_set=``).
 CERTIFIED_FAMILIES: tuple[str, ...] = ("certified", "certified_near", "certified_input")
@@ -89,7 +88,7 @@ class PairSet:
         family: ``(P,)`` int64 codes into :attr:`family_names`.
         family_names: the names the codes refer to (:data:`PAIR_FAMILIES` by default).
 
-    Example:
+    Examples:
         >>> from isps_torch.systems import maglev_system
         >>> g = torch.Generator().manual_seed(0)
         >>> ps = sample_pairs(maglev_system(), count=7, v_hat=torch.tensor([200.0]), generator=g)
@@ -250,6 +249,14 @@ def place_in_box(x: Tensor, delta: Tensor, lower: Tensor, upper: Tensor) -> Tens
     Each coordinate of ``delta`` that would leave the box is reflected (``||delta||`` unchanged); if
     ``x + delta`` is still outside, ``delta`` is shrunk toward ``x`` by the largest factor ``s in (0, 1]``
     with ``x + s delta`` in the box. ``x`` must lie in the box.
+
+    Args:
+        x: ``(..., d)`` points in the box.
+        delta: ``(..., d)`` offsets.
+        lower, upper: ``(d,)`` the box.
+
+    Returns:
+        ``x + s delta'`` ``(..., d)`` in the box.
     """
     out = (x + delta < lower) | (x + delta > upper)
     delta = torch.where(out, -delta, delta)
@@ -571,6 +578,7 @@ def config_pairs(
         v_hat: ``(n,)`` or ``(P, n)`` input of trajectory ``a``.
         v_hat_prime: the same for trajectory ``b``; defaults to ``v_hat``.
         system: if given, ``d`` and ``n`` are checked against it.
+        dtype, device: of the tensors.
     """
     try:
         s = torch.as_tensor(initial_states, dtype=dtype)
@@ -619,6 +627,12 @@ def concat_pairs(pair_sets: Sequence[PairSet]) -> PairSet:
     """Concatenate pair sets in order (e.g. the config's pairs first, then the sampled ones).
 
     Family codes are re-mapped onto the union of the sets' ``family_names`` (in order of appearance).
+
+    Args:
+        pair_sets: the sets, in order.
+
+    Returns:
+        One :class:`PairSet`.
     """
     sets = list(pair_sets)
     if not sets:

@@ -1,4 +1,4 @@
-"""Trajectory statuses (SPEC §9): ok, left the box ``X``, or non-finite.
+"""Trajectory statuses (Concepts: simulation): ok, left the box ``X``, or non-finite.
 
 A trajectory that leaves ``X`` is outside the region where the GP error bounds (and hence the certificate)
 hold: that is recorded (it stays ``LEFT_BOX`` even if it comes back) and, by default, the trajectory goes on
@@ -20,7 +20,7 @@ from torch import Tensor
 class TrajectoryStatus(IntEnum):
     """Status of a simulated trajectory; larger codes are worse.
 
-    Example:
+    Examples:
         >>> TrajectoryStatus.LEFT_BOX.label
         'left_box'
         >>> TrajectoryStatus.from_label("non_finite") is TrajectoryStatus.NON_FINITE
@@ -51,7 +51,14 @@ def status_labels() -> tuple[str, ...]:
 
 
 def count_statuses(codes: Tensor) -> dict[str, int]:
-    """``{label: count}`` over a tensor of status codes, with every label present (zero counts included)."""
+    """``{label: count}`` over a tensor of status codes, with every label present (zero counts included).
+
+    Args:
+        codes: int :class:`TrajectoryStatus` codes, any shape.
+
+    Returns:
+        The counts.
+    """
     codes = codes.reshape(-1).to(torch.int64)
     counts = torch.bincount(codes.cpu(), minlength=len(TrajectoryStatus)).tolist()
     if len(counts) > len(TrajectoryStatus):

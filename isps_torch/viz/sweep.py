@@ -1,4 +1,4 @@
-"""Sweep figures: a run's headline metrics against one numeric axis, seeds as spread (docs/how-to.md, "Sweeps")."""
+"""Sweep figures: a run's headline metrics against one numeric axis, seeds as spread (How-to: sweeps)."""
 
 from __future__ import annotations
 

@@ -32,7 +32,15 @@ STAGES_DIR = "stages"
 
 
 def stream_generator(seed: int, stream: str) -> torch.Generator:
-    """A ``torch.Generator`` for one named stream of the run's seed."""
+    """A ``torch.Generator`` for one named stream of the run's seed.
+
+    Args:
+        seed: the run's seed (``seed`` of the config).
+        stream: the stream's name (one of ``STREAMS``).
+
+    Returns:
+        A seeded ``torch.Generator`` (CPU).
+    """
     return torch.Generator().manual_seed((int(seed) * 1_000_003 + STREAMS[stream] * 7919) % (2**63 - 1))
 
 
@@ -82,7 +90,7 @@ class StageContext:
 
 
 def json_float(x) -> float | None:
-    """``float(x)``, or ``None`` for ``None``/NaN/inf (strict JSON, SPEC §11)."""
+    """``float(x)``, or ``None`` for ``None``/NaN/inf (strict JSON, run-folder reference)."""
     if x is None:
         return None
     x = float(x)

@@ -1,4 +1,4 @@
-"""Stage 4, synthesize the controller (SPEC §7, §8): gains (automatic where asked), the Lipschitz table
+"""Stage 4, synthesize the controller (Theorem 4.1): gains (automatic where asked), the Lipschitz table
 ``L_{psi_j xi_k}``, the theorem's gain conditions, and whether ``G`` is invertible on ``X`` (sampled minimum
 singular value) -> ``stages/control.json``."""
 
@@ -16,7 +16,15 @@ from .results import ControlResult, ModelsResult
 
 
 def synthesize_controller(ctx: StageContext, models: ModelsResult) -> ControlResult:
-    """The backstepping controller of Theorem 4.1 for ``models.drift_models``, with its gains checked."""
+    """The backstepping controller of Theorem 4.1 for ``models.drift_models``, with its gains checked.
+
+    Args:
+        ctx: the run's :class:`StageContext`.
+        models: the models stage's result.
+
+    Returns:
+        The :class:`ControlResult`.
+    """
     cc = ctx.cfg.controller
     lip_kw = {
         "samples": cc.lipschitz.samples,

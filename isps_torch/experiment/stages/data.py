@@ -1,4 +1,4 @@
-"""Stage 1, collect data (SPEC §4): the training data of each unknown ``f_i`` -> ``dataset.npz``.
+"""Stage 1, collect data (paper Assumption 3.3): the training data of each unknown ``f_i`` -> ``dataset.npz``.
 
 A new ``data.source`` is dispatched in :func:`isps_torch.data.collect_data`; a source that needs GP
 hyperparameters or a fit of its own (e.g. a variance-driven design, SPEC §14) is called here instead, with the
@@ -23,7 +23,14 @@ def needs_data(ctx: StageContext) -> bool:
 
 
 def collect(ctx: StageContext) -> DataResult:
-    """Collect the data the config asks for and write ``dataset.npz`` (empty when nothing is learned)."""
+    """Collect the data the config asks for and write ``dataset.npz`` (empty when nothing is learned).
+
+    Args:
+        ctx: the run's :class:`StageContext`.
+
+    Returns:
+        The :class:`DataResult`.
+    """
     dc = ctx.cfg.data
     with ctx.timed("data"):
         dataset: DriftDataset | None = None

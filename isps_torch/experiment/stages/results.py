@@ -30,6 +30,11 @@ class DataResult:
 
     Files: ``dataset.npz``. Rebuilt by ``load_run`` from ``dataset.npz`` as arrays only (``dataset`` is
     ``None`` there: a reused run fits nothing).
+
+    Args:
+        dataset: the :class:`~isps_torch.data.DriftDataset`, or ``None``.
+        arrays: the arrays written to ``dataset.npz``.
+        design: the design's record (``metrics.json`` ``data.design``), ``None`` for an undesigned source.
     """
 
     dataset: DriftDataset | None
@@ -40,7 +45,7 @@ class DataResult:
 
 @dataclass(frozen=True)
 class ModelsResult:
-    """Fit models (SPEC §5).
+    """Fit models (paper §3.2).
 
     Attributes:
         drift_models: ``mu_i`` per subsystem (``h`` entries): a GP posterior, the true ``f_i`` (known
@@ -62,13 +67,13 @@ class ModelsResult:
 
 @dataclass(frozen=True)
 class BoundsResult:
-    """Bound errors (SPEC §6).
+    """Bound errors (paper Lemmas 3.2–3.5).
 
     Attributes:
         rho_bar: per subsystem ``{"norm", "values", "argmax"}`` of ``max rho`` over ``N_i``, ``None`` where
             known or not a GP.
         rho_norm: ``{i: ||rho_bar_i||}``.
-        error_bounds: per subsystem the ``b_i = ||eta_i|| ||rho_bar_i||`` used (``None`` where known).
+        error_bounds: per subsystem the ``ē_i = ||eta_i|| ||rho_bar_i||`` used (``None`` where known).
         mc: ``metrics.json["mc_probability"]``.
         probability_lower: the lower confidence limit the certificate inherits (Remark 4.3).
         probability_source: which bound that probability belongs to.
@@ -92,7 +97,7 @@ class BoundsResult:
 
 @dataclass(frozen=True)
 class ControlResult:
-    """Synthesize the controller (SPEC §7, §8 first two items).
+    """Synthesize the controller (Theorem 4.1 first two items).
 
     Attributes:
         gains: ``(lambda_1, ..., lambda_h)`` (automatic where the config says ``auto``/``null``).
@@ -145,7 +150,7 @@ class CertifiedSetResult:
 
 @dataclass(frozen=True)
 class CertifyResult:
-    """Certify (SPEC §8; §13 for the region; the certified set by tubes).
+    """Certify (Theorem 4.1; §13 for the region; the certified set by tubes).
 
     Attributes:
         certificate: ``k``, ``c~``, both bounds (paper, corrected).
@@ -165,7 +170,7 @@ class CertifyResult:
 
 @dataclass(frozen=True)
 class DrawnPairs:
-    """Simulate, step (a): every pair of the run, drawn before any sharding (SPEC §9).
+    """Simulate, step (a): every pair of the run, drawn before any sharding (Concepts: simulation).
 
     Attributes:
         pairs: the config's pairs first, then the sampled ones; ``v_hat``/``v_hat_prime`` hold the per-pair
@@ -196,6 +201,8 @@ class PairOutcomes:
             when a certified region was tracked (SPEC §13), else ``None``; ref_exceed_step: ``(2, P)`` int64
             first step above the region's absolute bound (``-1``: never); ref_max_ratio: ``(2, P)`` the
             largest ``||phi - zeta*|| / bound``.
+        tube_distance, tube_exceed_step, tube_max_ratio: the same for the tube of the certified set
+            (``||phi - zeta_bar(t)||`` against its bound), when one was tracked, else ``None``.
     """
 
     t: Tensor
@@ -259,6 +266,12 @@ class SimulationResult:
 
     ``region``: the certified region the pairs were drawn and checked against (SPEC §13), when it differs from
     ``CertifyResult.region`` (recomputed for a reused run's new ``sim.v_hat``), else ``None``.
+
+    Args:
+        drawn: step (a), the pairs.
+        outcomes: step (b), their trajectories' closeness and statuses.
+        falsification: step (c), the bounds checked.
+        region: see above.
     """
 
     drawn: DrawnPairs
@@ -269,7 +282,12 @@ class SimulationResult:
 
 @dataclass(frozen=True)
 class StageResults:
-    """Every stage's result of one run, in path order (what the report and ``load_run`` hand out)."""
+    """Every stage's result of one run, in path order (what the report and ``load_run`` hand out).
+
+    Args:
+        data, models, bounds, control, certify: the stages' results.
+        simulation: the simulate stage's (``None`` for a run without pairs).
+    """
 
     data: DataResult
     models: ModelsResult

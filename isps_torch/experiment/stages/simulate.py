@@ -1,4 +1,4 @@
-"""Stage 6, simulate pairs (SPEC §9) in three steps with clear boundaries -> ``closeness.npz``:
+"""Stage 6, simulate pairs (Concepts: simulation) in three steps with clear boundaries -> ``closeness.npz``:
 
 (a) :func:`draw_pairs` draws *every* pair of the run (the config's pairs, then the sampled families) from the
     ``pairs`` stream, before anything is split; a new family (e.g. ``region``) is drawn here;
@@ -39,7 +39,16 @@ from .results import CertifyResult, ControlResult, DrawnPairs, Falsification, Pa
 
 
 def simulate(ctx: StageContext, control: ControlResult, certified: CertifyResult) -> SimulationResult:
-    """Steps (a), (b), (c) on the run's device; writes ``closeness.npz``."""
+    """Steps (a), (b), (c) on the run's device; writes ``closeness.npz``.
+
+    Args:
+        ctx: the run's :class:`StageContext`.
+        control: the control stage's result.
+        certified: the certify stage's result.
+
+    Returns:
+        The :class:`SimulationResult`.
+    """
     region = current_region(ctx, control, certified.region)  # recomputed if sim.v_hat changed (a reused run)
     recomputed = region is not certified.region
     if recomputed:
@@ -56,7 +65,7 @@ def simulate(ctx: StageContext, control: ControlResult, certified: CertifyResult
         f"dt = {sc.dt}"
     )
     with ctx.timed("simulation"):
-        if sc.workers > 1 and len(drawn.pairs) > 1:  # SPEC §15: shards on sc.workers workers, gathered
+        if sc.workers > 1 and len(drawn.pairs) > 1:  # How-to: sweeps: shards on sc.workers workers, gathered
             from ..shards import integrate_sharded
 
             outcomes = integrate_sharded(
@@ -105,6 +114,13 @@ def draw_pairs(ctx: StageContext, certified: CertifyResult | None = None) -> Dra
 
     ``certified`` carries what a family may need from the certify stage (``certified.region`` for the
     ``region`` family, SPEC §13); the existing families draw from the ``pairs`` stream exactly as before.
+
+    Args:
+        ctx: the run's :class:`StageContext`.
+        certified: see above.
+
+    Returns:
+        The :class:`DrawnPairs`.
     """
     sc, system = ctx.cfg.sim, ctx.system
     zero = torch.zeros(system.n, dtype=F64)
@@ -119,7 +135,7 @@ def draw_pairs(ctx: StageContext, certified: CertifyResult | None = None) -> Dra
         )
         families = tuple(f for f in families if f not in REGION_FAMILIES)
         wanted = []
-    if wanted:  # SPEC §13: drawn after the families listed before them, from the same stream
+    if wanted:  # Theory: certified region: drawn after the families listed before them, from the same stream
         if region is None:
             raise RegionError(
                 f"sim.families {wanted} sample the certified invariant region, which was not computed "
@@ -219,12 +235,14 @@ def integrate_pairs(
             ``b`` gets ``v_hat(t) + pairs.v_hat_prime``.
         v_hat: the common input ``v_hat(t) -> (n,)``.
         record: the pairs (indices into ``pairs``, or a count of leading pairs) whose states are recorded.
-        device: where to integrate. progress: a progress bar over the steps.
+        device: where to integrate.
+        progress: a progress bar over the steps.
         region: a certified :class:`~isps_torch.region.CertifiedRegion`: also track ``||phi - zeta*||`` of every
-            trajectory against its absolute bound (SPEC §13; ``PairOutcomes.ref_*``).
+            trajectory against its absolute bound (Theory: certified region; ``PairOutcomes.ref_*``).
         certified_set: a :class:`~isps_torch.tube.CertifiedSet`: also track ``||phi - zeta_bar(t)||`` of every
             trajectory against its tube (``PairOutcomes.tube_*``), with ``tube_key`` ``(P, 2)`` the input
             deviation of each trajectory's tube.
+        tube_key: per pair, the index of its initial state in the certified set (``-1``: not tracked).
     """
     off_a, off_b = pairs.v_hat.to(device), pairs.v_hat_prime.to(device)
     rec = tuple(range(record)) if isinstance(record, int) else tuple(record)
@@ -275,7 +293,14 @@ _OUTCOME_TENSORS = (
 
 
 def gather_outcomes(parts: Sequence[PairOutcomes]) -> PairOutcomes:
-    """The outcomes of consecutive shards, concatenated in pair order (recorded states in shard order)."""
+    """The outcomes of consecutive shards, concatenated in pair order (recorded states in shard order).
+
+    Args:
+        parts: the shards' outcomes, in pair order.
+
+    Returns:
+        One :class:`PairOutcomes`.
+    """
     if not parts:
         raise ValueError("gather_outcomes needs at least one shard")
     if len(parts) == 1:
@@ -312,7 +337,19 @@ def falsify(
     tubes: bool = False,
 ) -> Falsification:
     """Both bounds of the certificate along each pair, and the pairs whose closeness exceeds them; with a
-    certified ``region``, the region pairs' counts (:func:`region_counts`)."""
+    certified ``region``, the region pairs' counts (:func:`region_counts`).
+
+    Args:
+        sc: the ``sim`` section.
+        cert: the certificate.
+        drawn: the pairs.
+        out: their outcomes.
+        region: the certified region, if any.
+        tubes: the pairs were tracked against the tubes of the certified set (count the ``certified*`` families).
+
+    Returns:
+        The :class:`Falsification`.
+    """
     t, clos, d0, dv = out.t, out.closeness, out.d0, out.dv_inf
     status = out.status.clone()
     # A pair whose closeness is NaN while both states stayed finite (phi itself failed, e.g. a user model
@@ -327,7 +364,7 @@ def falsify(
     finite = status != int(TrajectoryStatus.NON_FINITE)
     viol_paper, viol_corr = exceeds(clos, b_paper), exceeds(clos, b_corr)
     violations = {
-        # SPEC §8/§11: over all pairs (and all times) whose closeness is defined, i.e. every finite pair
+        # Theorem 4.1/§11: over all pairs (and all times) whose closeness is defined, i.e. every finite pair
         "paper": int((viol_paper & finite).sum()),
         "corrected": int((viol_corr & finite).sum()),
         "pairs_counted": int(finite.sum()),
@@ -364,7 +401,7 @@ def recorded_extra(drawn: DrawnPairs, per_group: int = 8) -> tuple[list[int], li
 
 
 def region_mask(families: Sequence[str]) -> Tensor:
-    """``(P,)`` bool: the pairs of the region families (SPEC §13)."""
+    """``(P,)`` bool: the pairs of the region families (Theory: certified region)."""
     return torch.tensor([f in REGION_FAMILIES for f in families], dtype=torch.bool)
 
 
