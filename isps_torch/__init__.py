@@ -20,10 +20,28 @@ from .bounds import (
     monte_carlo_probability,
     rkhs_eta,
 )
-from .certificate import Certificate, compute_certificate
+from .certify.certificate import Certificate, compute_certificate
+from .certify.region import (
+    CertifiedRegion,
+    RegionError,
+    SetPoint,
+    certified_region,
+    input_for_set_point,
+    phi_inverse,
+    set_point,
+)
+from .certify.tube import (
+    CertifiedSet,
+    CertifiedSetError,
+    StateCertificate,
+    TubeSettings,
+    certified_set,
+    certify_states,
+)
 from .control import BacksteppingController, auto_gains, check_gain_conditions, estimate_psi_lipschitz
-from .data import DriftDataset, SubsystemData, build_dataset, collect_data
-from .design import Design, DesignSettings, greedy_variance_design, grid_design, sobol_design
+from .data.dataset import DriftDataset, SubsystemData, build_dataset
+from .data.design import Design, DesignSettings, greedy_variance_design, grid_design, sobol_design
+from .data.sources import collect_data
 from .experiment.config import ConfigError, ExperimentConfig, load_config
 from .experiment.load import LoadedRun, load_run, simulate_run
 from .experiment.run_folder import RunFolder, inspect_run
@@ -39,26 +57,9 @@ from .gp.multitask import (
     fit_multitask_gp,
     load_drift_gp,
 )
-from .region import (
-    CertifiedRegion,
-    RegionError,
-    SetPoint,
-    certified_region,
-    input_for_set_point,
-    phi_inverse,
-    set_point,
-)
 from .sim import RK4, RK4Solution, TimeGridError, odeint_rk4, sample_pairs, simulate_pairs
 from .sim.status import TrajectoryStatus
 from .systems import StrictFeedbackSystem, build_from_factory, maglev_system, manipulator_system
-from .tube import (
-    CertifiedSet,
-    CertifiedSetError,
-    StateCertificate,
-    TubeSettings,
-    certified_set,
-    certify_states,
-)
 from .viz import TensorBoardLogger
 
 __all__ = [

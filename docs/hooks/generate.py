@@ -333,7 +333,7 @@ API_TOPICS: dict[str, tuple[str, tuple[str, ...], str]] = {
         ("isps_torch.systems",),
         "the strict-feedback plant, the case studies, user factories",
     ),
-    "data": ("Data", ("isps_torch.data", "isps_torch.design"), "training data: the sources and the designs"),
+    "data": ("Data", ("isps_torch.data",), "training data: the sources and the designs"),
     "gp": ("GP models", ("isps_torch.gp",), "the exact GPs of the unknown drifts: fit, posterior, files"),
     "bounds": (
         "Error bounds",
@@ -347,12 +347,12 @@ API_TOPICS: dict[str, tuple[str, tuple[str, ...], str]] = {
     ),
     "certificate": (
         "Certificate",
-        ("isps_torch.certificate",),
+        ("isps_torch.certify.certificate",),
         "the certificate of Theorem 4.1 (k, c_tilde)",
     ),
     "region": (
         "Region and certified set",
-        ("isps_torch.region", "isps_torch.tube"),
+        ("isps_torch.certify.region", "isps_torch.certify.tube"),
         "the certified invariant ball and the per-state certified set by tubes",
     ),
     "simulation": ("Simulation", ("isps_torch.sim",), "RK4, the closed loop, pairs, statuses"),

@@ -211,6 +211,11 @@ def simulate_run(
         run_dir: the parent run (must have ``metrics.json``).
         overrides: ``["sim.pairs=10000", ...]``: ``sim.*`` and ``output.*`` keys only.
         out_dir: where the new run folder goes (default: ``output.dir`` if overridden, else beside the parent).
+        progress: show progress bars.
+        log: where the run's lines go (default: printed).
+
+    Returns:
+        The new run's :class:`~isps_torch.experiment.runner.RunResult`.
     """
     log = log or stderr_log
     check_reuse_overrides(overrides)

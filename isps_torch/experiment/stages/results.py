@@ -206,6 +206,8 @@ class PairOutcomes:
             when a certified region was tracked (``docs/theory.md#the-certified-invariant-region``), else
             ``None``; ref_exceed_step: ``(2, P)`` int64 first step above the region's absolute bound (``-1``:
             never); ref_max_ratio: ``(2, P)`` the largest ``||phi - zeta*|| / bound``.
+        tube_distance, tube_exceed_step, tube_max_ratio: the same for the tubes of the certified set
+            (``||phi(xi(t)) - zeta_bar(t)||`` against the tube's bound), when they were tracked.
     """
 
     t: Tensor
@@ -268,7 +270,13 @@ class Falsification:
 @dataclass(frozen=True)
 class SimulationResult:
     """Simulate pairs: steps (a), (b), (c). Files: ``closeness.npz``. The pairs were drawn and checked
-    against ``CertifyResult.region`` (a reused run with a new input runs the certify stage again)."""
+    against ``CertifyResult.region`` (a reused run with a new input runs the certify stage again).
+
+    Attributes:
+        drawn: step (a), the pairs.
+        outcomes: step (b), their trajectories' closeness and statuses.
+        falsification: step (c), the bounds checked.
+    """
 
     drawn: DrawnPairs
     outcomes: PairOutcomes

@@ -90,8 +90,16 @@ def draw_pairs(ctx: StageContext, certified: CertifyResult | None = None) -> Dra
     """Every pair of the run: ``sim.initial_states`` first, then ``sim.pairs`` sampled in ``sim.families``.
 
     ``certified`` carries what a family may need from the certify stage (``certified.region`` for the
-    ``region`` family, ``docs/theory.md#the-certified-invariant-region``); the existing families draw from the
-    ``pairs`` stream exactly as before."""
+    ``region`` family, ``docs/theory.md#the-certified-invariant-region``; ``certified.certified_set`` for the
+    ``certified*`` families); the existing families draw from the ``pairs`` stream exactly as before.
+
+    Args:
+        ctx: the run's :class:`StageContext`.
+        certified: the certify stage's result.
+
+    Returns:
+        The :class:`DrawnPairs`.
+    """
     sc, system = ctx.cfg.sim, ctx.system
     zero = torch.zeros(system.n, dtype=F64)
     explicit = config_pairs(sc.initial_states, zero) if sc.initial_states else None
