@@ -1,6 +1,6 @@
 """Shape aliases used across the package (written in docstrings as ``(..., d)`` etc.).
 
-Conventions (SPEC §2): float64 by default, batch-first shapes, Euclidean norms.
+Conventions (docs/theory.md, The setting): float64 by default, batch-first shapes, Euclidean norms.
 
 * ``h`` — number of subsystems, ``n`` — dimension of each, ``d = h * n`` — state dimension.
 * A state is ``(..., d)``; ``nu_i = xi_{1..i}`` is ``x[..., : i * n]``; ``xi_i`` is ``x[..., (i-1)*n : i*n]``.

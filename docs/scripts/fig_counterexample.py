@@ -1,4 +1,4 @@
-"""Figure: the paper's printed bound fails on the exact model; the corrected bound holds (SPEC §8).
+"""Figure: the paper's printed bound fails on the exact model; the corrected bound holds (docs/theory.md, The two errors in the final bound).
 
 Left: the scalar comparison ``V' = -kV + a``, ``V(0) = 0``: its solution ``a(1 - e^{-kt})/k`` against the
 paper's Gronwall step ``t e^{-kt} a``. Right: the exact-model closed loop of a chain with ``h = 2``, ``n = 1``

@@ -1,4 +1,4 @@
-"""Figure: why the paper's maglev gains drive ``xi3 < 0`` (SPEC §10), with the exact-model controller.
+"""Figure: why the paper's maglev gains drive ``xi3 < 0`` (docs/case-studies.md), with the exact-model controller.
 
 With the exact model (``f_1 = 0``, ``f_2 = -Mg``, ``b_1 = 1/M``, ``b_2 = 1/(2 alpha)``), the virtual control
 that ``xi3`` is driven to is, in closed form (``M = 1``, ``alpha = 0.5``, so ``b_1 = b_2 = 1``),

@@ -1,4 +1,4 @@
-"""Model-error bounds (paper Lemmas 3.2, 3.4, 3.5 and §6; SPEC §6).
+"""Model-error bounds (paper Lemmas 3.2, 3.4, 3.5 and §6).
 
 * :func:`max_posterior_std` — ``rho_bar_{i,j} = max_{N_i} rho_{i,j}`` and ``||rho_bar_i||``.
 * :func:`monte_carlo_probability`, :func:`monte_carlo_inverse`, :func:`clopper_pearson` — what the paper used.

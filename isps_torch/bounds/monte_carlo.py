@@ -356,7 +356,7 @@ def monte_carlo_inverse(
     device: torch.device | str | None = None,
 ) -> MonteCarloInverse:
     """The smallest ``eta`` such that the bounds ``ē_i = eta ||rho_bar_i||`` have a Clopper–Pearson lower
-    limit ``>= target`` on ``M`` samples (SPEC §6, the inverse of :func:`monte_carlo_probability`).
+    limit ``>= target`` on ``M`` samples (paper §6, the inverse of :func:`monte_carlo_probability`).
 
     Exact: for each sample ``r = max_i ||f_i - mu_i|| / ||rho_bar_i||``; sorted, ``eta = r_(k)`` with
     ``k`` the smallest count whose lower limit reaches ``target`` (:func:`required_successes`). Then at least

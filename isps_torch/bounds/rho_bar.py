@@ -1,4 +1,4 @@
-"""``rho_bar``: the maximum posterior std over the box (paper §3.2, after eq. (variance_i); SPEC §6).
+"""``rho_bar``: the maximum posterior std over the box (paper §3.2, after eq. (variance_i)).
 
 .. math::
     \\bar\\rho_{i,j} = \\max_{\\nu_i \\in \\mathcal N_i} \\rho_{i,j}(\\nu_i), \\qquad
@@ -72,7 +72,7 @@ def max_posterior_std(
     seed: int = 0,
     chunk: int = 4096,
 ) -> RhoBar:
-    """``rho_bar_{i,j} = max over the box of rho_{i,j}`` for every output ``j`` (SPEC §6).
+    """``rho_bar_{i,j} = max over the box of rho_{i,j}`` for every output ``j`` (paper Lemmas 3.2, 3.4, 3.5; docs/theory.md).
 
     Args:
         posterior: the :class:`~isps_torch.gp.posterior.ExactPosterior` of subsystem ``i``.

@@ -1,4 +1,4 @@
-"""Loading user systems: ``system: {factory: "path/to/file.py:make_system", ...}`` (SPEC §11).
+"""Loading user systems: ``system: {factory: "path/to/file.py:make_system", ...}`` (docs/reference/run-folder.md).
 
 A factory file is Python code: importing it runs it, exactly as ``python file.py`` would (a run folder's
 ``config.yaml`` names one by its absolute path, so reusing a run imports it too). :func:`load_factory` reads the

@@ -288,7 +288,7 @@ def plot_closeness(
         t: ``(T,)`` times.
         closeness: ``(T,)`` closeness ``‖φ(ξ(t)) - φ(ξ'(t))‖``.
         path: PNG file to write.
-        bound_paper: ``(T,)`` the paper's printed bound (SPEC §8; not a valid bound).
+        bound_paper: ``(T,)`` the paper's printed bound (docs/theory.md, The two errors in the final bound; not a valid bound).
         bound_corrected: ``(T,)`` the corrected bound ``√(e^{-kt} d0² + (‖Δυ̂‖² + c̃)(1 - e^{-kt})/k)``.
         title: figure title.
         c_paper: the paper's asymptotic level, drawn as a horizontal line (skipped if ``None``/inf/``≤ 0``).

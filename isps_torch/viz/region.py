@@ -1,4 +1,4 @@
-"""Figures and TensorBoard summaries of the certified invariant region (SPEC §13).
+"""Figures and TensorBoard summaries of the certified invariant region (docs/theory.md, The certified invariant region).
 
 * :func:`plot_region_slices`: 2-D slices of the box ``X`` through ``x*`` for a few coordinate pairs
   (:func:`slice_pairs`, sensible for ``d`` up to 9), the region's boundary ``||phi(x) - zeta*|| = r`` drawn from
@@ -145,7 +145,7 @@ def plot_region_slices(
         fig.legend(
             handles, labels, loc="outside lower center", ncol=min(5, len(labels)), fontsize=8, frameon=False
         )
-    fig.suptitle(title or "certified invariant region R (SPEC §13): slices of X through x*", fontsize=10)
+    fig.suptitle(title or "certified invariant region R: slices of X through x*", fontsize=10)
     return _save(fig, path)
 
 
@@ -158,7 +158,7 @@ def plot_region_distance(
     max_lines: int = 40,
     title: str | None = None,
 ) -> Path:
-    """``||zeta(t) - zeta*||`` of region pairs' trajectories against the absolute bound (SPEC §13).
+    """``||zeta(t) - zeta*||`` of region pairs' trajectories against the absolute bound (docs/theory.md, The certified invariant region).
 
     Args:
         t: ``(T,)`` times.
