@@ -21,7 +21,7 @@ def test_quick_start_test_command_is_what_ci_runs():
 @pytest.mark.slow
 def test_readme_python_example_runs():
     readme = (ROOT / "README.md").read_text()
-    code = re.search(r"### From Python\s+```python\n(.*?)```", readme, re.S).group(1)
+    code = re.search(r"#+ From Python\s+```python\n(.*?)```", readme, re.S).group(1)
     scope: dict = {}
     exec(compile(code, "README.md", "exec"), scope)  # noqa: S102 - our own documentation
     ctrl, plant, auto = scope["ctrl"], scope["plant"], scope["auto"]
