@@ -127,7 +127,7 @@ METRICS: dict[str, str] = {
     "gain_conditions": "each condition's threshold and margin",
     "input_gain": "whether `G` is invertible on `X` ([below](#input_gain))",
     "theorem_conditions_ok": "the gain conditions hold *and* `G` is invertible (the summary's \"theorem's "
-    "conditions hold / FAIL\")",
+    'conditions hold / FAIL")',
     "k": "the decay rate `k = min k_i`",
     "k_i": "the stage rates",
     "c_tilde": "`c̃`",
@@ -143,7 +143,7 @@ METRICS: dict[str, str] = {
     "gp_roundoff_warnings": "where that round-off reaches 1 % of the error bound",
     "negative_variances_clamped": "clamped posterior variances",
     "error_bound": "the model-error bound `ē_i = ‖η_i‖‖ρ̄_i‖` used, per subsystem",
-    "mc_probability": "`lower`, `upper` (the Clopper–Pearson interval), `confidence`, `samples`, `successes`, "
+    "mc_probability": "`lower`, `upper` (the Clopper–Pearson interval), `confidence`, `samples`, `successes`, `max_error` (the largest `‖f_i − μ_i‖` over the samples), "
     "`grid`, `how`",
     "deterministic": "the bound of Lemma 3.5, when `bounds.deterministic` is configured",
     "rkhs": "the bound of Lemma 3.2, when `bounds.rkhs` is configured",
@@ -274,6 +274,8 @@ CERTIFIED_SET_DETAIL: dict[str, str] = {
     "v_hat": "`υ̂_0`",
     "input_deviation": "`Δ`",
     "zeta_star": "`ζ*`",
+    "error_bounds": "the model-error bounds the tubes use (`certify.error_bound`: by default the largest "
+    "`‖f_i − μ_i‖` over the Monte Carlo states times `1 + certify.error_margin`, at least the certificate's `ē_i`)",
     "W_i": "the per-stage weights",
     "omega": "`ω = ‖(W_1, …, W_{h−1}, W_h + Δ)‖`, the norm of the tube's block forcing",
     "lambda_min": "`λ_min = min λ_i`, the decay rate of the norm tube",

@@ -104,31 +104,7 @@ def draw_pairs(ctx: StageContext, certified: CertifyResult | None = None) -> Dra
     zero = torch.zeros(system.n, dtype=F64)
     explicit = config_pairs(sc.initial_states, zero) if sc.initial_states else None
     families = tuple(sc.families)
-    region_kw = {}
-    wanted = [f for f in families if f in REGION_FAMILIES]
-    region = certified.region if certified is not None else None
-    if wanted and region is not None and not region.certified and ctx.cfg.region.missing == "skip":
-        ctx.log(
-            f"region: no certified region ({region.why_none}): sim.families {wanted} left out (region.missing)"
-        )
-        families = tuple(f for f in families if f not in REGION_FAMILIES)
-        wanted = []
-    if wanted:  # Theory: certified region: drawn after the families listed before them, from the same stream
-        if region is None:
-            raise RegionError(
-                f"sim.families {wanted} sample the certified invariant region, which was not computed "
-                "(region.enabled: true computes it in the certify stage)"
-            )
-        if not region.certified:
-            raise RegionError(
-                f"sim.families {wanted}: no certified region exists: {region.why_none} "
-                "(region.missing: skip leaves them out instead)"
-            )
-        _, _, pairs_dev = region_inputs(ctx.cfg)
-        region_kw = {
-            "region": region,
-            "region_input_deviation": pairs_dev if "region_input" in wanted else None,
-        }
+    families, region_kw = _region_families(ctx, certified, families)
     families, certified_kw = _certified_families(ctx, certified, families)
     if not families:
         if explicit is None:
@@ -152,6 +128,35 @@ def draw_pairs(ctx: StageContext, certified: CertifyResult | None = None) -> Dra
     pairs: PairSet = concat_pairs([explicit, sampled]) if explicit is not None else sampled
     v_fn, varying = v_hat_function(sc, ctx.device)
     return DrawnPairs(pairs=pairs, n_config=len(sc.initial_states), v_hat=v_fn, v_hat_varying=varying)
+
+
+def _region_families(ctx: StageContext, certified: CertifyResult | None, families: tuple[str, ...]):
+    """The families left to draw and ``sample_pairs``' region arguments: the ball region for the ``region*``
+    families (left out with a log line when there is none and ``region.missing: skip``)."""
+    wanted = [f for f in families if f in REGION_FAMILIES]
+    region = certified.region if certified is not None else None
+    if wanted and region is not None and not region.certified and ctx.cfg.region.missing == "skip":
+        ctx.log(
+            f"region: no certified region ({region.why_none}): sim.families {wanted} left out (region.missing)"
+        )
+        return tuple(f for f in families if f not in REGION_FAMILIES), {}
+    if not wanted:  # drawn after the families listed before them, from the same stream
+        return families, {}
+    if region is None:
+        raise RegionError(
+            f"sim.families {wanted} sample the certified invariant region, which was not computed "
+            "(region.enabled: true computes it in the certify stage)"
+        )
+    if not region.certified:
+        raise RegionError(
+            f"sim.families {wanted}: no certified region exists: {region.why_none} "
+            "(region.missing: skip leaves them out instead)"
+        )
+    _, _, pairs_dev = region_inputs(ctx.cfg)
+    return families, {
+        "region": region,
+        "region_input_deviation": pairs_dev if "region_input" in wanted else None,
+    }
 
 
 def _certified_families(ctx: StageContext, certified: CertifyResult | None, families: tuple[str, ...]):
