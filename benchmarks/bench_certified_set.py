@@ -57,6 +57,7 @@ def row_of(run_dir: Path) -> dict:
         "run_dir": str(run_dir),
         "system": m["system"],
         "states": c["states"],
+        "certified": c["certified"],
         "volume_fraction": c["volume_fraction"],
         "ball_volume_fraction": c["ball_volume_fraction"],
         "reference_states": c["reference_states"],
@@ -135,9 +136,8 @@ def table(rows: list[dict]) -> str:
         "|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
-        certified = round((r["volume_fraction"][0] + r["volume_fraction"][1]) / 2 * r["states"])
         lines.append(
-            f"| `{r['run']}` | ~{certified} / {r['states']} | {iv(r['volume_fraction'])} | "
+            f"| `{r['run']}` | {r['certified']} / {r['states']} | {iv(r['volume_fraction'])} | "
             f"{iv(r['ball_volume_fraction'])} | {r['stayed']} / {r['reference_states']} | {iv(r['coverage'])} | "
             f"{r['certified_but_left']} | {r['seconds_per_state_certify'] * 1e3:.3g} ms / "
             f"{r['seconds_per_state_simulate'] * 1e3:.3g} ms = {r['cost_ratio']:.3g}x | {r['pairs']}: "
@@ -158,7 +158,6 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--json", default=str(ROOT / "benchmarks" / "results" / "certified_set.json"))
     p.add_argument("--no-progress", action="store_true")
     args = p.parse_args(argv)
-    t0 = time.perf_counter()
     run_dirs = (
         [Path(d) for d in args.from_runs] if args.from_runs else [run_case(c, args) for c in args.cases]
     )
@@ -186,7 +185,10 @@ def main(argv: list[str] | None = None) -> int:
             "processor": platform.processor(),
             "cpus": os.cpu_count(),
         },
-        "wall_s": round(time.perf_counter() - t0, 1),
+        # the runs' own wall time (their timings_s.total; with --from-runs, not the tabulation's)
+        "wall_s": round(
+            sum(json.loads((d / "metrics.json").read_text())["timings_s"]["total"] for d in run_dirs), 1
+        ),
         "rows": [{**r, "targets": targets(r)} for r in rows],
     }
     out = Path(args.json)
