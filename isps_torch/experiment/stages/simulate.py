@@ -184,9 +184,12 @@ def _certified_families(ctx: StageContext, certified: CertifyResult | None, fami
 
 def tube_keys(drawn: DrawnPairs, certified: CertifyResult | None) -> Tensor | None:
     """``(P, 2)``: the input deviation of each trajectory's tube (the input set's for ``certified_input``
-    pairs, the run's set's for the others); ``None`` without a certified set."""
+    pairs, the run's set's for the others); ``None`` without a certified set or without certified pairs (the
+    tubes are then not tracked: no work in the simulation loop that no count reads)."""
     cs = certified.certified_set if certified is not None else None
-    if cs is None:
+    if cs is None or not any(
+        f in CERTIFIED_FAMILIES for f in drawn.pairs.family_names if f in drawn.pairs.family_counts()
+    ):
         return None
     key = torch.full((len(drawn.pairs), 2), cs.set.input_deviation, dtype=F64)
     if cs.input_set is not None:
