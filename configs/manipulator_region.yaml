@@ -1,8 +1,10 @@
-# Two-link manipulator with a velocity box large enough for a certified invariant region (SPEC §13).
-# The paper's box [-3, 3]^2 x [-0.1, 0.1]^2 has none: its velocity faces are r_X = 0.1 / sqrt(1 + lambda_1^2)
-# ~ 0.055 from the equilibrium in zeta, against r_inf = W / sqrt(k_a) ~ 0.059 with the automatic gains, so
-# almost every trajectory leaves X at once. Here the velocities range over [-1, 1] (r_X ~ 0.55), and 1000
-# uniform samples keep the model error (so W and r_inf) an order of magnitude below the region's radius.
+# Two-link manipulator with a velocity box large enough for a certified invariant region (docs/theory.md,
+# certified region). The paper's box [-3, 3]^2 x [-0.1, 0.1]^2 has none: its velocity faces are
+# r_X = 0.1 / sqrt(1 + lambda_1^2) ~ 0.055 from the equilibrium in zeta, against r_inf = W / sqrt(k_a) ~ 0.059
+# with the automatic gains, so almost every trajectory leaves X at once. Here the velocities range over [-1, 1]
+# (r_X ~ 0.55). The data are 1000 greedy maximum-variance inputs (docs/theory.md, data design): uniform samples
+# leave the largest model errors on the faces of X (max sampled error 0.33 with 1000 uniform samples, 0.054 with
+# the design), and the tubes of the certified set are as wide as that sampled maximum.
 name: manipulator_region
 seed: 0
 system:
@@ -11,7 +13,7 @@ system:
   lower: [-3.0, -3.0, -1.0, -1.0]
   upper: [3.0, 3.0, 1.0, 1.0]
 data:
-  source: uniform
+  source: greedy_variance   # a pilot Sobol set of 250, fitted, then the rest in 4 batches with refits
   samples: 1000
   noise_std: 0.01
 model: gp

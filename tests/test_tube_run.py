@@ -73,7 +73,9 @@ def test_maglev_certified_states_stay_in_X_and_the_metrics_are_exactly_the_keys(
 
 def test_manipulator_region_certified_states_stay_in_X(tmp_path):
     run = _run(
-        "manipulator_region", tmp_path, "data.samples=1000", "gp.max_iter=60", "bounds.samples=60000", "sim.t_final=2.0", "sim.pairs=12",
+        # uniform data: the config's greedy design (six GP fits) takes minutes; the soundness argument is the
+        # same for any data, and 1000 uniform samples still leave an invariant terminal ball
+        "manipulator_region", tmp_path, "data.source=uniform", "data.samples=1000", "gp.max_iter=60", "bounds.samples=60000", "sim.t_final=2.0", "sim.pairs=12",
         "certify.states=800", "certify.reference_states=300",
     )  # fmt: skip
     _sound(run.metrics)
