@@ -1,5 +1,5 @@
 # Magnetic levitation as maglev_auto.yaml (fitted hyperparameters, automatic gains, the Monte Carlo inverse),
-# with designed data (SPEC §14): per unknown f_i, a pilot Sobol set of a quarter of the 200 inputs is measured
+# with designed data (docs/theory.md, data design): per unknown f_i, a pilot Sobol set of a quarter of the 200 inputs is measured
 # and fitted, then the other inputs are chosen by greedy maximum variance in 4 batches, refitting between
 # batches (the refits use the gp section's restarts and max_iter).
 name: maglev_design

@@ -1,4 +1,4 @@
-# Magnetic levitation with the paper's settings (SPEC §10): the paper's kernel for f_3, its gains
+# Magnetic levitation with the paper's settings (the paper, Section 5): the paper's kernel for f_3, its gains
 # lambda_1 = 6.5, lambda_2 = 9.71 (lambda_3, which the paper does not give, from the theorem's condition),
 # and its preset error bound ||eta|| ||rho_bar|| = 0.00188.
 # Expect the paper's two trajectories to drive xi_3 below 0 within a few steps (a magnet cannot push):

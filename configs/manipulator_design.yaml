@@ -1,8 +1,8 @@
-# Two-link manipulator with designed data (SPEC §14): the paper's kernels and box, 400 greedy maximum-variance
+# Two-link manipulator with designed data (docs/theory.md, data design): the paper's kernels and box, 400 greedy maximum-variance
 # inputs (the kernels are fixed, so the design needs no targets), automatic gains and the error bound from the
 # Monte Carlo inverse at probability 0.98 on the paper's 25^4 grid. Against manipulator_paper.yaml (uniform
 # inputs), ||rho_bar|| drops from ~3 to ~0.04 and the error bound from ~0.28 to ~0.045, which is what makes
-# the paper's box hold a certified invariant region (SPEC §13).
+# the paper's box hold a certified invariant region (docs/theory.md, certified region).
 name: manipulator_design
 seed: 0
 system:
@@ -34,7 +34,7 @@ sim:
   initial_states:
     - [[3.0, -2.65, 0.1, 0.1], [-3.0, 1.65, -0.1, -0.1]]
   pairs: 200
-  # add the region families to start pairs inside the certified region (SPEC §13; none may leave X):
+  # add the region families to start pairs inside the certified region (docs/theory.md, certified region; none may leave X):
   # --set "sim.families=[uniform,near,input,region,region_near]" (an error when the data give no region)
   save_every: 10
 output:

@@ -1,4 +1,4 @@
-# Two-link manipulator with the paper's settings (SPEC §10): its kernels, gains lambda = (1, 2.5) and preset
+# Two-link manipulator with the paper's settings (the paper, Section 5): its kernels, gains lambda = (1, 2.5) and preset
 # error bound 0.19 with a 25^4 Monte Carlo grid. The gains sit exactly on the theorem's boundary
 # (lambda_2 = 1.5 + L with L = 1), so k = 0: the run reports the failed check and no certificate.
 name: manipulator_paper
