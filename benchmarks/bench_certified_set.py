@@ -39,7 +39,7 @@ def run_case(case: str, args) -> Path:
         f"certify.states={args.states}",
         f"certify.reference_states={args.reference_states}",
         f"sim.pairs={args.pairs}",
-        "sim.families=[certified]",
+        f"sim.families=[{','.join(args.families)}]",
         f"sim.workers={args.workers}",
         f"output.dir={args.out}",
     ]
@@ -47,13 +47,62 @@ def run_case(case: str, args) -> Path:
     return Path(run_experiment(cfg, progress=not args.no_progress).run_dir)
 
 
+def command_of(run_dir: Path) -> str:
+    """The command that reproduces a run folder of this benchmark (its config's name and the overrides
+    :func:`run_case` sets, read back from the folder's ``config.yaml``)."""
+    import yaml
+
+    cfg = yaml.safe_load((run_dir / "config.yaml").read_text())
+    parts = [f"python benchmarks/bench_certified_set.py --cases {cfg['name']}"]
+    c, s = cfg["certify"], cfg["sim"]
+    for flag, value, default in (
+        ("--states", c["states"], 20_000),
+        ("--reference-states", c["reference_states"], 10_000),
+        ("--pairs", s["pairs"], 10_000),
+        ("--families", " ".join(s["families"]), "certified"),
+        ("--workers", s["workers"], 2),
+    ):
+        if value != default:
+            parts.append(f"{flag} {value}")
+    return " ".join(parts)
+
+
+def _largest(values) -> float | None:
+    finite = [float(v) for v in (values or []) if v is not None]
+    return max(finite) if finite else None
+
+
+def error_of(m: dict) -> dict:
+    """The model-error figures that set the tubes' width: the certificate's bound (at its probability), the
+    largest sampled error, the bound the tubes use, and the terminal ball against the ``r_inf`` of that bound."""
+    d = m.get("certified_set_detail") or {}
+    region = m.get("region_detail") or {}
+    tube_bound = _largest(d.get("error_bounds"))
+    k_a = region.get("k_a")
+    return {
+        "certificate_error_bound": _largest(m.get("error_bound")),
+        "target_probability": m.get("target_probability"),
+        "sampled_max_error": _largest(((m.get("mc_probability") or {}).get("max_error") or {}).values()),
+        "tube_error_bound": tube_bound,
+        "terminal_radius": d.get("radius"),
+        "terminal_r_inf": None if tube_bound is None or not k_a else tube_bound / k_a**0.5,
+        "why_none": d.get("why_none"),
+    }
+
+
 def row_of(run_dir: Path) -> dict:
+    import yaml
+
     m = json.loads((run_dir / "metrics.json").read_text())
+    m["target_probability"] = (yaml.safe_load((run_dir / "config.yaml").read_text())["bounds"] or {}).get(
+        "target_probability"
+    )
     c = m["certified_set"]
     cfg_name = run_dir.name
     cost = (c["seconds"] / c["states"]) / (c["stay_seconds"] / c["reference_states"])
     return {
         "run": cfg_name,
+        "command": command_of(run_dir),
         "run_dir": str(run_dir),
         "system": m["system"],
         "states": c["states"],
@@ -76,6 +125,7 @@ def row_of(run_dir: Path) -> dict:
         "corrected_violations": c["corrected_violations"],
         "reasons": (m.get("certified_set_detail") or {}).get("reasons"),
         "seed": m["seed"],
+        **error_of(m),
     }
 
 
@@ -112,12 +162,20 @@ def limits(run_dir: Path) -> dict[str, float | None]:
     return out
 
 
+#: The case studies with a coverage target (issue 23); other runs (the paper's box with designed data, where
+#: almost nothing stays in X) are tabulated for what they cover, with the other targets.
+COVERAGE_TARGET_CASES = ("maglev_auto", "manipulator_region")
+
+
 def targets(r: dict) -> dict[str, bool]:
     cov = r["coverage"] or [0.0, 0.0]
     mid = r["stayed"] and (r["coverage"][0] + r["coverage"][1]) / 2
     counts = ("exits", "nonfinite", "absolute_violations", "corrected_violations")
+    coverage = {}
+    if r["run"] in COVERAGE_TARGET_CASES:
+        coverage["coverage >= 0.95 (lower limit >= 0.93)"] = bool(mid and mid >= 0.95 and cov[0] >= 0.93)
     return {
-        "coverage >= 0.95 (lower limit >= 0.93)": bool(mid and mid >= 0.95 and cov[0] >= 0.93),
+        **coverage,
         "certified_but_left = 0": r["certified_but_left"] == 0,
         "certified pairs: 0 exits, 0 non-finite, 0 tube and 0 corrected violations": all(
             r[k] == 0 for k in counts
@@ -143,6 +201,42 @@ def table(rows: list[dict]) -> str:
             f"{r['seconds_per_state_simulate'] * 1e3:.3g} ms = {r['cost_ratio']:.3g}x | {r['pairs']}: "
             f"{r['exits']}, {r['nonfinite']}, {r['absolute_violations']}, {r['corrected_violations']} |"
         )
+    return "\n".join(lines) + "\n\n" + limits_table(rows)
+
+
+#: The columns of :func:`limits_table`: the recertified coverage with one ingredient changed.
+LIMIT_COLUMNS = (
+    "as run",
+    "norm tube only",
+    "error bounds x 0.5",
+    "error bounds x 0 (the nominal alone)",
+    "step budget x 4",
+)
+
+
+def limits_table(rows: list[dict]) -> str:
+    """What limits the coverage, per run: the model error the tubes must absorb at every state (the largest
+    sampled error x 1.1, against the certificate's bound at its probability), the terminal ball against the
+    ``r_inf`` of that bound (the ball must hold it: ``radius >= r_inf``), and the stayed reference states
+    recertified with one ingredient changed (diagnostics, not certificates)."""
+
+    def num(v, fmt=".3g"):
+        return "—" if v is None else format(v, fmt)
+
+    lines = [
+        "| run | certificate's error bound (probability) | largest sampled error | tubes' error bound | "
+        "terminal ball radius / its r_∞ | recertified coverage: as run | norm tube only | bounds × 0.5 | "
+        "bounds × 0 | step budget × 4 |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        lim = r.get("limits") or {}
+        cov = " | ".join(num(lim.get(k), ".3f") for k in LIMIT_COLUMNS)
+        lines.append(
+            f"| `{r['run']}` | {num(r.get('certificate_error_bound'))} ({num(r.get('target_probability'), '.2f')})"
+            f" | {num(r.get('sampled_max_error'))} | {num(r.get('tube_error_bound'))} | "
+            f"{num(r.get('terminal_radius'))} / {num(r.get('terminal_r_inf'))} | {cov} |"
+        )
     return "\n".join(lines)
 
 
@@ -152,6 +246,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--states", type=int, default=20_000)
     p.add_argument("--reference-states", type=int, default=10_000)
     p.add_argument("--pairs", type=int, default=10_000)
+    p.add_argument("--families", nargs="+", default=["certified"], help="sim.families of each run")
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--out", default="runs/bench_certified_set")
     p.add_argument("--from-runs", nargs="+", default=None, help="tabulate finished run folders instead")
@@ -174,10 +269,9 @@ def main(argv: list[str] | None = None) -> int:
             print(f"{r['run']}: {name}: {'met' if met else 'NOT MET'}")
     record = {
         "benchmark": "certified set by tubes (issue 23)",
-        # --from-runs tabulates folders made by the same runs as the default invocation (run_case's overrides,
-        # seed 0): the command that reproduces them is the default one
-        "command": "python benchmarks/bench_certified_set.py"
-        + ("" if args.from_runs else " " + " ".join(argv if argv is not None else sys.argv[1:])).rstrip(),
+        # each row's command is read back from its run folder (--from-runs may tabulate runs of several
+        # invocations); the record's command lists them
+        "command": "; ".join(dict.fromkeys(r["command"] for r in rows)),
         "tabulated_from": [str(d) for d in run_dirs],
         "date": time.strftime("%Y-%m-%d", time.gmtime()),
         "machine": {
