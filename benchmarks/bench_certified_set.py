@@ -133,7 +133,7 @@ def limits(run_dir: Path) -> dict[str, float | None]:
     """What limits the uncovered share: the coverage of the run's stayed reference states recertified with one
     ingredient changed (diagnostics, not certificates): the norm tube alone (no block tube), half and zero error
     bounds (zero: the nominal alone, whose only limit is the step allowance and the terminal ball), a 4x larger
-    step budget."""
+    step budget, the Lipschitz table of the block recursion to ``x`` halved."""
     from isps_torch.experiment.reuse import load_run
     from isps_torch.tube import CertifiedSet
 
@@ -158,6 +158,7 @@ def limits(run_dir: Path) -> dict[str, float | None]:
         "error bounds x 0.5": coverage(error_bounds=scale(0.5)),
         "error bounds x 0 (the nominal alone)": coverage(error_bounds=scale(0.0)),
         "step budget x 4": coverage(settings={"max_steps": 4 * base["settings"]["max_steps"]}),
+        "lipschitz x 0.5": coverage(lipschitz=[[0.5 * v for v in row] for row in base["lipschitz"]]),
     }
     return out
 
@@ -211,6 +212,7 @@ LIMIT_COLUMNS = (
     "error bounds x 0.5",
     "error bounds x 0 (the nominal alone)",
     "step budget x 4",
+    "lipschitz x 0.5",
 )
 
 
@@ -226,8 +228,8 @@ def limits_table(rows: list[dict]) -> str:
     lines = [
         "| run | certificate's error bound (probability) | largest sampled error | tubes' error bound | "
         "terminal ball radius / its r_∞ | recertified coverage: as run | norm tube only | bounds × 0.5 | "
-        "bounds × 0 | step budget × 4 |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "bounds × 0 | step budget × 4 | Lipschitz table × 0.5 |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         lim = r.get("limits") or {}
