@@ -1,6 +1,7 @@
 """The package's layout as a one-way stack (``docs/contributing.md``): no import cycle anywhere in
 ``isps_torch``, counting function-local imports and package ``__init__`` imports; in ``experiment/``, no lower
-layer importing a higher one; no function in ``experiment/`` over 60 lines.
+layer importing a higher one; no function in ``experiment/`` over 60 lines; no module importing a private
+(``_``) module or name of another subpackage.
 
 The import graph is built from the source with :mod:`ast` (nothing is imported): ``from .x import y`` is an
 edge to the module ``x.y`` where that is a module, else to ``x``; ``import a.b`` is an edge to ``a.b``.
@@ -29,11 +30,11 @@ EXPERIMENT_LAYERS: tuple[tuple[str, tuple[str, ...]], ...] = (
 MAX_FUNCTION_LINES = 60
 
 
-def _modules() -> dict[str, tuple[Path, bool]]:
+def _modules(package: Path = PACKAGE) -> dict[str, tuple[Path, bool]]:
     """``{dotted name: (file, is a package __init__)}`` of every module of the package."""
     out = {}
-    for path in sorted(PACKAGE.rglob("*.py")):
-        parts = list(path.relative_to(PACKAGE.parent).with_suffix("").parts)
+    for path in sorted(package.rglob("*.py")):
+        parts = list(path.relative_to(package.parent).with_suffix("").parts)
         is_pkg = parts[-1] == "__init__"
         if is_pkg:
             parts = parts[:-1]
@@ -48,12 +49,14 @@ def _known(name: str, modules) -> str | None:
     return name if name in modules else None
 
 
-def _edges(name: str, path: Path, is_pkg: bool, modules) -> set[str]:
-    """The package modules that ``name`` imports (anywhere in its body, function-local imports included)."""
-    targets: set[str] = set()
+def _imports(name: str, path: Path, is_pkg: bool, modules) -> list[tuple[int, str, str | None]]:
+    """``(line, module, imported name)`` of every import of ``name`` (anywhere in its body, function-local imports
+    included), relative imports resolved: ``from .x import y`` gives ``(…, "pkg.x.y", None)`` where ``pkg.x.y`` is a
+    module, else ``(…, "pkg.x", "y")``; ``import a.b`` gives ``(…, "a.b", None)``."""
+    out: list[tuple[int, str, str | None]] = []
     for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"), filename=str(path))):
         if isinstance(node, ast.Import):
-            targets.update(a.name for a in node.names)
+            out += [(node.lineno, a.name, None) for a in node.names]
         elif isinstance(node, ast.ImportFrom):
             if node.level:
                 base = name.split(".") if is_pkg else name.split(".")[:-1]
@@ -63,7 +66,13 @@ def _edges(name: str, path: Path, is_pkg: bool, modules) -> set[str]:
                 module = node.module or ""
             for alias in node.names:
                 sub = f"{module}.{alias.name}"
-                targets.add(sub if sub in modules else module)
+                out.append((node.lineno, sub, None) if sub in modules else (node.lineno, module, alias.name))
+    return out
+
+
+def _edges(name: str, path: Path, is_pkg: bool, modules) -> set[str]:
+    """The package modules that ``name`` imports (anywhere in its body, function-local imports included)."""
+    targets = {module for _, module, _ in _imports(name, path, is_pkg, modules)}
     found = {_known(t, modules) for t in targets if t.split(".")[0] == PACKAGE.name}
     return {m for m in found if m is not None and m != name}
 
@@ -173,3 +182,58 @@ def test_no_long_function_in_experiment():
                         f"{path.relative_to(PACKAGE.parent)}:{node.lineno} {node.name}: {lines} lines"
                     )
     assert not long, f"functions over {MAX_FUNCTION_LINES} lines:\n" + "\n".join(long)
+
+
+def _subpackage(module: str) -> str:
+    """The first-level part of the package a module belongs to: ``isps_torch.gp.fit`` → ``gp``,
+    ``isps_torch.cli`` → ``cli``, ``isps_torch`` → ``""``."""
+    parts = module.split(".")
+    return parts[1] if len(parts) > 1 else ""
+
+
+def private_imports(package: Path = PACKAGE) -> list[str]:
+    """Every import of a private module (a ``_`` part: ``isps_torch._x``, ``isps_torch.gp._checks``) or of a private
+    name (``from isps_torch.gp.linalg import _x``) of another subpackage than the importing module's."""
+    modules = _modules(package)
+    wrong = []
+    for name, (path, is_pkg) in sorted(modules.items()):
+        for line, module, imported in _imports(name, path, is_pkg, modules):
+            if module.split(".")[0] != PACKAGE.name or _subpackage(module) == _subpackage(name):
+                continue
+            private = [p for p in module.split(".")[1:] if p.startswith("_")]
+            if imported is not None and imported.startswith("_"):
+                private.append(imported)
+            if private:
+                what = f"{module}" + (f" import {imported}" if imported else "")
+                wrong.append(f"{path.relative_to(package.parent)}:{line} imports {what} (private: {private})")
+    return wrong
+
+
+def test_private_import_finder_finds_them(tmp_path):
+    pkg = tmp_path / PACKAGE.name
+    for rel, text in {
+        "__init__.py": "",
+        "_shared.py": "X = 1\n",
+        "a/__init__.py": "",
+        "a/_impl.py": "_HELPER = 1\nPUBLIC = 2\n",
+        "a/m.py": "from ._impl import _HELPER\n",  # its own subpackage: fine
+        "b/__init__.py": "",
+        "b/m.py": "from .._shared import X\n\ndef f():\n    from ..a.m import _HELPER\n    import isps_torch.a._impl\n",
+        "b/n.py": "from ..a._impl import PUBLIC\nfrom ..a import m\n",
+    }.items():
+        (pkg / rel).parent.mkdir(parents=True, exist_ok=True)
+        (pkg / rel).write_text(text)
+    found = private_imports(pkg)
+    assert [f.split(" imports ")[0] for f in found] == [
+        "isps_torch/b/m.py:1",
+        "isps_torch/b/m.py:4",
+        "isps_torch/b/m.py:5",
+        "isps_torch/b/n.py:1",
+    ], found
+
+
+def test_no_private_import_across_subpackages():
+    """A private module or name is its subpackage's own: shared code lives in a public module
+    (:mod:`isps_torch.utils`), and a subpackage uses another through its public names."""
+    wrong = private_imports()
+    assert not wrong, "private imports across subpackages:\n" + "\n".join(wrong)

@@ -8,7 +8,7 @@ import torch
 from tqdm.std import tqdm as std_tqdm
 
 from isps_torch import BacksteppingController, maglev_system, simulate_pairs
-from isps_torch._progress import LineProgress, progress_bar
+from isps_torch.utils.progress import LineProgress, progress_bar
 
 
 class _Terminal(io.StringIO):
@@ -69,20 +69,20 @@ def test_simulation_progress_to_a_log_is_a_few_lines(capsys):
 def test_a_worker_sink_gets_throttled_state_and_the_end(monkeypatch):
     """In a worker (``set_sink``) a bar prints nothing: it hands ``{n, total, desc}`` to the sink at most every
     ``SINK_INTERVAL_S`` and once at its end."""
-    from isps_torch import _progress
+    from isps_torch.utils import progress as progress_module
 
     got: list[dict] = []
-    monkeypatch.setattr(_progress, "SINK_INTERVAL_S", 3600.0)
-    _progress.set_sink(got.append)
+    monkeypatch.setattr(progress_module, "SINK_INTERVAL_S", 3600.0)
+    progress_module.set_sink(got.append)
     try:
-        assert _progress.has_sink()
+        assert progress_module.has_sink()
         with progress_bar(total=50, desc="simulate pairs") as bar:
-            assert isinstance(bar, _progress.SinkProgress)
+            assert isinstance(bar, progress_module.SinkProgress)
             for _ in range(50):
                 bar.update(1)
     finally:
-        _progress.set_sink(None)
-    assert not _progress.has_sink()
+        progress_module.set_sink(None)
+    assert not progress_module.has_sink()
     assert got == [
         {"n": 1, "total": 50, "desc": "simulate pairs"},
         {"n": 50, "total": 50, "desc": "simulate pairs"},

@@ -99,7 +99,7 @@ def test_run_workers_flag_matches_unsharded_to_roundoff(tmp_path, capsys):
 
 def test_sharded_progress_moves_while_the_shards_run(tmp_path, capsys):
     """One shard per worker: the parent's bar (a log: a line per tenth) moves with the workers' steps, not only
-    when a shard ends (the workers send their bars' state, ``isps_torch._progress.set_sink``)."""
+    when a shard ends (the workers send their bars' state, ``isps_torch.utils.progress.set_sink``)."""
     cfg = load_config(
         CONFIG, [*SMALL, "sim.pairs=6", "sim.t_final=2.0", f"output.dir={tmp_path}", "sim.workers=2"]
     )

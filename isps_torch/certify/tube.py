@@ -54,10 +54,10 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from .._progress import progress_bar as tqdm
 from ..bounds.monte_carlo import clopper_pearson
 from ..control.backstepping import BacksteppingController
 from ..control.gains import LipschitzLike, lipschitz_table
+from ..utils.progress import progress_bar as tqdm
 from .region import (
     CertifiedRegion,
     _zeta_matrix,

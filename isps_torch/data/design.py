@@ -48,10 +48,10 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from .._progress import progress_bar as tqdm
 from ..gp.linalg import RELATIVE_JITTERS, robust_cholesky, se_kernel, se_kernel_train
 from ..gp.model import GPHyperparameters
 from ..gp.posterior import ExactPosterior
+from ..utils.progress import progress_bar as tqdm
 
 #: Corners are added to the candidates when ``2^D`` is at most this (as in ``max_posterior_std``).
 MAX_CORNERS = 4096

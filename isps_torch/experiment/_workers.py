@@ -146,7 +146,7 @@ def worker_entry() -> None:  # pragma: no cover - runs in a child process
     with contextlib.suppress(RuntimeError):
         torch.set_num_interop_threads(1)
     conn.send({"ready": os.getpid()})
-    from .._progress import set_sink
+    from ..utils.progress import set_sink
 
     set_sink(lambda state: conn.send({"progress": state}))  # the parent shows one bar for all workers
     while True:

@@ -261,7 +261,7 @@ class _ShardProgress:
     def __init__(self, progress: bool, num_pairs: int, workers: int, num_tasks: int) -> None:
         self.bar = None
         if progress:
-            from .._progress import progress_bar as tqdm
+            from ..utils.progress import progress_bar as tqdm
 
             self.bar = tqdm(total=num_pairs, unit="pair", desc=f"pairs ({workers} workers)", leave=False)
         self.shown = [0] * num_tasks  # pairs of each shard shown as done on the bar (whole pairs)
@@ -375,7 +375,7 @@ def execute_shard(task: Mapping[str, Any]) -> dict:
     Returns ``{"status": "complete", "arrays": {"t", "closeness", "d0", ..., "states"} (numpy), "steps",
     "wall_s"}``, or ``{"status": "failed", "error", "traceback"}``.
     """
-    from .._progress import has_sink
+    from ..utils.progress import has_sink
     from .config import SimConfig
     from .stages.inputs import v_hat_function
     from .stages.simulate import integrate_pairs
@@ -403,7 +403,7 @@ def execute_shard(task: Mapping[str, Any]) -> dict:
             region=region,
             certified_set=cset,
             tube_key=key,
-            progress=has_sink(),  # in a local worker: the parent's bar (isps_torch._progress.set_sink)
+            progress=has_sink(),  # in a local worker: the parent's bar (isps_torch.utils.progress.set_sink)
         )
         arrays = {k: getattr(out, k).numpy() for k in ("t", "closeness", "state_t", "states", *_PER_PAIR)}
         arrays.update({k: getattr(out, k).numpy() for k in _REF if getattr(out, k) is not None})

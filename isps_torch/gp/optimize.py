@@ -23,7 +23,7 @@ import torch
 from scipy.optimize import minimize
 from torch import Tensor
 
-from .._progress import progress_bar as tqdm
+from ..utils.progress import progress_bar as tqdm
 from .linalg import RELATIVE_JITTERS, CholeskyError
 from .model import NOISE_VARIANCE_FLOOR, exact_gpytorch_settings
 from .results import ModelFittingError, RestartRecord, RestartStatus

@@ -50,8 +50,8 @@ from typing import Literal
 import torch
 from torch import Tensor
 
-from .._progress import progress_bar as tqdm
 from ..systems.base import StrictFeedbackSystem
+from ..utils.progress import progress_bar as tqdm
 from .rk4 import num_steps, rk4_step, save_indices
 from .status import TrajectoryStatus, count_statuses
 

@@ -54,8 +54,8 @@ from typing import Literal
 import torch
 from torch import Tensor
 
-from .._types import DEFAULT_DTYPE
 from ..systems.base import StrictFeedbackSystem
+from ..utils.types import DEFAULT_DTYPE
 
 #: The family names, in code order: ``PairSet.family`` holds indices into this tuple.
 PAIR_FAMILIES: tuple[str, ...] = (

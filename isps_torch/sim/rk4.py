@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from .._types import VectorField
+from ..utils.types import VectorField
 
 
 class TimeGridError(ValueError):

@@ -17,7 +17,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from .._types import DEFAULT_DTYPE
+from ..utils.types import DEFAULT_DTYPE
 from ._linalg import small_solve
 
 InputGain = float | Callable[[Tensor], Tensor]

@@ -1,10 +1,12 @@
-"""Progress bars that suit where they are written (issue 14 item 4).
+"""Progress bars that suit where they are written (issue 14 item 4): shared infrastructure of the package
+(:mod:`isps_torch.utils`), used by ``gp``, ``data``, ``certify``, ``sim`` and ``experiment``, not part of the user
+API.
 
 On a terminal, :func:`progress_bar` is ``tqdm.auto.tqdm`` (unchanged). Written to anything else (CI logs,
 ``nohup``, ``> log``), a tqdm bar emits one carriage-return "line" per refresh — thousands per run; there a
 :class:`LineProgress` prints one plain line per ~10 % instead (and one at the end). Use it as you would tqdm::
 
-    from ._progress import progress_bar as tqdm
+    from isps_torch.utils.progress import progress_bar as tqdm
     with tqdm(total=steps, desc="simulate pairs", disable=not progress) as bar:
         bar.update(1)
 """

@@ -1,4 +1,5 @@
-"""Shape aliases used across the package (written in docstrings as ``(..., d)`` etc.).
+"""Shape aliases and the default dtype used across the package (written in docstrings as ``(..., d)`` etc.):
+shared infrastructure (:mod:`isps_torch.utils`), not part of the user API.
 
 Conventions (docs/theory.md, The setting): float64 by default, batch-first shapes, Euclidean norms.
 
