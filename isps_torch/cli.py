@@ -55,7 +55,7 @@ def _build_parser() -> argparse.ArgumentParser:
     rep = sub.add_parser("reproduce", help="run the case studies and write the reproduction report")
     rep.add_argument("--out", default="runs/reproduction.md")
     rep.add_argument("--quick", action="store_true", help="small settings (minutes, not the paper's sizes)")
-    from .experiment.sweep import add_sweep_parser
+    from .experiment.sweep.cli import add_sweep_parser
 
     add_sweep_parser(sub)
     return p
@@ -174,7 +174,7 @@ def main(argv: list[str] | None = None) -> int:
             return 2  # a record was edited or damaged: named above
         return 0 if info.complete else 1
     if args.command == "sweep":
-        from .experiment.sweep import cli_sweep
+        from .experiment.sweep.cli import cli_sweep
 
         return cli_sweep(args)
     if args.command == "reproduce":

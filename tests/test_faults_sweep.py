@@ -27,6 +27,7 @@ from isps_torch import cli
 from isps_torch.experiment import sweep as sw
 from isps_torch.experiment.run_folder import _pid_alive, _proc_start_ticks
 from isps_torch.experiment.sweep import SweepError, plan_sweep, run_sweep
+from isps_torch.experiment.sweep.tasks import FAULT_ENV
 
 
 def _cli(*argv: str) -> tuple[int, str, str]:
@@ -52,7 +53,7 @@ def test_workers_die_with_the_sweep_process(tmp_path):
     """SIGKILL the sweep process while its worker holds run 0: the worker is gone within seconds (before: it
     went on, re-parented, and an immediate --resume ran the same run beside it)."""
     out = tmp_path / "sweep"
-    env = dict(os.environ, **{sw.FAULT_ENV: "0:hold"})
+    env = dict(os.environ, **{FAULT_ENV: "0:hold"})
     cmd = [sys.executable, "-m", "isps_torch.cli", "sweep", str(CONFIG), "--axis", "seed=0", *_sets(*TINY),
            "--workers", "1", "--out", str(out)]  # fmt: skip
     proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)

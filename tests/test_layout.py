@@ -237,3 +237,17 @@ def test_no_private_import_across_subpackages():
     (:mod:`isps_torch.utils`), and a subpackage uses another through its public names."""
     wrong = private_imports()
     assert not wrong, "private imports across subpackages:\n" + "\n".join(wrong)
+
+
+def test_no_package_re_exports_a_private_name():
+    """A package ``__init__`` exports public names only: a private helper is imported from the module that
+    defines it (``from isps_torch.experiment.sweep.folder import _lock``), never from the package."""
+    modules = _modules()
+    wrong = []
+    for name, (path, is_pkg) in sorted(modules.items()):
+        if not is_pkg:
+            continue
+        for line, module, imported in _imports(name, path, is_pkg, modules):
+            if module.split(".")[0] == PACKAGE.name and imported is not None and imported.startswith("_"):
+                wrong.append(f"{path.relative_to(PACKAGE.parent)}:{line} imports {module}.{imported}")
+    assert not wrong, "private names imported into a package __init__:\n" + "\n".join(wrong)

@@ -22,6 +22,8 @@ from isps_torch import cli
 from isps_torch.experiment import _workers
 from isps_torch.experiment import sweep as sw
 from isps_torch.experiment.run_folder import inspect_run
+from isps_torch.experiment.sweep.folder import LOCK_FILE, _claim_folder, _lock
+from isps_torch.experiment.sweep.tasks import FAULT_ENV
 
 
 def _sets(*overrides: str) -> list[str]:
@@ -156,14 +158,14 @@ def test_ray_missing_says_how_to_install(tmp_path, capsys, monkeypatch):
 
 
 def test_a_second_sweep_never_shares_the_folder(tmp_path):
-    a, fd_a = sw._claim_folder(tmp_path / "s")
-    b, fd_b = sw._claim_folder(tmp_path / "s")
+    a, fd_a = _claim_folder(tmp_path / "s")
+    b, fd_b = _claim_folder(tmp_path / "s")
     assert a == tmp_path / "s" and b == tmp_path / "s_2"
-    sw._lock(fd_a, a)
+    _lock(fd_a, a)
     # a resume of a folder in use is refused
-    fd = os.open(a / sw.LOCK_FILE, os.O_RDWR)
+    fd = os.open(a / LOCK_FILE, os.O_RDWR)
     with pytest.raises(sw.SweepError, match="in use"):
-        sw._lock(fd, a)
+        _lock(fd, a)
     for f in (fd_a, fd_b):
         os.close(f)
 
@@ -235,7 +237,7 @@ def test_killed_worker_fails_its_run_only_and_resume_completes_it(tmp_path, refe
     """SIGKILL the worker of run 1 (held by the test hook once its run folder exists): run 1 failed, the other
     completes; --resume reruns exactly run 1, and the completed sweep equals the runs done one by one."""
     out = tmp_path / "sweep"
-    env = dict(os.environ, **{sw.FAULT_ENV: "1:hold"})
+    env = dict(os.environ, **{FAULT_ENV: "1:hold"})
     cmd = [
         sys.executable,
         "-m",
@@ -287,14 +289,14 @@ def test_killed_worker_fails_its_run_only_and_resume_completes_it(tmp_path, refe
 def test_failed_run_is_recorded_and_resume_checks_the_plan(tmp_path, monkeypatch, capsys):
     """A run that raises is marked failed with its error (the others finish); --resume with other axes is
     refused (exit 2) and changes nothing."""
-    monkeypatch.setenv(sw.FAULT_ENV, "0:raise")
+    monkeypatch.setenv(FAULT_ENV, "0:raise")
     result = sw.run_sweep(
         CONFIG, ["seed=0,1"], overrides=TINY, workers=1, out=tmp_path / "s", log=lambda m: None
     )
     assert [r["status"] for r in result.runs] == ["failed", "complete"]
     assert "injected failure" in result.runs[0]["error"]
     assert not inspect_run(result.sweep_dir / result.runs[0]["run_dir"]).complete
-    monkeypatch.delenv(sw.FAULT_ENV)
+    monkeypatch.delenv(FAULT_ENV)
     before = (result.sweep_dir / "sweep.json").read_text()
     rc = cli.main(
         ["sweep", str(CONFIG), *_axes("seed=0,2"), *_sets(*TINY), "--out", str(result.sweep_dir), "--resume"]

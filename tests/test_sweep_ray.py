@@ -18,6 +18,7 @@ ray = pytest.importorskip(
 from isps_torch import cli  # noqa: E402
 from isps_torch.experiment import sweep as sw  # noqa: E402
 from isps_torch.experiment.run_folder import inspect_run  # noqa: E402
+from isps_torch.experiment.sweep.tasks import FAULT_ENV  # noqa: E402
 
 
 @pytest.fixture(scope="module", autouse=True)
@@ -52,7 +53,7 @@ def test_ray_sweep_equals_runs_one_by_one(tmp_path, reference):
 def test_ray_killed_task_is_failed_and_resume_completes_it(tmp_path, monkeypatch, capsys):
     """Run 1's Ray worker SIGKILLs itself (test hook): run 1 failed (not retried), run 0 complete; --resume on
     Ray reruns only run 1."""
-    monkeypatch.setenv(sw.FAULT_ENV, "1:kill")
+    monkeypatch.setenv(FAULT_ENV, "1:kill")
     out = tmp_path / "sweep"
     args = [
         "sweep",
@@ -68,7 +69,7 @@ def test_ray_killed_task_is_failed_and_resume_completes_it(tmp_path, monkeypatch
     assert [r["status"] for r in state["runs"]] == ["complete", "failed"]
     assert "died" in state["runs"][1]["error"] and state["runs"][1]["attempts"] == 1
     assert not inspect_run(out / state["runs"][1]["run_dir"]).complete
-    monkeypatch.delenv(sw.FAULT_ENV)
+    monkeypatch.delenv(FAULT_ENV)
     assert cli.main([*args, "--out", str(out), "--resume"]) == 0
     state2 = json.loads((out / "sweep.json").read_text())
     assert [r["status"] for r in state2["runs"]] == ["complete", "complete"]

@@ -49,53 +49,16 @@ Layout (issue 14): :mod:`.axes` (:class:`Axis`, :func:`parse_axis`, :class:`Swee
 (:func:`plan_sweep`), :mod:`.tasks` (one run as a task, :func:`execute_task`, fault injection), :mod:`.folder`
 (claiming and locking the sweep folder, the records, ``sweep.json``), :mod:`.outputs` (headline metrics,
 ``sweep.csv``, figures, hparams), :mod:`.execute` (:func:`run_sweep`) and :mod:`.cli` (``isps-torch sweep``).
-Every name, the private ones that tests and workers use included, is importable from this package.
+The package exports its public names (``__all__``) only; the private helpers stay in the module that defines
+them, and tests and workers import them from there (``from isps_torch.experiment.sweep.folder import _lock``).
 """
 
 from __future__ import annotations
 
-from .axes import _RESERVED as _RESERVED
-from .axes import _RESERVED_PREFIX as _RESERVED_PREFIX
 from .axes import Axis, SweepError, parse_axis
-from .axes import _as_axes as _as_axes
-from .axes import _make_axis as _make_axis
-from .axes import _split_top_level as _split_top_level
-from .cli import add_sweep_parser as add_sweep_parser
-from .cli import cli_sweep as cli_sweep
 from .execute import SweepResult, run_sweep
-from .execute import _progress_line as _progress_line
-from .folder import _FORMAT as _FORMAT
-from .folder import CSV_FILE as CSV_FILE
-from .folder import LOCK_FILE as LOCK_FILE
-from .folder import SWEEP_FILE as SWEEP_FILE
-from .folder import _claim_folder as _claim_folder
-from .folder import _find_run_dirs as _find_run_dirs
-from .folder import _lock as _lock
-from .folder import _now as _now
-from .folder import _read_sweep_json as _read_sweep_json
-from .folder import _refresh_record as _refresh_record
-from .folder import _rel as _rel
-from .folder import _write_json as _write_json
-from .outputs import _SCALARS as _SCALARS
-from .outputs import _csv_value as _csv_value
-from .outputs import _flat_metrics as _flat_metrics
-from .outputs import _hp_value as _hp_value
-from .outputs import _subsystems as _subsystems
-from .outputs import _write_csv as _write_csv
-from .outputs import _write_figures as _write_figures
-from .outputs import _write_hparams as _write_hparams
 from .outputs import headline_metrics
 from .plan import SweepPlan, SweepRun, plan_sweep
-from .plan import _axis_hint as _axis_hint
-from .plan import _check_system as _check_system
-from .plan import _load_run_config as _load_run_config
-from .plan import _run_name as _run_name
-from .plan import _slug as _slug
-from .tasks import FAULT_ENV as FAULT_ENV
-from .tasks import _faults_from_env as _faults_from_env
-from .tasks import _inject_fault as _inject_fault
-from .tasks import _task_dict as _task_dict
-from .tasks import execute_task as execute_task
 
 __all__ = [
     "Axis",
