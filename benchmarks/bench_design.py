@@ -50,7 +50,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from isps_torch.data import collect_data  # noqa: E402
-from isps_torch.design import greedy_variance_design  # noqa: E402
+from isps_torch.data.design import greedy_variance_design  # noqa: E402
 from isps_torch.experiment.config import load_config  # noqa: E402
 from isps_torch.experiment.stages import (  # noqa: E402
     StageContext,

@@ -85,7 +85,7 @@ def main(small: bool = False, out_dir: str | None = None) -> dict:
     }
     # 6. log to TensorBoard
     log_dir = Path(out_dir or tempfile.mkdtemp()) / "tb"
-    with ip.TensorBoardLogger(log_dir) as tb:
+    with ip.viz.TensorBoardLogger(log_dir) as tb:
         tb.log_closeness(sim.t, sim.closeness, paper, corrected, mask=ok)
     summary = {
         "gains": list(auto.gains),

@@ -1,7 +1,15 @@
 """isps_torch — learning-based incremental stabilization (δ-ISpS) of strict-feedback systems.
 
 The data path follows the paper: system → data → GP → bounds → controller → certificate → simulation → report.
-This module is the one place a user imports from.
+This module is the package's public face: what a user needs for each step of that path, and the entry points
+that run, load and sweep whole experiments (``__all__``). Everything else is public in its subpackage
+(:mod:`isps_torch.systems`, :mod:`~isps_torch.data`, :mod:`~isps_torch.gp`, :mod:`~isps_torch.bounds`,
+:mod:`~isps_torch.control`, :mod:`~isps_torch.certify`, :mod:`~isps_torch.sim`, :mod:`~isps_torch.experiment`,
+:mod:`~isps_torch.viz`), e.g. ``isps_torch.gp.MultitaskPosterior`` or ``isps_torch.data.grid_design``.
+
+The names that an earlier version exported here and that now live in a subpackage only (:data:`_MOVED`) still
+resolve as ``isps_torch.NAME`` (no warning), so old code keeps working; they are not in ``__all__`` nor in
+``dir(isps_torch)``, and new code imports them from their subpackage.
 
 Examples:
     >>> import isps_torch as ip
@@ -11,56 +19,30 @@ Examples:
     torch.Size([1, 3])
 """
 
+from importlib import import_module as _import_module
+
 from .bounds import (
-    clopper_pearson,
     deterministic_eta,
-    greedy_information_gain,
     max_posterior_std,
     monte_carlo_inverse,
     monte_carlo_probability,
     rkhs_eta,
 )
 from .certify.certificate import Certificate, compute_certificate
-from .certify.region import (
-    CertifiedRegion,
-    RegionError,
-    SetPoint,
-    certified_region,
-    input_for_set_point,
-    phi_inverse,
-    set_point,
-)
-from .certify.tube import (
-    CertifiedSet,
-    CertifiedSetError,
-    StateCertificate,
-    TubeSettings,
-    certified_set,
-    certify_states,
-)
+from .certify.region import CertifiedRegion, certified_region, set_point
+from .certify.tube import CertifiedSet, StateCertificate, TubeSettings, certify_states
 from .control import BacksteppingController, auto_gains, check_gain_conditions, estimate_psi_lipschitz
-from .data.dataset import DriftDataset, SubsystemData, build_dataset
-from .data.design import Design, DesignSettings, greedy_variance_design, grid_design, sobol_design
+from .data.dataset import DriftDataset, build_dataset
 from .data.sources import collect_data
-from .experiment.config import ConfigError, ExperimentConfig, load_config
-from .experiment.load import LoadedRun, load_run, simulate_run
-from .experiment.run_folder import RunFolder, inspect_run
-from .experiment.runner import RunResult, run_experiment
-from .experiment.stages.system import config_set_point
-from .experiment.sweep import SweepError, SweepResult, plan_sweep, run_sweep
-from .gp import DriftGP, ExactPosterior, GPHyperparameters, ModelFittingError, fit_gp
-from .gp.multitask import (
-    MultitaskDriftGP,
-    MultitaskHyperparameters,
-    MultitaskPosterior,
-    fit_drift_gp,
-    fit_multitask_gp,
-    load_drift_gp,
-)
-from .sim import RK4, RK4Solution, TimeGridError, odeint_rk4, sample_pairs, simulate_pairs
+from .experiment.config import ExperimentConfig, load_config
+from .experiment.load import load_run, simulate_run
+from .experiment.run_folder import inspect_run
+from .experiment.runner import run_experiment
+from .experiment.sweep import plan_sweep, run_sweep
+from .gp import DriftGP, GPHyperparameters, MultitaskDriftGP, fit_gp, fit_multitask_gp
+from .sim import odeint_rk4, sample_pairs, simulate_pairs
 from .sim.status import TrajectoryStatus
 from .systems import StrictFeedbackSystem, build_from_factory, maglev_system, manipulator_system
-from .viz import TensorBoardLogger
 
 __all__ = [
     # systems and data
@@ -71,31 +53,16 @@ __all__ = [
     "collect_data",
     "build_dataset",
     "DriftDataset",
-    "SubsystemData",
-    # data design (Theory: data design)
-    "greedy_variance_design",
-    "grid_design",
-    "sobol_design",
-    "Design",
-    "DesignSettings",
     # GP
     "fit_gp",
-    "DriftGP",
-    "ExactPosterior",
-    "GPHyperparameters",
-    "ModelFittingError",
     "fit_multitask_gp",
-    "fit_drift_gp",
-    "load_drift_gp",
+    "DriftGP",
     "MultitaskDriftGP",
-    "MultitaskHyperparameters",
-    "MultitaskPosterior",
+    "GPHyperparameters",
     # bounds
     "max_posterior_std",
-    "clopper_pearson",
     "monte_carlo_probability",
     "monte_carlo_inverse",
-    "greedy_information_gain",
     "rkhs_eta",
     "deterministic_eta",
     # controller and certificate
@@ -107,44 +74,77 @@ __all__ = [
     "compute_certificate",
     # certified invariant region (Theory: certified region)
     "CertifiedRegion",
-    "RegionError",
     "certified_region",
-    "phi_inverse",
     "set_point",
-    "input_for_set_point",
-    "config_set_point",
-    "SetPoint",
     # certified set by tubes: each initial state certified by a tube around its linear nominal
     "CertifiedSet",
-    "CertifiedSetError",
     "StateCertificate",
     "TubeSettings",
-    "certified_set",
     "certify_states",
     # simulation
-    "RK4",
-    "RK4Solution",
-    "TimeGridError",
     "odeint_rk4",
     "simulate_pairs",
     "sample_pairs",
     "TrajectoryStatus",
     # experiments
     "ExperimentConfig",
-    "ConfigError",
     "load_config",
     "run_experiment",
-    "RunResult",
     "load_run",
     "simulate_run",
-    "LoadedRun",
     "run_sweep",
     "plan_sweep",
-    "SweepResult",
-    "SweepError",
-    "RunFolder",
     "inspect_run",
-    "TensorBoardLogger",
 ]
 
+#: The names that this module exported before its public face was cut down (issue 21), and the public module
+#: that holds each now: ``isps_torch.NAME`` still resolves to ``MODULE.NAME`` (:func:`__getattr__`).
+_MOVED: dict[str, str] = {
+    # data
+    "SubsystemData": "isps_torch.data",
+    "Design": "isps_torch.data",
+    "DesignSettings": "isps_torch.data",
+    "greedy_variance_design": "isps_torch.data",
+    "grid_design": "isps_torch.data",
+    "sobol_design": "isps_torch.data",
+    # GP
+    "ExactPosterior": "isps_torch.gp",
+    "ModelFittingError": "isps_torch.gp",
+    "MultitaskHyperparameters": "isps_torch.gp",
+    "MultitaskPosterior": "isps_torch.gp",
+    "fit_drift_gp": "isps_torch.gp",
+    "load_drift_gp": "isps_torch.gp",
+    # bounds
+    "clopper_pearson": "isps_torch.bounds",
+    "greedy_information_gain": "isps_torch.bounds",
+    # region and certified set
+    "RegionError": "isps_torch.certify",
+    "SetPoint": "isps_torch.certify",
+    "input_for_set_point": "isps_torch.certify",
+    "phi_inverse": "isps_torch.certify",
+    "CertifiedSetError": "isps_torch.certify",
+    "certified_set": "isps_torch.certify",
+    # simulation
+    "RK4": "isps_torch.sim",
+    "RK4Solution": "isps_torch.sim",
+    "TimeGridError": "isps_torch.sim",
+    # experiments
+    "ConfigError": "isps_torch.experiment.config",
+    "config_set_point": "isps_torch.experiment.stages",
+    "RunResult": "isps_torch.experiment.runner",
+    "LoadedRun": "isps_torch.experiment.load",
+    "RunFolder": "isps_torch.experiment.run_folder",
+    "SweepResult": "isps_torch.experiment.sweep",
+    "SweepError": "isps_torch.experiment.sweep",
+    "TensorBoardLogger": "isps_torch.viz",
+}
+
 __version__ = "0.1.0"
+
+
+def __getattr__(name: str):
+    """``isps_torch.NAME`` for a name of :data:`_MOVED`: the object from its subpackage (backward compatibility)."""
+    module = _MOVED.get(name)
+    if module is None:
+        raise AttributeError(f"module 'isps_torch' has no attribute {name!r}")
+    return getattr(_import_module(module), name)

@@ -185,12 +185,12 @@ def main(argv: list[str] | None = None) -> int:
         return 0
 
     from .bounds import DeterministicBoundError
+    from .certify.region import RegionError
     from .data import DataError
     from .experiment.config import ConfigError, load_config
     from .experiment.run_folder import RunFolderError
     from .gp import ModelFittingError
     from .gp.drift import GPFileError
-    from .region import RegionError
     from .systems import SystemFactoryError
 
     try:

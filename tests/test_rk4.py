@@ -10,8 +10,8 @@ import torch
 from conftest import assert_allclose
 from scipy.linalg import expm
 
-from isps_torch import TimeGridError, odeint_rk4
-from isps_torch.sim import save_indices
+from isps_torch import odeint_rk4
+from isps_torch.sim import TimeGridError, save_indices
 
 F64 = torch.float64
 A = torch.tensor([[-0.5, 2.0, 0.0], [-2.0, -0.5, 1.0], [0.0, -1.0, -0.2]], dtype=F64)

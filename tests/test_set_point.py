@@ -9,6 +9,7 @@ import torch
 
 import isps_torch as ip
 from isps_torch.experiment.config import ConfigError
+from isps_torch.experiment.stages import config_set_point
 from isps_torch.systems.maglev import maglev_equilibrium
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
@@ -43,26 +44,26 @@ def test_input_for_set_point_inverts_set_point(maglev_ctrl):
     for v in (10.0, 135.0, 250.0):
         x = ip.set_point(maglev_ctrl, [v]).x_star
         torch.testing.assert_close(
-            ip.input_for_set_point(maglev_ctrl, x), torch.tensor([v], dtype=torch.float64)
+            ip.certify.input_for_set_point(maglev_ctrl, x), torch.tensor([v], dtype=torch.float64)
         )
 
 
 def test_input_for_set_point_refuses_a_point_no_input_reaches(maglev_ctrl):
-    with pytest.raises(ip.RegionError, match="not the set point"):
-        ip.input_for_set_point(maglev_ctrl, torch.tensor([2.0, 1.0, 9.81], dtype=torch.float64))
+    with pytest.raises(ip.certify.RegionError, match="not the set point"):
+        ip.certify.input_for_set_point(maglev_ctrl, torch.tensor([2.0, 1.0, 9.81], dtype=torch.float64))
 
 
 def test_manipulator_round_trip():
     plant = ip.manipulator_system()
     ctrl = ip.BacksteppingController(plant, list(plant.drifts), [2.0, 3.0])
     sp = ip.set_point(ctrl, [0.3, -0.2])
-    torch.testing.assert_close(ip.input_for_set_point(ctrl, sp.x_star), sp.v_hat, rtol=0, atol=1e-9)
+    torch.testing.assert_close(ip.certify.input_for_set_point(ctrl, sp.x_star), sp.v_hat, rtol=0, atol=1e-9)
 
 
 def test_config_set_point():
     cfg = ip.load_config(CONFIGS / "maglev_auto.yaml")
     with pytest.raises(ConfigError, match="gains"):
-        ip.config_set_point(cfg)  # automatic gains: chosen by the run
-    sp = ip.config_set_point(cfg, gains=GAINS)
+        config_set_point(cfg)  # automatic gains: chosen by the run
+    sp = config_set_point(cfg, gains=GAINS)
     torch.testing.assert_close(sp.x_star, maglev_equilibrium(200.0, GAINS), rtol=0, atol=1e-12)
     assert sp.inside

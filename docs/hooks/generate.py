@@ -6,8 +6,9 @@
   without touching the docs.
 * ``<!-- generated:api-reference TOPIC -->`` → one ``::: isps_torch.NAME`` block per name of
   ``isps_torch.__all__`` defined in the modules of ``TOPIC`` (:data:`API_TOPICS`; grouped by the comments in
-  that list), plus the pipeline-stage modules on the ``experiment`` page; ``<!-- generated:api-index -->`` →
-  the table of those pages and their names.
+  that list), then one ``::: MODULE.NAME`` block per name that the top level no longer exports
+  (``isps_torch._MOVED``: public in its subpackage ``MODULE``), plus the pipeline-stage modules on the
+  ``experiment`` page; ``<!-- generated:api-index -->`` → the table of those pages and their names.
 * ``<!-- generated:run-folder TABLE -->`` → a table of the run-folder reference (files, ``stages/*.json``,
   ``closeness.npz``, ``certified_set.npz``, the pair families, the ``metrics.json`` keys and blocks): the names
   from the code's own constants where it declares them, the descriptions from ``docs/hooks/run_schema.py``; a
@@ -380,22 +381,46 @@ def _import_modules() -> dict[str, str]:
 def api_topic(name: str) -> str:
     """The API page (a key of :data:`API_TOPICS`) of ``isps_torch.NAME``: the one whose prefix matches the
     module it is imported from best (longest prefix)."""
-    module = _import_modules().get(name, "")
+    return _topic_of(_import_modules().get(name, ""), f"isps_torch.{name}")
+
+
+def _topic_of(module: str, what: str) -> str:
     best = ("", "")
     for slug, (_, prefixes, _) in API_TOPICS.items():
         for prefix in prefixes:
             if (module == prefix or module.startswith(prefix + ".")) and len(prefix) > len(best[1]):
                 best = (slug, prefix)
     if not best[0]:
-        raise ValueError(
-            f"isps_torch.{name} (from {module or '?'}) is on no API page: add its module to API_TOPICS"
-        )
+        raise ValueError(f"{what} (from {module or '?'}) is on no API page: add its module to API_TOPICS")
     return best[0]
 
 
-def _api_block(name: str) -> str:
+def _api_block(name: str, module: str = "isps_torch") -> str:
     extra = "      inherited_members: true\n" if _private_base(name) else ""
-    return f"::: isps_torch.{name}\n    options:\n      heading_level: 3\n{extra}"
+    return f"::: {module}.{name}\n    options:\n      heading_level: 3\n{extra}"
+
+
+def moved_names() -> dict[str, str]:
+    """``isps_torch._MOVED``: ``{name: public module}`` of the names the top level no longer exports, read from
+    the source (no import)."""
+    tree = ast.parse((ROOT / "isps_torch" / "__init__.py").read_text())
+    for node in tree.body:
+        target = node.target if isinstance(node, ast.AnnAssign) else None
+        if isinstance(node, ast.Assign) and len(node.targets) == 1:
+            target = node.targets[0]
+        if getattr(target, "id", None) == "_MOVED" and node.value is not None:
+            return ast.literal_eval(node.value)
+    return {}
+
+
+def moved_topic(name: str) -> str:
+    """The API page of a moved name (:func:`moved_names`): the one whose prefix matches the module that defines
+    it best."""
+    import importlib  # noqa: PLC0415
+
+    module = moved_names()[name]
+    defined = getattr(getattr(importlib.import_module(module), name), "__module__", module)
+    return _topic_of(defined, f"{module}.{name}")
 
 
 def _stages_block() -> str:
@@ -452,6 +477,16 @@ def api_reference(topic: str | None = None) -> str:
             continue
         out.append(f"## {group[:1].upper() + group[1:]}\n")
         out += [_api_block(n) for n in mine]
+    on_stages = set(stage_names()) if topic == "experiment" else set()
+    moved = [
+        (n, m) for n, m in moved_names().items() if moved_topic(n) == topic and f"{m}.{n}" not in on_stages
+    ]
+    if moved:
+        out.append(
+            "## More in the subpackages\n\nPublic in their subpackage, not at the top level (`isps_torch.NAME` "
+            "still resolves for these, for older code).\n"
+        )
+        out += [_api_block(n, m) for n, m in moved]
     if topic == "experiment":
         out.append(_config_sections_block())
         out.append(_stages_block())
@@ -461,13 +496,17 @@ def api_reference(topic: str | None = None) -> str:
 def api_index(arg: str = "") -> str:
     """The API reference's contents: one row per page, its public names."""
     by_topic: dict[str, list[str]] = {t: [] for t in API_TOPICS}
+    more: dict[str, list[str]] = {t: [] for t in API_TOPICS}
     for _, names in public_names():
         for n in names:
             by_topic[api_topic(n)].append(n)
-    lines = ["| page | what | names |", "|---|---|---|"]
+    for n, module in moved_names().items():
+        more[moved_topic(n)].append(f"{module}.{n}")
+    lines = ["| page | what | names | more in the subpackages |", "|---|---|---|---|"]
     for slug, (title, _, what) in API_TOPICS.items():
         names = ", ".join(f"[`{n}`][isps_torch.{n}]" for n in by_topic[slug])
-        lines.append(f"| [{title}]({slug}.md) | {what} | {names} |")
+        extra = ", ".join(f"[`{p.removeprefix('isps_torch.')}`][{p}]" for p in more[slug])
+        lines.append(f"| [{title}]({slug}.md) | {what} | {names} | {extra} |")
     return "\n".join(lines) + "\n"
 
 

@@ -285,7 +285,7 @@ def input_for_set_point(
         >>> import torch, isps_torch as ip
         >>> plant = ip.maglev_system()
         >>> ctrl = ip.BacksteppingController(plant, list(plant.drifts), [1.5, 3.0, 12.0])
-        >>> v = ip.input_for_set_point(ctrl, torch.tensor([2.0, 0.0, 9.81], dtype=torch.float64))
+        >>> v = ip.certify.input_for_set_point(ctrl, torch.tensor([2.0, 0.0, 9.81], dtype=torch.float64))
         >>> round(float(v[0]), 6)
         135.0
     """

@@ -1,12 +1,12 @@
 """The certified set by tubes: each initial state certified by a tube around its linear nominal ``ζ``-trajectory.
 
 The certificate of Theorem 4.1 holds for trajectories that stay in the box ``X`` (the paper *assumes* ``X`` is
-forward invariant, §2). The ball region :func:`~isps_torch.region.certified_region` proves it for a ball in
+forward invariant, §2). The ball region :func:`~isps_torch.certify.region.certified_region` proves it for a ball in
 ``ζ`` around ``ζ*``, which covers little of ``X`` because ``φ(X)`` is thin and sheared. This module decides it
 *state by state* (derivation: ``docs/theory.md``, section "Certified set by tubes").
 
 **Nominal and deviation.** Along the true closed loop ``ζ̇ = Aζ + Eυ̂ + w(x)`` with ``‖w_i(x)‖ ≤ W_i`` on ``X``
-(:func:`~isps_torch.region.region_rates`; ``W_i = ē_i + Σ_{j<i} L_{ψ_{i-1}ξ_j} ē_j``). For ``x_0 ∈ X`` the
+(:func:`~isps_torch.certify.region.region_rates`; ``W_i = ē_i + Σ_{j<i} L_{ψ_{i-1}ξ_j} ē_j``). For ``x_0 ∈ X`` the
 nominal is the linear trajectory
 
 .. math::
@@ -33,7 +33,7 @@ anchor ``ν̄`` lie in ``X``: ``‖ξ_i - ξ̄_i‖ ≤ σ_i``, ``σ_1 = q_1``, 
 the anchor ``x̄(t_k) = φ^{-1}(ζ̄(t_k))`` lies more than ``σ_i`` inside the faces of ``X``. A state is
 **certified** when the intervals pass from ``0`` to a time ``T`` at which
 ``‖ζ̄(T) - ζ*‖ + ‖δ‖_{bound}(T) ≤ r``, the radius of a certified ball region ``R_r``
-(:class:`~isps_torch.region.CertifiedRegion`). Proof: let ``τ*`` be the first time ``x`` reaches ``∂X``; the
+(:class:`~isps_torch.certify.region.CertifiedRegion`). Proof: let ``τ*`` be the first time ``x`` reaches ``∂X``; the
 bounds hold on ``[0, τ*]``, so at ``τ*`` every coordinate is strictly inside ``X``, a contradiction; from ``T``
 on, ``R_r`` is forward invariant. Like the certificate, this holds with the probability attached to the error
 bounds ``ē_i`` (Remark 4.3), and with the Lipschitz estimates ``L_{ψ_j ξ_k}`` of the certificate.
@@ -347,7 +347,7 @@ class CertifiedSet:
         v_hat: ``υ̂_0`` ``(n,)``, the constant input (or the centre of a time-varying one).
         input_deviation: ``Δ ≥ 0``: the certificate holds for every input with ``‖υ̂(t) - υ̂_0‖ ≤ Δ``.
         region: the certified ball region of the terminal condition, computed for the same ``υ̂_0`` and an
-            input deviation ``≥ Δ``; ``None``: computed here (:func:`~isps_torch.region.certified_region`).
+            input deviation ``≥ Δ``; ``None``: computed here (:func:`~isps_torch.certify.region.certified_region`).
             A region that is not certified leaves only ``terminal`` failures (with :attr:`why_none`).
         lower, upper: the box ``X`` (default: the system's).
         settings: :class:`TubeSettings`.
@@ -845,7 +845,7 @@ def certified_set(
         lipschitz: the ``L_{ψ_j ξ_k}`` table of the certificate.
         v_hat: ``υ̂_0`` ``(n,)``.
         input_deviation: ``Δ``: the set holds for every input within ``Δ`` of ``υ̂_0``.
-        region: the terminal ball (default: computed, :func:`~isps_torch.region.certified_region`).
+        region: the terminal ball (default: computed, :func:`~isps_torch.certify.region.certified_region`).
         settings: :class:`TubeSettings`.
 
     Returns:
@@ -883,7 +883,7 @@ def certify_states(
         lipschitz: the ``L_{ψ_j ξ_k}`` table of the certificate.
         v_hat: ``υ̂_0`` ``(n,)``.
         input_deviation: ``Δ``: the states are certified for every input within ``Δ`` of ``υ̂_0``.
-        region: the terminal ball (default: computed, :func:`~isps_torch.region.certified_region`).
+        region: the terminal ball (default: computed, :func:`~isps_torch.certify.region.certified_region`).
         settings: :class:`TubeSettings`.
         progress: a progress bar.
 

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import torch
 
-from ..certificate import Certificate
+from ..certify.certificate import Certificate
 from ..control import BacksteppingController
 from ..sim import PairSimulation
 from ..systems import check_input_gain
@@ -59,7 +59,7 @@ class RunResult:
     Args:
         run_dir: the run folder.
         metrics: what ``metrics.json`` holds (see the run-folder reference).
-        certificate: the :class:`~isps_torch.certificate.Certificate`.
+        certificate: the :class:`~isps_torch.certify.certificate.Certificate`.
         controller: the :class:`~isps_torch.control.BacksteppingController`.
         simulation: the :class:`~isps_torch.sim.PairSimulation` (``None`` when no pairs were simulated or they
             were simulated in shards).

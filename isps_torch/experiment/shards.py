@@ -437,11 +437,11 @@ def _task_references(task: Mapping[str, Any], controller):
     records, the parent's; ``None`` where the run has none)."""
     region = cset = key = None
     if task.get("region") is not None:
-        from ..region import CertifiedRegion
+        from ..certify.region import CertifiedRegion
 
         region = CertifiedRegion.from_dict(task["region"], controller=controller)
     if task.get("certified_set") is not None:
-        from ..tube import CertifiedSet
+        from ..certify.tube import CertifiedSet
 
         cset = CertifiedSet.from_dict(task["certified_set"], controller)
         key = torch.tensor(np.asarray(task["tube_key"]))

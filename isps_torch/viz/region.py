@@ -66,7 +66,7 @@ def plot_region_slices(
     """Slices of ``X`` through ``x*`` with the region ``R`` and projected trajectories.
 
     Args:
-        region: a :class:`~isps_torch.region.CertifiedRegion` with its controller attached.
+        region: a :class:`~isps_torch.certify.region.CertifiedRegion` with its controller attached.
         path: the PNG to write.
         region_trajectories, other_trajectories: ``(T, K, d)`` states of trajectories started in ``R`` and
             elsewhere (NaN rows are skipped), projected on each slice.
@@ -163,7 +163,7 @@ def plot_region_distance(
     Args:
         t: ``(T,)`` times.
         distance: ``(T, K)`` ``||phi(xi(t)) - zeta*||`` of ``K`` trajectories started in ``R``.
-        region: the :class:`~isps_torch.region.CertifiedRegion`.
+        region: the :class:`~isps_torch.certify.region.CertifiedRegion`.
         max_lines: how many trajectories are drawn individually (the envelope covers all).
     """
     tt = _np(t, "t").reshape(-1)

@@ -1,4 +1,4 @@
-"""Figures of the certified set by tubes (:mod:`isps_torch.tube`).
+"""Figures of the certified set by tubes (:mod:`isps_torch.certify.tube`).
 
 * :func:`plot_certified_slices`: 2-D slices of ``X`` through ``x*`` (every coordinate pair for ``d <= 4``), each
   showing the tube-certified set and the ball region on a grid of the slice, and the reference states near the

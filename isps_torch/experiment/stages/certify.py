@@ -43,7 +43,7 @@ def certify(ctx: StageContext, bounds: BoundsResult, control: ControlResult) -> 
 
 
 def certificate_of(bounds: BoundsResult, control: ControlResult) -> Certificate:
-    """:func:`~isps_torch.certificate.compute_certificate` of the two stages' results (cheap, exact)."""
+    """:func:`~isps_torch.certify.certificate.compute_certificate` of the two stages' results (cheap, exact)."""
     return compute_certificate(
         list(control.gains),
         control.lipschitz,

@@ -120,13 +120,13 @@ class ControlResult:
 
 @dataclass(frozen=True)
 class CertifiedSetResult:
-    """The certified set by tubes of the certify stage (:mod:`isps_torch.tube`).
+    """The certified set by tubes of the certify stage (:mod:`isps_torch.certify.tube`).
 
     Attributes:
-        set: the :class:`~isps_torch.tube.CertifiedSet` of the run's input (its ``Δ``: the time variation of
+        set: the :class:`~isps_torch.certify.tube.CertifiedSet` of the run's input (its ``Δ``: the time variation of
             ``sim.v_hat``); input_set: the set of ``certified_input`` pairs (``Δ`` of those pairs added), or
             ``None`` when that family is not asked for.
-        certificate: the :class:`~isps_torch.tube.StateCertificate` of ``certify.states`` uniform states of
+        certificate: the :class:`~isps_torch.certify.tube.StateCertificate` of ``certify.states`` uniform states of
             ``X`` (on the CPU).
         stayed: ``(S,)`` bool: the reference states whose simulation with the true plant stayed in ``X``
             (false beyond the first ``reference_states``).

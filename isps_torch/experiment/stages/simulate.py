@@ -223,9 +223,9 @@ def integrate_pairs(
         record: the pairs (indices into ``pairs``, or a count of leading pairs) whose states are recorded.
         device: where to integrate.
         progress: a progress bar over the steps.
-        region: a certified :class:`~isps_torch.region.CertifiedRegion`: also track ``||phi - zeta*||`` of every
+        region: a certified :class:`~isps_torch.certify.region.CertifiedRegion`: also track ``||phi - zeta*||`` of every
             trajectory against its absolute bound (Theory: certified region; ``PairOutcomes.ref_*``).
-        certified_set: a :class:`~isps_torch.tube.CertifiedSet`: also track ``||phi - zeta_bar(t)||`` of every
+        certified_set: a :class:`~isps_torch.certify.tube.CertifiedSet`: also track ``||phi - zeta_bar(t)||`` of every
             trajectory against its tube (``PairOutcomes.tube_*``), with ``tube_key`` ``(P, 2)`` the input
             deviation of each trajectory's tube.
         tube_key: per pair, the index of its initial state in the certified set (``-1``: not tracked).

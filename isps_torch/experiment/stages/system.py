@@ -207,15 +207,16 @@ def config_set_point(cfg: ExperimentConfig, gains: list[float] | None = None) ->
             by the run's control stage); default: the config's.
 
     Returns:
-        A :class:`~isps_torch.region.SetPoint`.
+        A :class:`~isps_torch.certify.region.SetPoint`.
 
     Raises:
         ConfigError: no gains to use.
 
     Examples:
         >>> import isps_torch as ip
+        >>> from isps_torch.experiment.stages import config_set_point
         >>> cfg = ip.load_config("configs/maglev_auto.yaml")  # doctest: +SKIP
-        >>> ip.config_set_point(cfg, gains=[1.5, 3.0, 12.0]).x_star  # doctest: +SKIP
+        >>> config_set_point(cfg, gains=[1.5, 3.0, 12.0]).x_star  # doctest: +SKIP
         tensor([2.9630, 0.0000, 9.8100], dtype=torch.float64)
     """
     system = build_system(cfg)

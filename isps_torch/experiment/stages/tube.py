@@ -1,7 +1,7 @@
 """Stage 5, certify (continued): the certified set by tubes -> ``certified_set.npz`` and
-``stages/certify.json["certified_set"]`` (:mod:`isps_torch.tube`; Theory, "Certified set by tubes").
+``stages/certify.json["certified_set"]`` (:mod:`isps_torch.certify.tube`; Theory, "Certified set by tubes").
 
-:func:`compute_certified_set` builds the :class:`~isps_torch.tube.CertifiedSet` of the run's controller, error
+:func:`compute_certified_set` builds the :class:`~isps_torch.certify.tube.CertifiedSet` of the run's controller, error
 bounds, Lipschitz table, input and ball region; certifies ``certify.states`` uniform states of ``X`` (the
 ``certify`` stream); and simulates the first ``certify.reference_states`` of them with the true plant over the
 config's horizon, step and input (RK4, trajectories frozen when they leave ``X``): the empirical stay-set the
