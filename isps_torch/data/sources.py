@@ -36,7 +36,7 @@ subsystem.
 from __future__ import annotations
 
 import time
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from pathlib import Path
 
 import numpy as np
@@ -358,8 +358,57 @@ def greedy_variance_dataset(
     return _per_subsystem_dataset(system, parts, "greedy_variance", noise_std)
 
 
-#: The values of ``data.source``.
-SOURCES = ("uniform", "trajectory", "file", "sobol", "grid", "greedy_variance")
+def _uniform(system, samples, a: dict) -> DriftDataset:
+    return uniform_dataset(system, samples, noise_std=a["noise_std"], generator=a["generator"])
+
+
+def _trajectory(system, samples, a: dict) -> DriftDataset:
+    return trajectory_dataset(system, samples, noise_std=a["noise_std"], tau=a["tau"], generator=a["generator"])
+
+
+def _file(system, samples, a: dict) -> DriftDataset:
+    if a["path"] is None:
+        raise DataError("data.source 'file' needs data.path")
+    return file_dataset(system, a["path"], samples=samples)
+
+
+def _sobol(system, samples, a: dict) -> DriftDataset:
+    return sobol_dataset(system, samples, noise_std=a["noise_std"], generator=a["generator"])
+
+
+def _grid(system, samples, a: dict) -> DriftDataset:
+    return grid_dataset(
+        system, samples, noise_std=a["noise_std"], generator=a["generator"], hyperparameters=a["hyperparameters"]
+    )
+
+
+def _greedy_variance(system, samples, a: dict) -> DriftDataset:
+    design = a["design"]
+    if isinstance(design, Mapping):
+        design = DesignSettings(**design)
+    return greedy_variance_dataset(
+        system,
+        samples,
+        noise_std=a["noise_std"],
+        generator=a["generator"],
+        hyperparameters=a["hyperparameters"],
+        design=design,
+        seed=a["seed"],
+        progress=a["progress"],
+    )
+
+
+#: The data sources by name, the values of ``data.source``: ``name -> collect(system, samples, arguments)``
+#: (the arguments of :func:`collect_data`). The one place a source is named: the config's ``data.source``
+#: choices and :func:`collect_data`'s dispatch read it.
+SOURCES: dict[str, Callable[[StrictFeedbackSystem, int | None, dict], DriftDataset]] = {
+    "uniform": _uniform,
+    "trajectory": _trajectory,
+    "file": _file,
+    "sobol": _sobol,
+    "grid": _grid,
+    "greedy_variance": _greedy_variance,
+}
 #: The designed sources (Theory: data design).
 DESIGNED_SOURCES = ("sobol", "grid", "greedy_variance")
 
@@ -405,31 +454,17 @@ def collect_data(
     """
     if source != "file" and samples is None:
         samples = 200
-    if source == "uniform":
-        return uniform_dataset(system, samples, noise_std=noise_std, generator=generator)
-    if source == "trajectory":
-        return trajectory_dataset(system, samples, noise_std=noise_std, tau=tau, generator=generator)
-    if source == "file":
-        if path is None:
-            raise DataError("data.source 'file' needs data.path")
-        return file_dataset(system, path, samples=samples)
-    if source == "sobol":
-        return sobol_dataset(system, samples, noise_std=noise_std, generator=generator)
-    if source == "grid":
-        return grid_dataset(
-            system, samples, noise_std=noise_std, generator=generator, hyperparameters=hyperparameters
-        )
-    if source == "greedy_variance":
-        if isinstance(design, Mapping):
-            design = DesignSettings(**design)
-        return greedy_variance_dataset(
-            system,
-            samples,
-            noise_std=noise_std,
-            generator=generator,
-            hyperparameters=hyperparameters,
-            design=design,
-            seed=seed,
-            progress=progress,
-        )
-    raise DataError(f"unknown data source {source!r} (use one of {', '.join(repr(s) for s in SOURCES)})")
+    collect = SOURCES.get(source)
+    if collect is None:
+        raise DataError(f"unknown data source {source!r} (use one of {', '.join(repr(s) for s in SOURCES)})")
+    arguments = {
+        "noise_std": noise_std,
+        "path": path,
+        "tau": tau,
+        "generator": generator,
+        "hyperparameters": hyperparameters,
+        "design": design,
+        "seed": seed,
+        "progress": progress,
+    }
+    return collect(system, samples, arguments)

@@ -31,6 +31,17 @@ from pydantic import (
     model_validator,
 )
 
+from ..data.sources import SOURCES
+from ..gp.drift import GP_KINDS
+
+#: The choices of ``data.source`` and ``gp.kind``: the names of their registries (:data:`~isps_torch.data.SOURCES`,
+#: :data:`~isps_torch.gp.GP_KINDS`), never a second list. ``sim.backend``'s choices are the pools of
+#: ``isps_torch.experiment._workers.POOLS``, a higher layer that imports this module: they are listed here and
+#: ``tests/test_registries.py`` checks that the two agree.
+DataSource = Literal[tuple(SOURCES)]  # type: ignore[valid-type]
+GPKind = Literal[tuple(GP_KINDS)]  # type: ignore[valid-type]
+Backend = Literal["local", "ray"]
+
 
 class ConfigError(ValueError):
     """An invalid configuration; the message names each offending key path."""
@@ -112,7 +123,7 @@ class SystemConfig(_Strict):
 
 class DesignConfig(_Strict):
     """``data.design``: options of the designed sources (``docs/theory.md#data-design``;
-    :class:`isps_torch.design.DesignSettings`).
+    :class:`isps_torch.data.design.DesignSettings`).
 
     ``pilot`` and ``batches`` apply to ``greedy_variance`` with fitted hyperparameters (the refits use the
     ``gp`` section's ``restarts``, ``max_iter`` and ``learn_noise``); the rest tune the greedy maximization.
@@ -130,7 +141,7 @@ class DesignConfig(_Strict):
 
 class DataConfig(_Strict):
     #: where the training data come from (``docs/theory.md#data-design``)
-    source: Literal["uniform", "trajectory", "file", "sobol", "grid", "greedy_variance"] = "uniform"
+    source: DataSource = "uniform"
     samples: Int | None = Field(None, ge=1)  # default 200; for a file: every row
     #: ``rho_f``: the std of the measurement noise ``w`` (and the GP's fixed noise unless gp.learn_noise)
     noise_std: float = Field(0.01, ge=0)
@@ -174,7 +185,7 @@ class GPConfig(_Strict):
     learn_noise: bool = False
     #: ``independent``: n independent GPs (batch_shape=[n]); ``multitask``: correlated outputs, the ICM GP
     #: ``B ⊗ k`` with one shared kernel (isps_torch.gp.multitask; for n = 1 the same model, with a note)
-    kind: Literal["independent", "multitask"] = "independent"
+    kind: GPKind = "independent"
     #: rank of the task-correlation factor of ``kind: multitask`` (default: full, n); between 1 and n
     task_rank: Int | None = Field(None, ge=1)
 
@@ -315,7 +326,7 @@ class SimConfig(_Strict):
     #: sharded pairs (How-to: sweeps): shards simulated on this many workers (1: in the run's own process)
     workers: Int = Field(1, ge=1)
     #: where the shards run: local processes, or a Ray cluster (``address``; none: a local cluster)
-    backend: Literal["local", "ray"] = "local"
+    backend: Backend = "local"
     address: str | None = None
 
     @model_validator(mode="after")
