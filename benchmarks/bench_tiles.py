@@ -76,7 +76,9 @@ def main() -> None:
     )
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps({"batch": args.batch, "median_s": med, "ratio": ratio, "times_s": times}, indent=1))
+    out.write_text(
+        json.dumps({"batch": args.batch, "median_s": med, "ratio": ratio, "times_s": times}, indent=1)
+    )
     print(f"wrote {out}")
 
 

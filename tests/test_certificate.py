@@ -16,7 +16,6 @@ from isps_torch.control import BacksteppingController, auto_gains
 DT = torch.float64
 
 
-
 TABLE = [(1.0,), (2.0, 0.5)]
 
 

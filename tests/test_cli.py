@@ -51,9 +51,17 @@ def test_console_script_runs_user_system_factory(tmp_path):
     """
     out = tmp_path / "runs"
     proc = subprocess.run(
-        [console_script(), "run", str(CONFIGS / "user_system_example.yaml"), "--no-progress",
-         *sets(f"output.dir={out}", *SMALL, "sim.t_final=2.0")],
-        cwd=tmp_path, capture_output=True, text=True, timeout=300,
+        [
+            console_script(),
+            "run",
+            str(CONFIGS / "user_system_example.yaml"),
+            "--no-progress",
+            *sets(f"output.dir={out}", *SMALL, "sim.t_final=2.0"),
+        ],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        timeout=300,
     )
     assert proc.returncode == 0, proc.stderr
     assert "Traceback" not in proc.stderr
@@ -68,16 +76,23 @@ def test_console_script_runs_user_system_factory(tmp_path):
     factory_file = resolved["system"]["factory"].rsplit(":", 1)[0]
     assert Path(factory_file).resolve() == (REPO / "examples" / "user_system.py").resolve()
     # inspect says complete, exit 0
-    insp = subprocess.run([console_script(), "inspect", str(run_dir)], capture_output=True, text=True,
-                          timeout=60)
+    insp = subprocess.run(
+        [console_script(), "inspect", str(run_dir)], capture_output=True, text=True, timeout=60
+    )
     assert insp.returncode == 0 and "complete" in insp.stdout
 
 
 def test_console_script_bad_config_exit_2_no_traceback(tmp_path):
     proc = subprocess.run(
-        [console_script(), "run", str(CONFIGS / "maglev_auto.yaml"),
-         *sets(f"output.dir={tmp_path}", "sim.dt=fast")],
-        capture_output=True, text=True, timeout=120,
+        [
+            console_script(),
+            "run",
+            str(CONFIGS / "maglev_auto.yaml"),
+            *sets(f"output.dir={tmp_path}", "sim.dt=fast"),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
     )
     assert proc.returncode == 2
     assert "sim.dt" in proc.stderr and "Traceback" not in proc.stderr
@@ -109,9 +124,15 @@ def test_sigkill_mid_run_leaves_an_incomplete_folder(tmp_path):
     log = tmp_path / "stderr.txt"
     with open(log, "w") as err_fh:
         proc = subprocess.Popen(
-            [console_script(), "run", str(CONFIGS / "maglev_auto.yaml"), "--no-progress",
-             *sets(f"output.dir={out}", *SMALL, "sim.t_final=500.0", "sim.pairs=200")],
-            stdout=subprocess.DEVNULL, stderr=err_fh,
+            [
+                console_script(),
+                "run",
+                str(CONFIGS / "maglev_auto.yaml"),
+                "--no-progress",
+                *sets(f"output.dir={out}", *SMALL, "sim.t_final=500.0", "sim.pairs=200"),
+            ],
+            stdout=subprocess.DEVNULL,
+            stderr=err_fh,
         )
         run_dir = out / "maglev_auto"
         try:
@@ -134,8 +155,9 @@ def test_sigkill_mid_run_leaves_an_incomplete_folder(tmp_path):
     status = json.loads((run_dir / "run_status.json").read_text())
     assert status["state"] == "running" and status["pid"] == proc.pid
 
-    insp = subprocess.run([console_script(), "inspect", str(run_dir)], capture_output=True, text=True,
-                          timeout=60)
+    insp = subprocess.run(
+        [console_script(), "inspect", str(run_dir)], capture_output=True, text=True, timeout=60
+    )
     assert insp.returncode != 0
     assert "incomplete" in insp.stdout and "killed" in insp.stdout
 

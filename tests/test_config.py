@@ -129,11 +129,23 @@ BAD = [
     ("nan", {"sim.dt": Raw(".nan")}, (), ["sim.dt", "finite"]),
     ("inf", {"sim.t_final": Raw(".inf")}, (), ["sim.t_final", "finite"]),
     ("minus_inf_in_list", {"sim.v_hat": Raw("[-.inf]")}, (), ["sim.v_hat[0]", "finite"]),
-    ("nan_in_initial_state", {"sim.initial_states": Raw("[[[1.5, 0.5, .nan], [2.5, -0.5, 2.0]]]")}, (),
-     ["sim.initial_states[0][0][2]", "finite"]),
-    ("nan_in_factory_kwargs", {"system": {"factory": f"{FACTORY}:make_system"},
-                               "system.kwargs.damping": Raw(".nan"), "sim.v_hat": [0.5],
-                               "sim.initial_states": []}, (), ["system.kwargs.damping"]),
+    (
+        "nan_in_initial_state",
+        {"sim.initial_states": Raw("[[[1.5, 0.5, .nan], [2.5, -0.5, 2.0]]]")},
+        (),
+        ["sim.initial_states[0][0][2]", "finite"],
+    ),
+    (
+        "nan_in_factory_kwargs",
+        {
+            "system": {"factory": f"{FACTORY}:make_system"},
+            "system.kwargs.damping": Raw(".nan"),
+            "sim.v_hat": [0.5],
+            "sim.initial_states": [],
+        },
+        (),
+        ["system.kwargs.damping"],
+    ),
     ("dt_zero", {"sim.dt": 0.0}, (), ["sim.dt", "greater than 0"]),
     ("dt_negative", {"sim.dt": -1.0e-3}, (), ["sim.dt"]),
     ("dt_word", {"sim.dt": Raw("fast")}, (), ["sim.dt", "number", "'fast'"]),
@@ -146,8 +158,12 @@ BAD = [
     ("no_families", {"sim.families": []}, (), ["sim.families"]),
     ("unknown_family", {"sim.families": ["uniform", "far"]}, (), ["sim.families[1]"]),
     ("empty_box_equal", {"system.lower": [0.0, -6.0, 18.0]}, (), ["system", "empty"]),
-    ("empty_box_reversed", {"system.lower": [0.0, -6.0, 0.0], "system.upper": [4.0, -7.0, 18.0]}, (),
-     ["system", "empty"]),
+    (
+        "empty_box_reversed",
+        {"system.lower": [0.0, -6.0, 0.0], "system.upper": [4.0, -7.0, 18.0]},
+        (),
+        ["system", "empty"],
+    ),
     ("kind_and_factory", {"system.factory": f"{FACTORY}:make_system"}, (), ["system", "exactly one"]),
     ("unknown_kind", {"system.kind": "pendulum"}, (), ["system.kind"]),
     ("unknown_system_param", {"system.params": {"mas": 1.0}}, (), ["system.params", "mas"]),
@@ -155,29 +171,67 @@ BAD = [
     ("gains_word", {"controller.gains": "fast"}, (), ["controller.gains"]),
     ("gains_wrong_length", {"controller.gains": [1.5, 3.0]}, (), ["controller.gains", "h = 3"]),
     ("v_hat_wrong_length", {"sim.v_hat": [1.0, 2.0]}, (), ["sim.v_hat", "n = 1"]),
-    ("v_hat_amplitude_wrong_length", {"sim.v_hat": {"constant": [200.0], "amplitude": [1.0, 2.0],
-                                                    "frequency": 1.0}}, (), ["sim.v_hat.amplitude"]),
-    ("v_hat_negative_frequency", {"sim.v_hat": {"constant": [200.0], "frequency": -1.0}}, (),
-     ["sim.v_hat.frequency"]),
-    ("initial_state_wrong_length", {"sim.initial_states": [[[1.5, 0.5], [2.5, -0.5, 2.0]]]}, (),
-     ["sim.initial_states[0][0]", "d = h*n = 3"]),
-    ("initial_state_outside_box", {"sim.initial_states": [[[1.5, 0.5, 7.0], [5.0, -0.5, 2.0]]]}, (),
-     ["sim.initial_states[0][1]", "outside"]),
-    ("initial_pair_of_three", {"sim.initial_states": [[[1.5, 0.5, 7.0], [2.5, -0.5, 2.0], [1.0, 0.0, 1.0]]]},
-     (), ["sim.initial_states[0]", "2 states"]),
+    (
+        "v_hat_amplitude_wrong_length",
+        {"sim.v_hat": {"constant": [200.0], "amplitude": [1.0, 2.0], "frequency": 1.0}},
+        (),
+        ["sim.v_hat.amplitude"],
+    ),
+    (
+        "v_hat_negative_frequency",
+        {"sim.v_hat": {"constant": [200.0], "frequency": -1.0}},
+        (),
+        ["sim.v_hat.frequency"],
+    ),
+    (
+        "initial_state_wrong_length",
+        {"sim.initial_states": [[[1.5, 0.5], [2.5, -0.5, 2.0]]]},
+        (),
+        ["sim.initial_states[0][0]", "d = h*n = 3"],
+    ),
+    (
+        "initial_state_outside_box",
+        {"sim.initial_states": [[[1.5, 0.5, 7.0], [5.0, -0.5, 2.0]]]},
+        (),
+        ["sim.initial_states[0][1]", "outside"],
+    ),
+    (
+        "initial_pair_of_three",
+        {"sim.initial_states": [[[1.5, 0.5, 7.0], [2.5, -0.5, 2.0], [1.0, 0.0, 1.0]]]},
+        (),
+        ["sim.initial_states[0]", "2 states"],
+    ),
     ("target_probability_above_1", {"bounds.target_probability": 1.5}, (), ["bounds.target_probability"]),
-    ("error_bound_and_target", {"bounds.error_bound": 0.01}, (),
-     ["bounds.error_bound", "target_probability"]),
-    ("negative_error_bound", {"bounds.error_bound": -0.01, "bounds.target_probability": None}, (),
-     ["bounds.error_bound"]),
-    ("no_error_bound_for_zero_model", {"model": "zero", "bounds.target_probability": None}, (),
-     ["bounds.error_bound", "bounds.target_probability"]),
-    ("hyperparameters_wrong_shape", {"gp.hyperparameters": {3: {"signal_std": [119.0],
-                                                                "lengthscales": [[6.0, 14.3]]}}}, (),
-     ["gp.hyperparameters.3.lengthscales"]),
-    ("hyperparameters_known_subsystem", {"gp.hyperparameters": {1: {"signal_std": [1.0],
-                                                                    "lengthscales": [[1.0]]}}}, (),
-     ["gp.hyperparameters.1"]),
+    (
+        "error_bound_and_target",
+        {"bounds.error_bound": 0.01},
+        (),
+        ["bounds.error_bound", "target_probability"],
+    ),
+    (
+        "negative_error_bound",
+        {"bounds.error_bound": -0.01, "bounds.target_probability": None},
+        (),
+        ["bounds.error_bound"],
+    ),
+    (
+        "no_error_bound_for_zero_model",
+        {"model": "zero", "bounds.target_probability": None},
+        (),
+        ["bounds.error_bound", "bounds.target_probability"],
+    ),
+    (
+        "hyperparameters_wrong_shape",
+        {"gp.hyperparameters": {3: {"signal_std": [119.0], "lengthscales": [[6.0, 14.3]]}}},
+        (),
+        ["gp.hyperparameters.3.lengthscales"],
+    ),
+    (
+        "hyperparameters_known_subsystem",
+        {"gp.hyperparameters": {1: {"signal_std": [1.0], "lengthscales": [[1.0]]}}},
+        (),
+        ["gp.hyperparameters.1"],
+    ),
     ("data_file_without_path", {"data.source": "file"}, (), ["data.path"]),
     ("confidence_one", {"bounds.confidence": 1.0}, (), ["bounds.confidence"]),
 ]
@@ -192,8 +246,9 @@ def test_bad_config_exits_2_with_one_clear_error(tmp_path, capsys, case_id, chan
 
 
 def _factory_config(tmp_path: Path, ref: str) -> str:
-    return config_text({"system": {"factory": ref}, "sim.v_hat": [0.5], "sim.initial_states": []},
-                       out_dir=tmp_path / "out")
+    return config_text(
+        {"system": {"factory": ref}, "sim.v_hat": [0.5], "sim.initial_states": []}, out_dir=tmp_path / "out"
+    )
 
 
 def test_factory_file_does_not_exist(tmp_path, capsys):
@@ -227,24 +282,39 @@ def test_factory_file_does_not_import(tmp_path, capsys):
 
 
 def test_factory_bad_kwargs(tmp_path, capsys):
-    text = config_text({"system": {"factory": f"{FACTORY}:make_system", "kwargs": {"stiffness": 1.0}},
-                        "sim.v_hat": [0.5], "sim.initial_states": []}, out_dir=tmp_path / "out")
+    text = config_text(
+        {
+            "system": {"factory": f"{FACTORY}:make_system", "kwargs": {"stiffness": 1.0}},
+            "sim.v_hat": [0.5],
+            "sim.initial_states": [],
+        },
+        out_dir=tmp_path / "out",
+    )
     err = run_bad(tmp_path, capsys, text)
     assert "system.factory" in err and "stiffness" in err
 
 
 def test_factory_with_box_override(tmp_path, capsys):
-    text = config_text({"system": {"factory": f"{FACTORY}:make_system", "lower": [-1.0, -1.0]},
-                        "sim.v_hat": [0.5], "sim.initial_states": []}, out_dir=tmp_path / "out")
+    text = config_text(
+        {
+            "system": {"factory": f"{FACTORY}:make_system", "lower": [-1.0, -1.0]},
+            "sim.v_hat": [0.5],
+            "sim.initial_states": [],
+        },
+        out_dir=tmp_path / "out",
+    )
     err = run_bad(tmp_path, capsys, text)
     assert "system.lower" in err
 
 
-@pytest.mark.parametrize("text, expected", [
-    ("name: x\nsim: [unclosed\n", "not valid YAML"),
-    ("- 1\n- 2\n", "top level must be a mapping"),
-    ("", "top level must be a mapping"),
-])
+@pytest.mark.parametrize(
+    "text, expected",
+    [
+        ("name: x\nsim: [unclosed\n", "not valid YAML"),
+        ("- 1\n- 2\n", "top level must be a mapping"),
+        ("", "top level must be a mapping"),
+    ],
+)
 def test_unreadable_config_file(tmp_path, capsys, text, expected):
     err = run_bad(tmp_path, capsys, text)
     assert expected in err and str(tmp_path / "bad.yaml") in err
@@ -257,16 +327,19 @@ def test_config_file_missing(tmp_path, capsys):
     assert rc == 2 and str(missing) in err and "Traceback" not in err
 
 
-@pytest.mark.parametrize("override, expected", [
-    ("sim.pairs", "key=value"),
-    ("=3", "bad key"),
-    ("sim.pairs.count=3", "sim.pairs"),
-    ("sim.pairs=lots", "sim.pairs"),
-    ("sim.dt=-1", "sim.dt"),
-    ("sim.colour=red", "sim.colour"),
-    ("sim.v_hat=[1.0, 2.0]", "sim.v_hat"),
-    ("sim.dt=[unclosed", "sim.dt"),
-])
+@pytest.mark.parametrize(
+    "override, expected",
+    [
+        ("sim.pairs", "key=value"),
+        ("=3", "bad key"),
+        ("sim.pairs.count=3", "sim.pairs"),
+        ("sim.pairs=lots", "sim.pairs"),
+        ("sim.dt=-1", "sim.dt"),
+        ("sim.colour=red", "sim.colour"),
+        ("sim.v_hat=[1.0, 2.0]", "sim.v_hat"),
+        ("sim.dt=[unclosed", "sim.dt"),
+    ],
+)
 def test_bad_override_exits_2(tmp_path, capsys, override, expected):
     err = run_bad(tmp_path, capsys, config_text(out_dir=tmp_path / "out"), "--set", override)
     assert expected in err
@@ -279,8 +352,10 @@ def _load(tmp_path: Path, text: str, overrides=None):
     return load_config(path, overrides)
 
 
-@pytest.mark.parametrize("raw, value", [("1e-3", 1e-3), ("1E-3", 1e-3), ("5e-3", 5e-3), ("1.0e-3", 1e-3),
-                                        ("0.001", 1e-3), ("+1e-3", 1e-3)])
+@pytest.mark.parametrize(
+    "raw, value",
+    [("1e-3", 1e-3), ("1E-3", 1e-3), ("5e-3", 5e-3), ("1.0e-3", 1e-3), ("0.001", 1e-3), ("+1e-3", 1e-3)],
+)
 def test_exponent_without_dot_is_a_number(tmp_path, raw, value):
     """YAML 1.1 reads ``1e-3`` as a string; the loader reads the float the user meant."""
     cfg = _load(tmp_path, config_text({"sim.dt": Raw(raw), "sim.t_final": 1.0}, out_dir=tmp_path))
@@ -288,8 +363,11 @@ def test_exponent_without_dot_is_a_number(tmp_path, raw, value):
 
 
 def test_exponent_in_override_and_lists(tmp_path):
-    cfg = _load(tmp_path, config_text({"sim.near_scale": Raw("[1e-6, 2E-1]")}, out_dir=tmp_path),
-                ["sim.dt=1e-3", "bounds.confidence=1e-10"])
+    cfg = _load(
+        tmp_path,
+        config_text({"sim.near_scale": Raw("[1e-6, 2E-1]")}, out_dir=tmp_path),
+        ["sim.dt=1e-3", "bounds.confidence=1e-10"],
+    )
     assert cfg.sim.dt == 1e-3 and cfg.bounds.confidence == 1e-10
     assert cfg.sim.near_scale == [1e-6, 0.2]
 
@@ -323,12 +401,31 @@ def test_repository_configs_load():
 def test_set_overrides_change_the_run(tmp_path, capsys):
     """``--set sim.pairs=7`` changes the pair count; the run folder's resolved config shows every override."""
     path = tmp_path / "cfg.yaml"
-    path.write_text(config_text({"model": "exact", "bounds.target_probability": None},
-                                out_dir=tmp_path / "x"))
+    path.write_text(
+        config_text({"model": "exact", "bounds.target_probability": None}, out_dir=tmp_path / "x")
+    )
     out = tmp_path / "runs"
-    rc = cli.main(["run", str(path), "--no-progress", "--set", "sim.pairs=7", "--set", f"output.dir={out}",
-                   "--set", "sim.t_final=0.1", "--set", "sim.dt=1e-2", "--set", "sim.save_every=1",
-                   "--set", "output.figures=false", "--set", "bounds.rho_bar.starts=32"])
+    rc = cli.main(
+        [
+            "run",
+            str(path),
+            "--no-progress",
+            "--set",
+            "sim.pairs=7",
+            "--set",
+            f"output.dir={out}",
+            "--set",
+            "sim.t_final=0.1",
+            "--set",
+            "sim.dt=1e-2",
+            "--set",
+            "sim.save_every=1",
+            "--set",
+            "output.figures=false",
+            "--set",
+            "bounds.rho_bar.starts=32",
+        ]
+    )
     captured = capsys.readouterr()
     assert rc == 0, captured.err
     run_dir = out / "cfgtest"

@@ -22,7 +22,6 @@ from isps_torch.control import BacksteppingController
 DT = torch.float64
 
 
-
 def assert_close(actual, expected, *, atol: float, rtol: float = 0.0, what: str = "") -> None:
     a = torch.as_tensor(actual, dtype=DT)
     e = torch.as_tensor(expected, dtype=DT)

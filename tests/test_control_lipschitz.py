@@ -15,7 +15,6 @@ from isps_torch.control import BacksteppingController, PsiLipschitz, estimate_ps
 DT = torch.float64
 
 
-
 def test_linear_chain_constants_are_exact():
     """psi_j = P_j x: the estimate equals the spectral norms of the blocks of P_j, margin on top."""
     chain = linear_chain(3, 2, seed=4)

@@ -44,4 +44,6 @@ def test_certified_set_table_is_the_benchmarks_data():
     assert bench.table(data["rows"]) in readme
     for row in data["rows"]:  # what would falsify the certified set must never happen (coverage is measured)
         assert row["targets"]["certified_but_left = 0"], row["run"]
-        assert row["targets"]["certified pairs: 0 exits, 0 non-finite, 0 tube and 0 corrected violations"], row["run"]
+        assert row["targets"]["certified pairs: 0 exits, 0 non-finite, 0 tube and 0 corrected violations"], (
+            row["run"]
+        )

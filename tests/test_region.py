@@ -442,9 +442,13 @@ def test_region_settings_are_validated_once_and_equal_the_keyword_arguments():
     _, _, ctrl, _, table = _linear_setup(2, 1, gains)
     kw = dict(face_points=256, volume_samples=500, seed=3)
     by_kw = certified_region(ctrl, gains, [None, 0.01], table, v_hat=[1.0], **kw)
-    by_settings = certified_region(ctrl, gains, [None, 0.01], table, v_hat=[1.0], settings=RegionSettings(**kw))
+    by_settings = certified_region(
+        ctrl, gains, [None, 0.01], table, v_hat=[1.0], settings=RegionSettings(**kw)
+    )
     assert by_kw.to_dict() == by_settings.to_dict()
-    assert RegionSettings.of(RegionSettings(seed=3), volume_samples=7) == RegionSettings(seed=3, volume_samples=7)
+    assert RegionSettings.of(RegionSettings(seed=3), volume_samples=7) == RegionSettings(
+        seed=3, volume_samples=7
+    )
     for bad in ({"radius_fraction": 1.0}, {"face_points": 0}, {"volume_confidence": 1.5}, {"seed": 0.5}):
         with pytest.raises(ValueError, match=next(iter(bad))):
             RegionSettings(**bad)

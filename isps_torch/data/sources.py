@@ -363,7 +363,9 @@ def _uniform(system, samples, a: dict) -> DriftDataset:
 
 
 def _trajectory(system, samples, a: dict) -> DriftDataset:
-    return trajectory_dataset(system, samples, noise_std=a["noise_std"], tau=a["tau"], generator=a["generator"])
+    return trajectory_dataset(
+        system, samples, noise_std=a["noise_std"], tau=a["tau"], generator=a["generator"]
+    )
 
 
 def _file(system, samples, a: dict) -> DriftDataset:
@@ -378,7 +380,11 @@ def _sobol(system, samples, a: dict) -> DriftDataset:
 
 def _grid(system, samples, a: dict) -> DriftDataset:
     return grid_dataset(
-        system, samples, noise_std=a["noise_std"], generator=a["generator"], hyperparameters=a["hyperparameters"]
+        system,
+        samples,
+        noise_std=a["noise_std"],
+        generator=a["generator"],
+        hyperparameters=a["hyperparameters"],
     )
 
 

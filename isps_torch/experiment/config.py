@@ -176,7 +176,9 @@ class GPConfig(_Strict):
     """``gp``: the GP kind (independent or multitask) and its fit (restarts, iterations, noise, jitter)."""
 
     #: fixed hyperparameters per subsystem ``i`` (1-based; no fit for those): the paper's values, for example
-    hyperparameters: Annotated[dict[int, GPHyperConfig], BeforeValidator(_int_keys)] = Field(default_factory=dict)
+    hyperparameters: Annotated[dict[int, GPHyperConfig], BeforeValidator(_int_keys)] = Field(
+        default_factory=dict
+    )
     #: L-BFGS-B runs per output (the first from a data-driven point); the best marginal likelihood wins
     restarts: Int = Field(3, ge=1)
     #: L-BFGS-B iterations per run
@@ -262,7 +264,9 @@ class BoundsConfig(_Strict):
     #: Monte Carlo on a regular grid of about ``samples`` points instead of uniform samples
     grid: bool = False
     #: a preset ``ē_i = ||eta_i|| ||rho_bar_i||``: one value, a list per subsystem, or ``{i: ē_i}``
-    error_bound: Annotated[float | list[float | None] | dict[int, float] | None, BeforeValidator(_int_keys)] = None
+    error_bound: Annotated[
+        float | list[float | None] | dict[int, float] | None, BeforeValidator(_int_keys)
+    ] = None
     #: instead of error_bound: the smallest bounds whose Monte Carlo lower limit reaches this probability
     target_probability: float | None = Field(None, gt=0, lt=1)
     rho_bar: RhoBarConfig = Field(default_factory=RhoBarConfig)
