@@ -142,8 +142,15 @@ _MOVED: dict[str, str] = {
 __version__ = "0.1.0"
 
 
+#: The subpackages, imported on first use as ``isps_torch.NAME`` when the face has not imported them already.
+_SUBPACKAGES = ("bounds", "certify", "control", "data", "experiment", "gp", "sim", "systems", "utils", "viz")
+
+
 def __getattr__(name: str):
-    """``isps_torch.NAME`` for a name of :data:`_MOVED`: the object from its subpackage (backward compatibility)."""
+    """``isps_torch.NAME`` for a name of :data:`_MOVED`: the object from its subpackage (backward compatibility);
+    for a subpackage (``isps_torch.viz``): the subpackage, imported on first use."""
+    if name in _SUBPACKAGES:
+        return _import_module(f"{__name__}.{name}")
     module = _MOVED.get(name)
     if module is None:
         raise AttributeError(f"module 'isps_torch' has no attribute {name!r}")

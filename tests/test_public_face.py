@@ -92,6 +92,12 @@ def test_dropped_names_still_resolve_from_their_subpackage():
         assert name in getattr(sub, "__all__", [name]), f"{module}.__all__ lacks {name}"
         assert getattr(isps_torch, name) is getattr(sub, name), name
         assert name not in listing, name
+    packages = {m.name for m in pkgutil.iter_modules(isps_torch.__path__) if m.ispkg}
+    assert set(isps_torch._SUBPACKAGES) == packages
+    for (
+        sub
+    ) in isps_torch._SUBPACKAGES:  # reachable as attributes, as before (isps_torch.viz.TensorBoardLogger)
+        assert getattr(isps_torch, sub) is importlib.import_module(f"isps_torch.{sub}")
     with pytest.raises(AttributeError, match="no_such_name"):
         isps_torch.no_such_name  # noqa: B018
     assert not hasattr(isps_torch, "_no_such_private")
