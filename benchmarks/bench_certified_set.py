@@ -134,8 +134,8 @@ def limits(run_dir: Path) -> dict[str, float | None]:
     ingredient changed (diagnostics, not certificates): the norm tube alone (no block tube), half and zero error
     bounds (zero: the nominal alone, whose only limit is the step allowance and the terminal ball), a 4x larger
     step budget, the Lipschitz table of the block recursion to ``x`` halved."""
-    from isps_torch.experiment.reuse import load_run
     from isps_torch.certify.tube import CertifiedSet
+    from isps_torch.experiment.reuse import load_run
 
     r = load_run(run_dir).stages.certify.certified_set
     R = r.reference_states
