@@ -48,6 +48,9 @@ import torch
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "benchmarks"))
+
+import _results  # noqa: E402  (benchmarks/_results.py: the results files the docs render)
 
 from isps_torch.data import collect_data  # noqa: E402
 from isps_torch.data.design import greedy_variance_design  # noqa: E402
@@ -296,9 +299,14 @@ def main(argv: list[str] | None = None) -> int:
     print(text)
     print()
     print("\n".join(summary))
+    cli = sys.argv[1:] if argv is None else argv
     result = {
+        "benchmark": "data design (issue 12)",
+        "command": " ".join(["python benchmarks/bench_design.py", *cli]),
+        "date": time.strftime("%Y-%m-%d"),
+        "provenance": "rerun",
         "mode": "quick" if args.quick else "full",
-        "argv": sys.argv[1:] if argv is None else argv,
+        "argv": cli,
         "machine": {
             "platform": platform.platform(),
             "cpus": os.cpu_count(),
@@ -306,12 +314,21 @@ def main(argv: list[str] | None = None) -> int:
             "torch": torch.__version__,
             "threads": torch.get_num_threads(),
         },
+        "torch": torch.__version__,
+        "wall_s": time.perf_counter() - t_all,
+        # the docs' table (docs/benchmarks.md, <!-- generated:results-table design_quick quick -->), rendered from
+        # this file at build time by benchmarks/_results.py
+        "tables": {"quick" if args.quick else "full": _results.markdown_tables(text)[0]},
         "rows": rows,
         "design_vs_fit": timing,
         "targets": summary,
         "total_s": time.perf_counter() - t_all,
     }
-    out = args.out or ROOT / "benchmarks" / "results" / f"bench_design{'_quick' if args.quick else ''}.json"
+    result["tables"] = {k: {"columns": t["columns"], "rows": t["rows"]} for k, t in result["tables"].items()}
+    out = (
+        args.out
+        or ROOT / "benchmarks" / "results" / f"{'design_quick' if args.quick else 'bench_design'}.json"
+    )
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(result, indent=1, default=float))
     print(f"\nwrote {out}", file=sys.stderr)

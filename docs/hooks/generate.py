@@ -15,6 +15,11 @@
   name without a description fails the build.
 * ``<!-- generated:readme-section TITLE -->`` → the README's ``## TITLE`` section, verbatim (headings shifted
   one level down), so the tables on the site are the README's, never a hand copy.
+* ``<!-- generated:results-table NAME TABLE -->`` → table ``TABLE`` of ``benchmarks/results/NAME.json`` and where
+  its numbers come from (command, machine, date, torch; rerun or transcribed), rendered by
+  ``benchmarks/_results.py``. Every results table on the site is such a marker (``tests/test_docs_tables.py``);
+  the marker keeps its indentation (a table in a list item). ``... NAME TABLE bare`` renders the table alone,
+  under one ``<!-- generated:results-source NAME -->`` (the provenance) for several tables of one file.
 * Math renders offline: :func:`mathjax_files` serves MathJax from the ``docs`` extra (no CDN).
 * Figures: every ``docs/scripts/fig_*.py`` defines ``make(out_dir) -> list[Path]``; the hook runs each into a
   temporary folder and serves the files as ``figures/<name>``. No figure lies in the repository.
@@ -610,6 +615,23 @@ def benchmark_table(name: str) -> str:
     )
 
 
+def _results_module() -> types.ModuleType:
+    return _load_by_path("_docs_bench_results", ROOT / "benchmarks" / "_results.py")
+
+
+def results_table(arg: str) -> str:
+    """``NAME [TABLE]``: table ``TABLE`` of ``benchmarks/results/NAME.json`` with its provenance."""
+    parts = arg.split()
+    if not 1 <= len(parts) <= 3:
+        raise ValueError(f"results-table takes NAME [TABLE [bare]], not {arg!r}")
+    return _results_module().render(*parts)
+
+
+def results_source(arg: str) -> str:
+    """``NAME``: where the numbers of ``benchmarks/results/NAME.json`` come from (above its ``bare`` tables)."""
+    return _results_module().source(arg.strip())
+
+
 # ---------------------------------------------------------------------------------------------- figures
 def figure_scripts() -> list[Path]:
     return sorted(SCRIPTS.glob("fig_*.py"))
@@ -636,6 +658,8 @@ _MARKERS = {
     "run-folder": run_folder_reference,
     "readme-section": readme_section,
     "benchmark-table": benchmark_table,
+    "results-table": results_table,
+    "results-source": results_source,
 }
 
 
@@ -644,7 +668,13 @@ def expand_markers(markdown: str) -> str:
         kind, arg = m.group(1), (m.group(2) or "").strip()
         return _MARKERS[kind](arg)
 
-    return re.sub(r"<!--\s*generated:(" + "|".join(_MARKERS) + r")(?:\s+(.*?))?\s*-->", repl, markdown)
+    def indented(m: re.Match) -> str:  # a marker alone on its line keeps its indentation on every line
+        pad, body = m.group(1), re.sub(pattern, repl, m.group(2))
+        return "\n".join(pad + line if line else line for line in body.rstrip("\n").split("\n")) + "\n"
+
+    pattern = r"<!--\s*generated:(" + "|".join(_MARKERS) + r")(?:\s+(.*?))?\s*-->"
+    markdown = re.sub(r"^([ \t]+)(<!--\s*generated:.*?-->)[ \t]*$\n?", indented, markdown, flags=re.M)
+    return re.sub(pattern, repl, markdown)
 
 
 # ---------------------------------------------------------------------------------------------- offline math

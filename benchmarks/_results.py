@@ -1,0 +1,188 @@
+"""The results files of ``benchmarks/results/`` that the docs' tables are rendered from (issue 22).
+
+Every results table on the site is a marker ``<!-- generated:results-table NAME TABLE -->`` that the docs hook
+(``docs/hooks/generate.py``) replaces, at build time, by :func:`render` of table ``TABLE`` of
+``benchmarks/results/NAME.json``, followed by where the numbers come from (command, machine, date, torch). A
+results file is::
+
+    {"benchmark": "...", "command": "the command that produced the numbers", "date": "YYYY-MM-DD",
+     "machine": {"platform": ..., "cpus": ..., "processor": ...}, "torch": "2.13.0+cpu", "wall_s": 329.0,
+     "provenance": "rerun" | "transcribed",
+     "source": "for a transcription: which page, at which commit, and what that page said about the run",
+     "tables": {"TABLE": {"columns": ["...", ...], "rows": [["cell", ...], ...]}}}
+
+``provenance`` says whether the file was written by the benchmark itself (``rerun``) or transcribed from the
+page that pasted the numbers before the page was generated (``transcribed``: then ``source`` says from where,
+and ``command`` is how to measure them again). The rendering says which, on the page.
+
+Writing one from a benchmark's Markdown output (a rerun of a benchmark that prints its tables)::
+
+    python benchmarks/_results.py from-markdown OUTPUT.md NAME --command "the command" [--names t1 t2 ...]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import re
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+RESULTS = ROOT / "benchmarks" / "results"
+
+
+def machine() -> dict:
+    """The machine a benchmark runs on (recorded with its results)."""
+    return {
+        "platform": platform.platform(),
+        "processor": platform.processor(),
+        "cpus": os.cpu_count(),
+    }
+
+
+def torch_version() -> str | None:
+    try:
+        import torch  # noqa: PLC0415
+    except ImportError:  # pragma: no cover
+        return None
+    return torch.__version__
+
+
+def record(
+    benchmark: str, command: str, tables: dict[str, dict], wall_s: float | None = None, **extra
+) -> dict:
+    """A results record of a rerun: ``tables`` as ``{name: {"columns": [...], "rows": [[...]]}}``."""
+    return {
+        "benchmark": benchmark,
+        "command": command,
+        "date": time.strftime("%Y-%m-%d"),
+        "machine": machine(),
+        "torch": torch_version(),
+        "wall_s": wall_s,
+        "provenance": "rerun",
+        "tables": tables,
+        **extra,
+    }
+
+
+def write(name: str, data: dict, results: Path = RESULTS) -> Path:
+    out = results / f"{name}.json"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(data, indent=1, ensure_ascii=False) + "\n")
+    return out
+
+
+def load(name: str, results: Path = RESULTS) -> dict:
+    return json.loads((results / f"{name}.json").read_text())
+
+
+# ------------------------------------------------------------------------------------------------ Markdown
+def _cells(line: str) -> list[str]:
+    s = line.strip()
+    s = s[1:] if s.startswith("|") else s
+    s = s[:-1] if s.endswith("|") and not s.endswith("\\|") else s
+    return [c.strip() for c in re.split(r"(?<!\\)\|", s)]
+
+
+def markdown_tables(text: str) -> list[dict]:
+    """The pipe tables of a Markdown text, each as ``{"columns", "rows", "line"}`` (``line``: 1-based, the
+    header's line; indented tables, e.g. in a list item, included)."""
+    lines = text.splitlines()
+    out, i = [], 0
+    while i < len(lines) - 1:
+        head, rule = lines[i].strip(), lines[i + 1].strip()
+        if head.startswith("|") and re.fullmatch(r"\|(\s*:?-{3,}:?\s*\|)+", rule):
+            j = i + 2
+            rows = []
+            while j < len(lines) and lines[j].strip().startswith("|"):
+                rows.append(_cells(lines[j]))
+                j += 1
+            out.append({"columns": _cells(head), "rows": rows, "line": i + 1})
+            i = j
+        else:
+            i += 1
+    return out
+
+
+def table_markdown(table: dict) -> str:
+    """The pipe table of ``{"columns", "rows"}``."""
+    cols = table["columns"]
+    lines = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
+    lines += ["| " + " | ".join(str(c) for c in row) + " |" for row in table["rows"]]
+    return "\n".join(lines) + "\n"
+
+
+def provenance(data: dict) -> str:
+    """Where the numbers come from, one sentence (shown under every generated table)."""
+    m = data.get("machine") or {}
+    where = ", ".join(
+        str(v)
+        for v in (
+            m.get("processor") or None,
+            f"{m['cpus']} CPUs" if m.get("cpus") else None,
+            m.get("platform") or None,
+        )
+        if v
+    )
+    torch = f", torch {data['torch']}" if data.get("torch") else ""
+    wall = f", {data['wall_s']:.0f} s" if data.get("wall_s") else ""
+    what = f"by `{data['command']}`" if data.get("command") else ""
+    if data.get("provenance") == "transcribed":
+        return (
+            f"Source (transcribed, not rerun): {data['source']}. Measured {what} ({where}{torch}{wall}); "
+            f"date {data.get('date', 'not recorded')}. To measure again: {data['rerun']}.\n"
+        )
+    return f"Source (rerun): measured on {data['date']} ({where}{torch}{wall}) {what}.\n"
+
+
+def render(name: str, table: str | None = None, mode: str = "", results: Path = RESULTS) -> str:
+    """Table ``table`` of ``benchmarks/results/NAME.json`` (its only one if ``None``) and its provenance; with
+    ``mode="bare"`` the table alone (the page then shows :func:`source` of the file once, e.g. above several
+    tables of one file)."""
+    data = load(name, results)
+    tables = data["tables"]
+    if table is None:
+        if len(tables) != 1:
+            raise ValueError(f"benchmarks/results/{name}.json has tables {sorted(tables)}: name one")
+        table = next(iter(tables))
+    if table not in tables:
+        raise ValueError(f"benchmarks/results/{name}.json has no table {table!r} (it has {sorted(tables)})")
+    if mode not in ("", "bare"):
+        raise ValueError(f"results-table {name} {table}: unknown mode {mode!r} (only 'bare')")
+    return table_markdown(tables[table]) + ("" if mode == "bare" else "\n" + provenance(data))
+
+
+def source(name: str, results: Path = RESULTS) -> str:
+    """Where the numbers of ``benchmarks/results/NAME.json`` come from, one sentence."""
+    return provenance(load(name, results))
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description="write benchmarks/results/NAME.json from a Markdown output")
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    fm = sub.add_parser("from-markdown")
+    fm.add_argument("markdown", type=Path)
+    fm.add_argument("name")
+    fm.add_argument("--command", required=True, help="the command that wrote the Markdown")
+    fm.add_argument("--benchmark", default=None)
+    fm.add_argument(
+        "--names", nargs="+", default=None, help="the tables' names, in order (default t1, t2, ...)"
+    )
+    fm.add_argument("--wall-s", type=float, default=None)
+    args = ap.parse_args(argv)
+    found = markdown_tables(args.markdown.read_text())
+    names = args.names or [f"t{k}" for k in range(1, len(found) + 1)]
+    if len(names) != len(found):
+        raise SystemExit(f"{args.markdown} has {len(found)} tables, {len(names)} names given")
+    tables = {n: {"columns": t["columns"], "rows": t["rows"]} for n, t in zip(names, found, strict=True)}
+    out = write(args.name, record(args.benchmark or args.name, args.command, tables, args.wall_s))
+    print(f"wrote {out}", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

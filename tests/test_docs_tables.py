@@ -1,0 +1,131 @@
+"""No results table on the site or in the README is pasted by hand (issue 22).
+
+Every results table of ``README.md`` and ``docs/**/*.md`` is either a marker
+``<!-- generated:results-table NAME TABLE -->`` / ``<!-- generated:benchmark-table NAME -->`` that the docs hook
+renders from ``benchmarks/results/NAME.json`` at build time, or a pasted table equal, cell by cell, to a table
+of such a file (the README's certified-set table). The tables that are not results (maps of the package, the
+site's pages, the stages) are listed here by their header; a new table is a results table until it is listed.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import re
+import subprocess
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+RESULTS = ROOT / "benchmarks" / "results"
+PAGES = [ROOT / "README.md", *sorted((ROOT / "docs").rglob("*.md"))]
+
+#: The headers of the tables that hold no measured numbers (what they map: modules, pages, stages).
+NOT_RESULTS = {
+    ("step", "module", "paper"),  # README: the paper's steps and the modules that implement them
+    ("stage", "function (`isps_torch.experiment.stages`)", "result", "files"),  # concepts: the data path
+    ("folder", "holds"),  # contributing: the package's folders
+    ("layer (lowest first)", "modules", "what they do"),  # contributing: the experiment's layers
+    ("module", "stage"),  # contributing: the stage modules
+    ("page", "what is there"),  # index: the site's pages
+}
+
+
+def _load(name: str, path: Path):
+    spec = importlib.util.spec_from_file_location(name, path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+R = _load("_bench_results", ROOT / "benchmarks" / "_results.py")
+
+
+def _results_files() -> list[Path]:
+    """The results files in the repository (tracked by git; others under ``benchmarks/results/`` are scratch)."""
+    out = subprocess.run(
+        ["git", "ls-files", "benchmarks/results"], cwd=ROOT, capture_output=True, text=True, check=False
+    )
+    tracked = [ROOT / p for p in out.stdout.split() if p.endswith(".json")]
+    new = sorted(RESULTS.glob("*.json")) if out.returncode else []  # no git: every file
+    return tracked or new
+
+
+def _data_tables() -> list[tuple[str, list[str], list[list[str]]]]:
+    """``(where, columns, rows)`` of every table of every results file (the certified set's rendered by its
+    benchmark's ``table()``)."""
+    out = []
+    for path in _results_files():
+        data = json.loads(path.read_text())
+        if "tables" in data:
+            for name, t in data["tables"].items():
+                out.append((f"{path.stem} {name}", t["columns"], t["rows"]))
+        else:
+            bench = _load(f"_bench_{path.stem}", ROOT / "benchmarks" / f"bench_{path.stem}.py")
+            for t in R.markdown_tables(bench.table(data["rows"])):
+                out.append((path.stem, t["columns"], t["rows"]))
+    return out
+
+
+def _markers(kind: str) -> list[tuple[Path, str]]:
+    pat = re.compile(r"<!--\s*generated:" + kind + r"\s+(.*?)\s*-->")
+    return [(p, m.group(1)) for p in PAGES for m in pat.finditer(p.read_text())]
+
+
+@pytest.mark.parametrize("page", PAGES, ids=lambda p: str(p.relative_to(ROOT)))
+def test_every_results_table_is_generated_or_checked_against_its_data(page):
+    known = _data_tables()
+    for t in R.markdown_tables(page.read_text()):
+        if tuple(t["columns"]) in NOT_RESULTS:
+            continue
+        match = [w for w, cols, rows in known if cols == t["columns"] and rows == t["rows"]]
+        assert match, (
+            f"{page.relative_to(ROOT)}:{t['line']}: a results table pasted by hand (header {t['columns']}): "
+            "write it to benchmarks/results/NAME.json and put <!-- generated:results-table NAME TABLE --> here "
+            "(or, if it holds no results, add its header to NOT_RESULTS)"
+        )
+
+
+def test_every_results_marker_renders_a_table_with_its_provenance():
+    markers = _markers("results-table")
+    assert len(markers) >= 12
+    sources = {(p, a.strip()) for p, a in _markers("results-source")}
+    for page, arg in markers:
+        parts = arg.split()
+        text = R.render(*parts)
+        assert text.count("\n|") >= 2, (page, arg)
+        if parts[-1] == "bare":  # the page shows where the numbers come from once, above the file's tables
+            assert (page, parts[0]) in sources, (
+                f"{page.name}: {arg} without <!-- generated:results-source {parts[0]} -->"
+            )
+            text = R.source(parts[0])
+        assert "Source (" in text and ("Measured" in text or "measured" in text), (page, arg)
+
+
+def test_every_results_file_says_how_when_and_where_it_was_measured():
+    used = {tuple(a.split()[:2]) for _, a in _markers("results-table")}
+    used |= {(a.strip(),) for _, a in _markers("benchmark-table")}
+    for path in _results_files():
+        data = json.loads(path.read_text())
+        for key in ("command", "date", "machine"):
+            assert data.get(key), f"{path.name}: no {key!r}"
+        if "tables" not in data:  # a benchmark's own format (certified_set.json): rendered by its table()
+            assert (path.stem,) in used, f"{path.name} is rendered nowhere"
+            continue
+        assert data["provenance"] in ("rerun", "transcribed"), path.name
+        if data["provenance"] == "transcribed":
+            assert data.get("source") and data.get("rerun"), f"{path.name}: a transcription says from where"
+        else:
+            assert data.get("torch"), f"{path.name}: a rerun records its torch version"
+        for name in data["tables"]:
+            assert (path.stem, name) in used or (len(data["tables"]) == 1 and (path.stem,) in used), (
+                f"{path.name}: table {name!r} is rendered on no page"
+            )
+
+
+def test_markdown_tables_reads_indented_tables_and_escaped_pipes():
+    text = "x\n\n  | a | b \\| c |\n  |---|---|\n  | 1 | 2 |\n\nnot | a table\n"
+    (t,) = R.markdown_tables(text)
+    assert t["columns"] == ["a", "b \\| c"] and t["rows"] == [["1", "2"]] and t["line"] == 3
+    assert R.markdown_tables(R.table_markdown(t))[0]["rows"] == t["rows"]
