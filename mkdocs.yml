@@ -18,6 +18,9 @@ validation:
   absolute_links: warn
   unrecognized_links: warn
   anchors: warn
+# the gallery's timing page (mkdocs-gallery writes it beside the examples)
+not_in_nav: |
+  generated/gallery/mg_execution_times.md
 # the build's own code, not pages
 exclude_docs: |
   hooks/
@@ -46,6 +49,7 @@ nav:
           - Simulation: reference/api/simulation.md
           - Experiment: reference/api/experiment.md
           - Visualisation: reference/api/visualisation.md
+  - Examples: generated/gallery
   - Benchmarks: benchmarks.md
   - Contributing: contributing.md
 
@@ -84,6 +88,16 @@ extra_javascript:
 
 plugins:
   - search
+  # the examples gallery: examples/gallery/plot_*.py, executed at every build (small settings, seconds each);
+  # each page shows the code, what it printed and its figures (tests/test_gallery.py runs the same scripts)
+  - gallery:
+      examples_dirs: examples/gallery
+      gallery_dirs: docs/generated/gallery
+      filename_pattern: /plot_
+      ignore_pattern: _small\.py$
+      within_subsection_order: FileNameSortKey
+      abort_on_example_error: true
+      remove_config_comments: true
   - autorefs
   - mkdocstrings:
       default_handler: python
