@@ -38,7 +38,8 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 DOCS = ROOT / "docs"
-PAGES = sorted(p for p in DOCS.rglob("*.md"))
+#: The site's pages (not ``docs/generated/``: the gallery's pages, written by the build; tests/test_gallery.py)
+PAGES = sorted(p for p in DOCS.rglob("*.md") if "generated" not in p.relative_to(DOCS).parts)
 
 #: Appended to every ``isps-torch run``/``sweep`` command and to ``load_config``: a few seconds per run. Figures
 #: and TensorBoard are off here (``tests/test_experiment_e2e.py`` checks them); the docs tests check that the

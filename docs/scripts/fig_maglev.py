@@ -68,6 +68,13 @@ def compute() -> dict:
         out[f"psi2_err_{key}"] = float(np.abs(psi2.ravel() - closed.numpy()).max())
         out[f"frac_{key}"] = float((psi2 > 0).mean())
     x0 = torch.tensor(X0, dtype=torch.float64)
+    for key, lam in gains.items():  # at the paper's initial states: psi_2, zeta_3 = xi3 - psi_2 and its rate
+        ctrl = ip.BacksteppingController.exact(plant, lam)
+        z = ctrl.transform(x0).detach()
+        out[f"psi2_x0_{key}"] = ctrl.virtual_controls(x0)[1].detach().ravel().tolist()
+        out[f"zeta3_x0_{key}"] = z[:, 2].tolist()
+        # the last row of the exact closed loop zeta' = A zeta + E v_hat: zeta3' = -lambda3 zeta3 - b2 zeta2 + v_hat
+        out[f"zeta3_rate_x0_{key}"] = (-lam[2] * z[:, 2] - z[:, 1] + 200.0).tolist()
     v = torch.tensor([200.0], dtype=torch.float64)
     for key, t_final, dt in (("paper", 2e-3, 1e-5), ("auto", 3.0, 2e-2)):
         ctrl = ip.BacksteppingController.exact(plant, gains[key])
@@ -78,6 +85,7 @@ def compute() -> dict:
         out[f"xi3_{key}"] = sim.states[:, 0, :, 2].numpy()  # (T, 2): x and x'
         out[f"status_{key}"] = [ip.TrajectoryStatus(int(s)).name for s in sim.status]
         out[f"nonfinite_step_{key}"] = [int(s) for s in sim.nonfinite_step]
+        out[f"xi3_min_{key}"] = np.nanmin(out[f"xi3_{key}"], axis=0).tolist()  # over the saved grid, x and x'
     return out
 
 
