@@ -2,10 +2,8 @@ site_name: isps_torch
 site_description: >-
   Learning-based incremental stabilization (delta-ISpS) of strict-feedback systems with exact Gaussian
   processes and backstepping, in PyTorch + GPyTorch.
-repo_name: isps_torch
-# the repository's address (the header's source link); confirm when the repository is published
-repo_url: https://github.com/isps-torch/isps_torch
-edit_uri: ""
+# No repo_url: the package has no public repository yet (docs/index.md, "How to cite"); a guessed address would
+# be a dead link in every page's header. Set repo_url (and repo_name) when the repository is published.
 copyright: >-
   isps_torch implements D. S. Sundarsingh, B. S. Dey and P. Jagtap, "Backstepping Design for Incremental
   Input-to-State Stabilization of Unknown Systems" (see How to cite on the home page).

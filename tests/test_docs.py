@@ -394,8 +394,10 @@ def test_api_reference_split_by_topic():
     assert all(f"({t}.md)" in index for t in hook.API_TOPICS)
 
 
-def test_math_renders_offline_and_the_site_names_its_repository():
-    """No script from a CDN: MathJax comes from the docs extra (the hook serves it); ``repo_url`` is set."""
+def test_math_renders_offline_and_the_site_names_no_repository_it_does_not_have():
+    """No script from a CDN: MathJax comes from the docs extra (the hook serves it). No ``repo_url``: the package
+    has no public repository yet, and the site must not link to a guessed address (the home page says so, and
+    how to cite it meanwhile); set it when the repository is published."""
     import yaml
 
     text = (ROOT / "mkdocs.yml").read_text()
@@ -407,7 +409,11 @@ def test_math_renders_offline_and_the_site_names_its_repository():
     pytest.importorskip("mathjax", reason='the site needs the docs extra: pip install -e ".[docs]"')
     rels = {rel for rel, _ in hook.mathjax_files()}
     assert "tex-mml-chtml.js" in rels and any(r.startswith("output/chtml/fonts/woff-v2/") for r in rels)
-    assert cfg.get("repo_url", "").startswith("https://")
+    assert "repo_url" not in cfg, "set repo_url only to the published repository (and drop the home page's note)"
+    index = (ROOT / "docs" / "index.md").read_text()
+    assert "## How to cite" in index and "@misc{sundarsingh" in index and "no public repository" in index
+    version = re.search(r'^version = "(.*?)"', (ROOT / "pyproject.toml").read_text(), re.M).group(1)
+    assert f"version = {{{version}}}" in index, "the citation's version is the package's"
     assert "django-static-mathjax" in (ROOT / "pyproject.toml").read_text()
 
 
