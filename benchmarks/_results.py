@@ -108,6 +108,12 @@ def markdown_tables(text: str) -> list[dict]:
     return out
 
 
+def table_of(markdown: str) -> dict:
+    """The first pipe table of ``markdown`` as ``{"columns", "rows"}`` (a benchmark's printed table)."""
+    t = markdown_tables(markdown)[0]
+    return {"columns": t["columns"], "rows": t["rows"]}
+
+
 def table_markdown(table: dict) -> str:
     """The pipe table of ``{"columns", "rows"}``."""
     cols = table["columns"]

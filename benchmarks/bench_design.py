@@ -318,13 +318,12 @@ def main(argv: list[str] | None = None) -> int:
         "wall_s": time.perf_counter() - t_all,
         # the docs' table (docs/benchmarks.md, <!-- generated:results-table design_quick quick -->), rendered from
         # this file at build time by benchmarks/_results.py
-        "tables": {"quick" if args.quick else "full": _results.markdown_tables(text)[0]},
+        "tables": {"quick" if args.quick else "full": _results.table_of(text)},
         "rows": rows,
         "design_vs_fit": timing,
         "targets": summary,
         "total_s": time.perf_counter() - t_all,
     }
-    result["tables"] = {k: {"columns": t["columns"], "rows": t["rows"]} for k, t in result["tables"].items()}
     out = (
         args.out
         or ROOT / "benchmarks" / "results" / f"{'design_quick' if args.quick else 'bench_design'}.json"

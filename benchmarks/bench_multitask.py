@@ -37,6 +37,10 @@ from pathlib import Path
 import torch
 
 ROOT = Path(__file__).resolve().parents[1]
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import _results  # noqa: E402  (benchmarks/_results.py: the results files the docs render)
+
 DT = torch.float64
 
 
@@ -239,10 +243,18 @@ def main(argv: list[str] | None = None) -> int:
     out.write_text(
         json.dumps(
             {
+                "benchmark": "independent against multitask GPs",
                 "command": cmd.strip(),
+                "date": time.strftime("%Y-%m-%d"),
+                "machine": _results.machine(),
+                "torch": torch.__version__,
+                "provenance": "rerun",
                 "quick": q,
                 "settings": settings,
                 "total_s": total,
+                "wall_s": total,
+                # the docs' tables (docs/how-to.md: <!-- generated:results-table multitask quick|n1600 -->)
+                "tables": {"quick" if q else "full": _results.table_of(table)},
                 "rows": rows,
                 "table_markdown": table,
             },

@@ -286,6 +286,18 @@ def main(argv: list[str] | None = None) -> int:
     elif w:
         print(f"Ray: {w['ray']}")
     if args.json:
+        import _results  # noqa: PLC0415  (benchmarks/_results.py, beside this script)
+
+        cli = sys.argv[1:] if argv is None else argv
+        res = {
+            "benchmark": "sharded pairs, local and Ray sweeps (bench_sweep.py)",
+            "command": " ".join(["python benchmarks/bench_sweep.py", *cli]),
+            "date": time.strftime("%Y-%m-%d"),
+            "machine": _results.machine(),
+            "torch": _results.torch_version(),
+            "provenance": "rerun",
+            **res,
+        }
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         Path(args.json).write_text(json.dumps(res, indent=2, default=str) + "\n")
         print(f"wrote {args.json}")

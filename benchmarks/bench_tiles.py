@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import json
 import statistics
+import sys
 import time
 from pathlib import Path
 
@@ -76,8 +77,20 @@ def main() -> None:
     )
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
+    import _results  # noqa: PLC0415  (benchmarks/_results.py, beside this script)
+
+    record = {
+        "benchmark": "batch-invariant GP mean tiles against plain bmm (bench_tiles.py)",
+        "command": " ".join(["python benchmarks/bench_tiles.py", *sys.argv[1:]]),
+        "date": time.strftime("%Y-%m-%d"),
+        "machine": _results.machine(),
+        "torch": torch.__version__,
+        "provenance": "rerun",
+    }
     out.write_text(
-        json.dumps({"batch": args.batch, "median_s": med, "ratio": ratio, "times_s": times}, indent=1)
+        json.dumps(
+            {**record, "batch": args.batch, "median_s": med, "ratio": ratio, "times_s": times}, indent=1
+        )
     )
     print(f"wrote {out}")
 

@@ -49,6 +49,9 @@ import torch
 DT = torch.float64
 ROOT = Path(__file__).resolve().parents[1]
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import _results  # noqa: E402  (benchmarks/_results.py: the results files the docs render)
+
 
 # -------------------------------------------------------------------------------- timing
 def _sync(device: torch.device) -> None:
@@ -723,6 +726,11 @@ def bench_scale(quick: bool, threads: int, device: str) -> tuple[list[Row], list
 
 
 # -------------------------------------------------------------------------------- main
+def _table_name(only: str) -> str:
+    """The results table's name: ``items_1_4`` for items 1-4, ``item_5``, else ``items_<digits>``."""
+    return {"1234": "items_1_4", "5": "item_5"}.get("".join(sorted(only)), f"items_{only}")
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="short horizons (about 3 minutes on 2 cores)")
@@ -800,10 +808,17 @@ def main(argv: list[str] | None = None) -> int:
     out.write_text(
         json.dumps(
             {
+                "benchmark": "performance (issue 6)",
                 "command": cmd.strip(),
+                "date": time.strftime("%Y-%m-%d"),
+                "torch": torch.__version__,
+                "provenance": "rerun",
                 "quick": q,
-                "machine": info,
+                "machine": {"processor": info.get("cpu"), "cpus": info.get("cores"), **info},
                 "total_s": total,
+                "wall_s": total,
+                # the docs' table (docs/benchmarks.md: <!-- generated:results-table performance items_1_4 -->)
+                "tables": {_table_name(args.only): _results.table_of(table)},
                 "rows": [asdict(r) for r in rows],
                 "table_markdown": table,
             },
