@@ -409,7 +409,9 @@ def test_math_renders_offline_and_the_site_names_no_repository_it_does_not_have(
     pytest.importorskip("mathjax", reason='the site needs the docs extra: pip install -e ".[docs]"')
     rels = {rel for rel, _ in hook.mathjax_files()}
     assert "tex-mml-chtml.js" in rels and any(r.startswith("output/chtml/fonts/woff-v2/") for r in rels)
-    assert "repo_url" not in cfg, "set repo_url only to the published repository (and drop the home page's note)"
+    assert "repo_url" not in cfg, (
+        "set repo_url only to the published repository (and drop the home page's note)"
+    )
     index = (ROOT / "docs" / "index.md").read_text()
     assert "## How to cite" in index and "@misc{sundarsingh" in index and "no public repository" in index
     version = re.search(r'^version = "(.*?)"', (ROOT / "pyproject.toml").read_text(), re.M).group(1)
@@ -418,11 +420,13 @@ def test_math_renders_offline_and_the_site_names_no_repository_it_does_not_have(
 
 
 @pytest.mark.slow
-def test_mkdocs_build_strict(tmp_path):
-    """``mkdocs build --strict`` (in this process: the package is imported once for the figure scripts)."""
+def test_mkdocs_build_strict(tmp_path, monkeypatch):
+    """``mkdocs build --strict`` (in this process: the package is imported once for the figure scripts), from the
+    repository root (mkdocs-gallery, which runs the examples gallery, builds only from there)."""
     import logging
 
-    for module in ("mkdocs", "material", "mkdocstrings", "mkdocstrings_handlers.python"):
+    monkeypatch.chdir(ROOT)
+    for module in ("mkdocs", "material", "mkdocstrings", "mkdocstrings_handlers.python", "mkdocs_gallery"):
         pytest.importorskip(module, reason='the site needs the docs extra: pip install -e ".[docs]"')
 
     from mkdocs.commands.build import build
