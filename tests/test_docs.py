@@ -253,6 +253,7 @@ def docs_workdir(tmp_path_factory):
     def small_load_config(path, overrides=None, **kwargs):
         return original(path, list(overrides or []) + small_overrides("run", [str(path)]), **kwargs)
 
+    small_load_config.original = original  # the strict build (the gallery) runs with the real one
     with pytest.MonkeyPatch.context() as mp:
         mp.chdir(tmp_path)
         mp.setattr(isps_torch, "load_config", small_load_config)
@@ -426,6 +427,13 @@ def test_mkdocs_build_strict(tmp_path, monkeypatch):
     import logging
 
     monkeypatch.chdir(ROOT)
+    import isps_torch
+    import isps_torch.experiment.config as config_mod
+
+    # the real load_config, not the page tests' small one
+    real = getattr(config_mod.load_config, "original", config_mod.load_config)
+    monkeypatch.setattr(isps_torch, "load_config", real)
+    monkeypatch.setattr(config_mod, "load_config", real)
     for module in ("mkdocs", "material", "mkdocstrings", "mkdocstrings_handlers.python", "mkdocs_gallery"):
         pytest.importorskip(module, reason='the site needs the docs extra: pip install -e ".[docs]"')
 
