@@ -2,10 +2,8 @@ site_name: isps_torch
 site_description: >-
   Learning-based incremental stabilization (delta-ISpS) of strict-feedback systems with exact Gaussian
   processes and backstepping, in PyTorch + GPyTorch.
-repo_name: isps_torch
-# the repository's address (the header's source link); confirm when the repository is published
-repo_url: https://github.com/isps-torch/isps_torch
-edit_uri: ""
+# No repo_url: the package has no public repository yet (docs/index.md, "How to cite"); a guessed address would
+# be a dead link in every page's header. Set repo_url (and repo_name) when the repository is published.
 copyright: >-
   isps_torch implements D. S. Sundarsingh, B. S. Dey and P. Jagtap, "Backstepping Design for Incremental
   Input-to-State Stabilization of Unknown Systems" (see How to cite on the home page).
@@ -18,6 +16,9 @@ validation:
   absolute_links: warn
   unrecognized_links: warn
   anchors: warn
+# the gallery's timing page (mkdocs-gallery writes it beside the examples)
+not_in_nav: |
+  generated/gallery/mg_execution_times.md
 # the build's own code, not pages
 exclude_docs: |
   hooks/
@@ -46,6 +47,7 @@ nav:
           - Simulation: reference/api/simulation.md
           - Experiment: reference/api/experiment.md
           - Visualisation: reference/api/visualisation.md
+  - Examples: generated/gallery
   - Benchmarks: benchmarks.md
   - Contributing: contributing.md
 
@@ -84,6 +86,16 @@ extra_javascript:
 
 plugins:
   - search
+  # the examples gallery: examples/gallery/plot_*.py, executed at every build (small settings, seconds each);
+  # each page shows the code, what it printed and its figures (tests/test_gallery.py runs the same scripts)
+  - gallery:
+      examples_dirs: examples/gallery
+      gallery_dirs: docs/generated/gallery
+      filename_pattern: /plot_
+      ignore_pattern: _small\.py$
+      within_subsection_order: FileNameSortKey
+      abort_on_example_error: true
+      remove_config_comments: true
   - autorefs
   - mkdocstrings:
       default_handler: python

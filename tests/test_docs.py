@@ -38,7 +38,8 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 DOCS = ROOT / "docs"
-PAGES = sorted(p for p in DOCS.rglob("*.md"))
+#: The site's pages (not ``docs/generated/``: the gallery's pages, written by the build; tests/test_gallery.py)
+PAGES = sorted(p for p in DOCS.rglob("*.md") if "generated" not in p.relative_to(DOCS).parts)
 
 #: Appended to every ``isps-torch run``/``sweep`` command and to ``load_config``: a few seconds per run. Figures
 #: and TensorBoard are off here (``tests/test_experiment_e2e.py`` checks them); the docs tests check that the
@@ -252,6 +253,7 @@ def docs_workdir(tmp_path_factory):
     def small_load_config(path, overrides=None, **kwargs):
         return original(path, list(overrides or []) + small_overrides("run", [str(path)]), **kwargs)
 
+    small_load_config.original = original  # the strict build (the gallery) runs with the real one
     with pytest.MonkeyPatch.context() as mp:
         mp.chdir(tmp_path)
         mp.setattr(isps_torch, "load_config", small_load_config)
@@ -393,8 +395,10 @@ def test_api_reference_split_by_topic():
     assert all(f"({t}.md)" in index for t in hook.API_TOPICS)
 
 
-def test_math_renders_offline_and_the_site_names_its_repository():
-    """No script from a CDN: MathJax comes from the docs extra (the hook serves it); ``repo_url`` is set."""
+def test_math_renders_offline_and_the_site_names_no_repository_it_does_not_have():
+    """No script from a CDN: MathJax comes from the docs extra (the hook serves it). No ``repo_url``: the package
+    has no public repository yet, and the site must not link to a guessed address (the home page says so, and
+    how to cite it meanwhile); set it when the repository is published."""
     import yaml
 
     text = (ROOT / "mkdocs.yml").read_text()
@@ -406,16 +410,31 @@ def test_math_renders_offline_and_the_site_names_its_repository():
     pytest.importorskip("mathjax", reason='the site needs the docs extra: pip install -e ".[docs]"')
     rels = {rel for rel, _ in hook.mathjax_files()}
     assert "tex-mml-chtml.js" in rels and any(r.startswith("output/chtml/fonts/woff-v2/") for r in rels)
-    assert cfg.get("repo_url", "").startswith("https://")
+    assert "repo_url" not in cfg, (
+        "set repo_url only to the published repository (and drop the home page's note)"
+    )
+    index = (ROOT / "docs" / "index.md").read_text()
+    assert "## How to cite" in index and "@misc{sundarsingh" in index and "no public repository" in index
+    version = re.search(r'^version = "(.*?)"', (ROOT / "pyproject.toml").read_text(), re.M).group(1)
+    assert f"version = {{{version}}}" in index, "the citation's version is the package's"
     assert "django-static-mathjax" in (ROOT / "pyproject.toml").read_text()
 
 
 @pytest.mark.slow
-def test_mkdocs_build_strict(tmp_path):
-    """``mkdocs build --strict`` (in this process: the package is imported once for the figure scripts)."""
+def test_mkdocs_build_strict(tmp_path, monkeypatch):
+    """``mkdocs build --strict`` (in this process: the package is imported once for the figure scripts), from the
+    repository root (mkdocs-gallery, which runs the examples gallery, builds only from there)."""
     import logging
 
-    for module in ("mkdocs", "material", "mkdocstrings", "mkdocstrings_handlers.python"):
+    monkeypatch.chdir(ROOT)
+    import isps_torch
+    import isps_torch.experiment.config as config_mod
+
+    # the real load_config, not the page tests' small one
+    real = getattr(config_mod.load_config, "original", config_mod.load_config)
+    monkeypatch.setattr(isps_torch, "load_config", real)
+    monkeypatch.setattr(config_mod, "load_config", real)
+    for module in ("mkdocs", "material", "mkdocstrings", "mkdocstrings_handlers.python", "mkdocs_gallery"):
         pytest.importorskip(module, reason='the site needs the docs extra: pip install -e ".[docs]"')
 
     from mkdocs.commands.build import build
