@@ -27,7 +27,7 @@ sim:
   v_hat: [200.0]
   initial_states:
     - [[1.5, 0.5, 7.0], [2.5, -0.5, 2.0]]
-  pairs: 500   # per family: 4,500 pairs in all (the quick start stays under about 3 minutes on 2 cores)
+  pairs: 250   # over the nine families (a 256-row GEMM tile pair per step: the quick start stays near 3 minutes)
   # region*: pairs in the certified ball region R, which provably stays in X; certified*: pairs whose two
   # states are certified by their tubes (the certified set, certify section), which provably stay in X too
   families: [uniform, near, input, region, region_near, region_input, certified, certified_near, certified_input]
