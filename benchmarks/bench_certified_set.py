@@ -47,12 +47,9 @@ def run_case(case: str, args) -> Path:
     return Path(run_experiment(cfg, progress=not args.no_progress).run_dir)
 
 
-def command_of(run_dir: Path) -> str:
+def command_of(cfg: dict) -> str:
     """The command that reproduces a run folder of this benchmark (its config's name and the overrides
-    :func:`run_case` sets, read back from the folder's ``config.yaml``)."""
-    import yaml
-
-    cfg = yaml.safe_load((run_dir / "config.yaml").read_text())
+    :func:`run_case` sets, read back from the folder's ``config.yaml``, ``cfg``)."""
     parts = [f"python benchmarks/bench_certified_set.py --cases {cfg['name']}"]
     c, s = cfg["certify"], cfg["sim"]
     for flag, value, default in (
@@ -72,7 +69,7 @@ def _largest(values) -> float | None:
     return max(finite) if finite else None
 
 
-def error_of(m: dict) -> dict:
+def error_of(m: dict, target_probability: float | None) -> dict:
     """The model-error figures that set the tubes' width: the certificate's bound (at its probability), the
     largest sampled error, the bound the tubes use, and the terminal ball against the ``r_inf`` of that bound."""
     d = m.get("certified_set_detail") or {}
@@ -81,7 +78,7 @@ def error_of(m: dict) -> dict:
     k_a = region.get("k_a")
     return {
         "certificate_error_bound": _largest(m.get("error_bound")),
-        "target_probability": m.get("target_probability"),
+        "target_probability": target_probability,
         "sampled_max_error": _largest(((m.get("mc_probability") or {}).get("max_error") or {}).values()),
         "tube_error_bound": tube_bound,
         "terminal_radius": d.get("radius"),
@@ -94,15 +91,13 @@ def row_of(run_dir: Path) -> dict:
     import yaml
 
     m = json.loads((run_dir / "metrics.json").read_text())
-    m["target_probability"] = (yaml.safe_load((run_dir / "config.yaml").read_text())["bounds"] or {}).get(
-        "target_probability"
-    )
+    cfg = yaml.safe_load((run_dir / "config.yaml").read_text())
     c = m["certified_set"]
     cfg_name = run_dir.name
     cost = (c["seconds"] / c["states"]) / (c["stay_seconds"] / c["reference_states"])
     return {
         "run": cfg_name,
-        "command": command_of(run_dir),
+        "command": command_of(cfg),
         "run_dir": str(run_dir),
         "system": m["system"],
         "states": c["states"],
@@ -125,7 +120,7 @@ def row_of(run_dir: Path) -> dict:
         "corrected_violations": c["corrected_violations"],
         "reasons": (m.get("certified_set_detail") or {}).get("reasons"),
         "seed": m["seed"],
-        **error_of(m),
+        **error_of(m, (cfg["bounds"] or {}).get("target_probability")),
     }
 
 
