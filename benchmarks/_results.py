@@ -167,6 +167,106 @@ def source(name: str, results: Path = RESULTS) -> str:
     return provenance(load(name, results))
 
 
+# ------------------------------------------------------------------------------------------------ values in prose
+#: A number in a sentence, checked against the results file it was read from: the number, then (after at most
+#: a unit) ``<!-- from NAME POINTER [*K | /K] -->``. ``POINTER`` walks ``benchmarks/results/NAME.json`` like a
+#: JSON pointer (``/tables/limits/rows/2/3``): a list takes an index, ``key=value`` (the dict whose ``key`` is
+#: ``value``) or ``=value`` (the row whose first cell is ``value``); quote it (shell rules) when it has spaces.
+#: ``*K`` / ``/K`` scales the data's number before the comparison (``*100`` for a percentage, ``/60`` for minutes).
+VALUE = re.compile(r"<!--\s*from\s+(.*?)\s*-->", re.S)
+_NUMBER = re.compile(r"(?<![\w.])[-−]?(?:\d{1,3}(?:,\d{3})+|\d+)(?:\.\d+)?(?:[eE][-+−]?\d+)?")
+#: How far before its marker the checked number may stand (a unit such as `` s``, `` ms``, ``×`` between).
+_REACH = 12
+
+
+def numbers(cell: object) -> list[float]:
+    """The numbers in a cell of a results file (a number, or the numbers written in a string or a list)."""
+    if isinstance(cell, bool):
+        return [float(cell)]
+    if isinstance(cell, int | float):
+        return [float(cell)]
+    if isinstance(cell, list | tuple):
+        return [x for c in cell for x in numbers(c)]
+    return [_as_float(m.group(0)) for m in _NUMBER.finditer(str(cell))]
+
+
+def _as_float(text: str) -> float:
+    return float(text.replace(",", "").replace("−", "-"))
+
+
+def _tolerance(typed: str) -> float:
+    """Half a unit in the last written digit of ``typed`` (``0.0059`` → 5e-5, ``1,459`` → 0.5, ``3.2e-08``
+    → 5e-10): the typed number is the data's, rounded as written."""
+    mantissa, _, exponent = typed.replace("−", "-").lower().partition("e")
+    decimals = len(mantissa.split(".")[1]) if "." in mantissa else 0
+    return 0.5 * 10.0 ** (-decimals + (int(exponent) if exponent else 0)) * (1 + 1e-9)
+
+
+def lookup(name: str, pointer: str, results: Path = RESULTS) -> object:
+    """The value at ``pointer`` in ``benchmarks/results/NAME.json`` (see :data:`VALUE`)."""
+    node: object = load(name, results)
+    for token in [t for t in pointer.split("/") if t]:
+        if isinstance(node, dict):
+            if token not in node:
+                raise KeyError(f"{name}.json{pointer}: no key {token!r} (keys: {sorted(node)})")
+            node = node[token]
+        elif isinstance(node, list):
+            if re.fullmatch(r"-?\d+", token):
+                node = node[int(token)]
+                continue
+            key, _, want = token.partition("=")
+            hits = [
+                e
+                for e in node
+                if (isinstance(e, dict) and key and str(e.get(key)) == want)
+                or (isinstance(e, list) and not key and e and str(e[0]).strip("`") == want)
+            ]
+            if not hits:
+                raise KeyError(f"{name}.json{pointer}: no element {token!r}")
+            node = hits[0]
+        else:
+            raise KeyError(f"{name}.json{pointer}: {token!r} below a value")
+    return node
+
+
+def check_values(text: str, where: str = "", results: Path = RESULTS) -> list[str]:
+    """What is wrong with the checked numbers of a page: one message per number that does not match the
+    results file its marker names (empty: all match). Used by the docs build and by the tests."""
+    import shlex  # noqa: PLC0415
+
+    errors = []
+    for m in VALUE.finditer(text):
+        line = text.count("\n", 0, m.start()) + 1
+        head = f"{where}:{line}: <!-- from {m.group(1)} -->"
+        try:
+            parts = shlex.split(m.group(1))
+            name, pointer, *opts = parts
+            value = lookup(name, pointer, results)
+        except (ValueError, KeyError, IndexError, OSError) as exc:
+            errors.append(f"{head}: {exc}")
+            continue
+        before = text[: m.start()]
+        found = list(_NUMBER.finditer(before[-(_REACH + 40) :]))
+        if not found or len(before[-(_REACH + 40) :]) - found[-1].end() > _REACH:
+            errors.append(f"{head}: no number right before the marker")
+            continue
+        typed = found[-1].group(0)
+        scale = 1.0
+        for opt in opts:
+            if opt[:1] in "*/" and opt[1:]:
+                scale = scale * float(opt[1:]) if opt[0] == "*" else scale / float(opt[1:])
+            else:
+                errors.append(f"{head}: unknown option {opt!r} (only *K or /K)")
+        data = [v * scale for v in numbers(value)]
+        tol, want = _tolerance(typed), _as_float(typed)
+        if not any(abs(v - want) <= tol for v in data):
+            errors.append(
+                f"{head}: the page says {typed}, the data say {value!r}"
+                + (f" (×{scale:g})" if scale != 1 else "")
+            )
+    return errors
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description="write benchmarks/results/NAME.json from a Markdown output")
     sub = ap.add_subparsers(dest="cmd", required=True)

@@ -216,6 +216,69 @@ def table(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
+def _span(values: list[float]) -> str:
+    """``a–b`` over seeds (one value: itself)."""
+    lo, hi = min(values), max(values)
+    return _fmt(lo) if _fmt(lo) == _fmt(hi) else f"{_fmt(lo)}–{_fmt(hi)}"
+
+
+def _setting(row: dict) -> str:
+    """The extra overrides of a row (``--set``), as the tables label them ("" for the configs' own)."""
+    return ", ".join(
+        o for o in row.get("overrides", []) if o not in QUICK and o not in sum(QUICK_MC.values(), [])
+    )
+
+
+def summary_table(rows: list[dict]) -> str:
+    """Per case, source, ``N`` and setting, over the seeds: ``‖ρ̄_i‖`` and ``c`` (min–max) and the design time
+    (median; ``< 0.03 s`` for the sources that only draw points)."""
+    head = (
+        "| case | source | N | setting | seeds | ‖ρ̄‖ (min–max) | c corrected (min–max) | design time (median) |\n"
+        "|---|---|---|---|---|---|---|---|"
+    )
+    groups: dict[tuple, list[dict]] = {}
+    for r in rows:
+        n = "/".join(str(v) for v in r["N"].values())
+        groups.setdefault((r["case"], r["source"], n, _setting(r)), []).append(r)
+    lines = [head]
+    for (case, source, n, setting), rs in groups.items():
+        rho = ", ".join(
+            (f"f_{i} " if len(rs[0]["rho_bar_norm"]) > 1 else "") + _span([r["rho_bar_norm"][i] for r in rs])
+            for i in rs[0]["rho_bar_norm"]
+        )
+        cs = [r["c_corrected"] for r in rs if r["c_corrected"] is not None]
+        d = statistics.median(r["design_s"] for r in rs)
+        lines.append(
+            f"| {case} | {source} | {n} | {setting or '—'} | {len(rs)} | {rho} | {_span(cs) if cs else '∞'} | "
+            f"{'< 0.03 s' if d < 0.03 else f'{d:.3g} s'} |"
+        )
+    return "\n".join(lines)
+
+
+def c_ratio_table(rows: list[dict], case: str = "maglev_auto") -> str | None:
+    """``c`` of uniform against greedy data seed by seed, and the ratio of the medians, per ``N`` and setting
+    (target 2); ``None`` without such pairs of rows."""
+    head = "| N | setting | seeds | c uniform | c greedy | median ratio uniform / greedy |\n|---|---|---|---|---|---|"
+    lines = [head]
+    keys = dict.fromkeys((r["samples"], _setting(r)) for r in rows if r["case"] == case)
+    for n, setting in keys:
+        by = {
+            src: {r["seed"]: r["c_corrected"] for r in rows if r["case"] == case and r["samples"] == n
+                  and _setting(r) == setting and r["source"] == src and r["c_corrected"] is not None}
+            for src in ("uniform", "greedy_variance")
+        }  # fmt: skip
+        seeds = sorted(set(by["uniform"]) & set(by["greedy_variance"]))
+        if not seeds:
+            continue
+        u, g = [by["uniform"][s] for s in seeds], [by["greedy_variance"][s] for s in seeds]
+        ratio = statistics.median(u) / statistics.median(g)
+        lines.append(
+            f"| {n} | {setting or '—'} | {', '.join(map(str, seeds))} | {', '.join(_fmt(v) for v in u)} | "
+            f"{', '.join(_fmt(v) for v in g)} | {ratio:.2f}× |"
+        )
+    return "\n".join(lines) if len(lines) > 1 else None
+
+
 def targets(rows: list[dict], timing: dict) -> list[str]:
     out = []
     man = [
@@ -271,7 +334,16 @@ def main(argv: list[str] | None = None) -> int:
         "--timing-repeats", type=int, default=None, help="design-vs-fit repeats (default 3, quick 1)"
     )
     p.add_argument("--out", type=Path, default=None)
+    p.add_argument(
+        "--from-json",
+        nargs="+",
+        type=Path,
+        default=None,
+        help="tabulate the rows of earlier outputs of this script together (pieces run apart), measuring nothing",
+    )
     args = p.parse_args(argv)
+    if args.from_json:
+        return merge(args.from_json, args.out)
     torch.set_num_threads(1)
     seeds = args.seeds or ([0] if args.quick else [0, 1, 2, 3, 4])
     sizes = args.sizes or ([100] if args.quick else [100, 400, 1600])
@@ -286,6 +358,7 @@ def main(argv: list[str] | None = None) -> int:
         t0 = time.perf_counter()
         row = run_row(case, source, n, seed, extra)
         row["wall_s"] = time.perf_counter() - t0
+        row["overrides"] = extra
         rows.append(row)
         print(
             f"[{k}/{len(plan)}] {case} {source} N={n} seed={seed}: ||rho_bar|| "
@@ -318,7 +391,7 @@ def main(argv: list[str] | None = None) -> int:
         "wall_s": time.perf_counter() - t_all,
         # the docs' table (docs/benchmarks.md, <!-- generated:results-table design_quick quick -->), rendered from
         # this file at build time by benchmarks/_results.py
-        "tables": {"quick" if args.quick else "full": _results.table_of(text)},
+        "tables": tables_of(rows, "quick" if args.quick else "full"),
         "rows": rows,
         "design_vs_fit": timing,
         "targets": summary,
@@ -330,6 +403,44 @@ def main(argv: list[str] | None = None) -> int:
     )
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(result, indent=1, default=float))
+    print(f"\nwrote {out}", file=sys.stderr)
+    return 0
+
+
+def tables_of(rows: list[dict], name: str) -> dict[str, dict]:
+    """The results file's tables: every row (``name``), the summary over seeds, and (with maglev_auto rows of
+    both sources) the ``c`` ratio."""
+    tables = {name: _results.table_of(table(rows)), "summary": _results.table_of(summary_table(rows))}
+    ratio = c_ratio_table(rows)
+    if ratio is not None:
+        tables["c_ratio"] = _results.table_of(ratio)
+    return tables
+
+
+def merge(paths: list[Path], out: Path | None) -> int:
+    """``--from-json``: one results file from the rows of several runs of this script (each piece's command,
+    machine and wall time kept under ``pieces``)."""
+    pieces = [json.loads(p.read_text()) for p in paths]
+    rows = [r for piece in pieces for r in piece["rows"]]
+    result = {
+        "benchmark": "data design (issue 12)",
+        "command": "; ".join(piece["command"] for piece in pieces),
+        "date": max(piece["date"] for piece in pieces),
+        "provenance": "rerun",
+        "machine": pieces[0]["machine"],
+        "torch": pieces[0]["torch"],
+        "wall_s": sum(piece["wall_s"] for piece in pieces),
+        "tables": tables_of(rows, "full"),
+        "rows": rows,
+        "design_vs_fit": [piece.get("design_vs_fit") for piece in pieces],
+        "targets": [t for piece in pieces for t in piece.get("targets", [])],
+        "pieces": [{k: piece[k] for k in ("command", "date", "machine", "wall_s")} for piece in pieces],
+    }
+    if out is None:
+        raise SystemExit("--from-json needs --out")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(result, indent=1, default=float))
+    print(summary_table(rows))
     print(f"\nwrote {out}", file=sys.stderr)
     return 0
 

@@ -1,31 +1,13 @@
-"""The old path of :mod:`isps_torch.certify.tube` (the certified set by tubes),
-kept so that existing imports work.
+"""The old path of :mod:`isps_torch.certify.tube` (the certified set by tubes), kept so that existing imports work.
 
-Every name of :mod:`isps_torch.certify.tube` is reachable here, its private helpers
-included; new code imports from :mod:`isps_torch.certify.tube` (or from :mod:`isps_torch`).
+Every name of :mod:`isps_torch.certify.tube` is reachable here, its private helpers included (module
+``__getattr__``); new code imports from :mod:`isps_torch.certify.tube` (or from :mod:`isps_torch`).
 """
 
 from importlib import import_module as _import_module
 
-from .certify.tube import (
-    REASONS,
-    CertifiedSet,
-    CertifiedSetError,
-    StateCertificate,
-    TubeSettings,
-    certified_set,
-    certify_states,
-)
-
-__all__ = [
-    "REASONS",
-    "CertifiedSet",
-    "CertifiedSetError",
-    "StateCertificate",
-    "TubeSettings",
-    "certified_set",
-    "certify_states",
-]
+from .certify.tube import *  # noqa: F403 - the same names, one list (its __all__)
+from .certify.tube import __all__  # noqa: F401
 
 
 def __getattr__(name: str):

@@ -129,3 +129,100 @@ def test_markdown_tables_reads_indented_tables_and_escaped_pipes():
     (t,) = R.markdown_tables(text)
     assert t["columns"] == ["a", "b \\| c"] and t["rows"] == [["1", "2"]] and t["line"] == 3
     assert R.markdown_tables(R.table_markdown(t))[0]["rows"] == t["rows"]
+
+
+# ------------------------------------------------------------------------------------ numbers in sentences
+#: A measurement in a sentence: a number with a unit of time, memory, ratio or share.
+MEASURED = re.compile(
+    r"(?<![\w.^/-])\d[\d,]*(?:\.\d+)?(?:[–-]\d[\d,]*(?:\.\d+)?)?"
+    r"\s?(?:ms|s|min|minutes|seconds|hours|GiB|MiB|×|x|%)(?![\w(])"
+)
+
+#: Numbers with a unit that are settings or definitions, not measurements: (page, the text, why).
+NOT_MEASURED = {
+    ("docs/benchmarks.md", "95 %", "the bootstrap interval's level"),
+    ("docs/case-studies.md", "5 %", "the package's Lipschitz margin (a setting)"),
+    ("docs/how-to.md", "3,200 ×", "a matrix's size"),
+    ("docs/reference/run-folder.md", "1 %", "the round-off threshold the folder check uses (a setting)"),
+    ("docs/theory.md", "98 %", "the certificate's target probability (a setting)"),
+}
+
+
+def _prose(text: str) -> list[tuple[int, str]]:
+    """The sentence lines of a page (code blocks, indented command lines, tables and markers left out), with
+    inline code and math blanked."""
+    out, fence = [], False
+    for i, line in enumerate(text.splitlines(), 1):
+        s = line.strip()
+        if s.startswith("```"):
+            fence = not fence
+            continue
+        if (
+            fence
+            or s.startswith("|")
+            or s.startswith("<!--")
+            or line.startswith("    ")
+            and s[:1] not in "-*"
+        ):
+            continue
+        out.append((i, re.sub(r"`[^`]*`|\$[^$]*\$", lambda m: " " * len(m.group(0)), line)))
+    return out
+
+
+def _unchecked_measurements(page: Path) -> list[str]:
+    rel = str(page.relative_to(ROOT))
+    raw = page.read_text().splitlines()
+    exempt = {text for p, text, _ in NOT_MEASURED if p == rel}
+    out = []
+    for i, line in _prose(page.read_text()):
+        for m in MEASURED.finditer(line):
+            if m.group(0) in exempt or "<!-- from" in raw[i - 1][m.end() : m.end() + 14]:
+                continue
+            out.append(f"{rel}:{i}: {m.group(0)!r}")
+    return out
+
+
+@pytest.mark.parametrize("page", PAGES, ids=lambda p: str(p.relative_to(ROOT)))
+def test_every_number_in_a_sentence_matches_the_data_it_names(page):
+    errors = R.check_values(page.read_text(), str(page.relative_to(ROOT)))
+    assert not errors, "\n".join(errors)
+
+
+@pytest.mark.parametrize("page", PAGES, ids=lambda p: str(p.relative_to(ROOT)))
+def test_no_measurement_in_a_sentence_is_typed_without_its_data(page):
+    unchecked = _unchecked_measurements(page)
+    assert not unchecked, (
+        "measured numbers typed in sentences: follow each by <!-- from NAME POINTER --> (benchmarks/_results.py: "
+        "checked against benchmarks/results/NAME.json), or drop it, or list a setting in NOT_MEASURED:\n"
+        + "\n".join(unchecked)
+    )
+
+
+def test_check_values_catches_a_number_that_is_not_the_datas(tmp_path):
+    R.write(
+        "toy",
+        R.record("toy", "python toy.py", {"t": {"columns": ["run", "s"], "rows": [["a", "12.34 s"]]}}),
+        tmp_path,
+    )
+    ok = (
+        "took 12.3 s<!-- from toy /tables/t/rows/=a/1 --> and 1234 %<!-- from toy /tables/t/rows/0/1 *100 -->"
+    )
+    assert R.check_values(ok, "p", tmp_path) == []
+    for bad, why in [
+        ("took 12.5 s<!-- from toy /tables/t/rows/=a/1 -->", "the page says 12.5"),
+        ("took 12.3 s<!-- from toy /tables/t/rows/=b/1 -->", "no element"),
+        ("took 12.3 s<!-- from toy /tables/u/rows/0/1 -->", "no key 'u'"),
+        ("took<!-- from toy /tables/t/rows/0/1 -->", "no number right before"),
+        ("12 s<!-- from nothere /x -->", "nothere.json"),
+    ]:
+        (err,) = R.check_values(bad, "p", tmp_path)
+        assert why in err and err.startswith("p:1:"), err
+
+
+def test_the_measurement_finder_flags_a_typed_timing():
+    page = ROOT / "docs" / "_planted.md"
+    try:
+        page.write_text("It took 329 s here, ok 12 s<!-- from x /y -->, and `300 s` in code.\n")
+        assert _unchecked_measurements(page) == ["docs/_planted.md:1: '329 s'"]
+    finally:
+        page.unlink()

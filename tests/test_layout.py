@@ -191,6 +191,11 @@ def _subpackage(module: str) -> str:
     return parts[1] if len(parts) > 1 else ""
 
 
+def _dunder(name: str) -> bool:
+    """``__all__``, ``__init__``, ...: special, not private."""
+    return name.startswith("__") and name.endswith("__")
+
+
 def private_imports(package: Path = PACKAGE) -> list[str]:
     """Every import of a private module (a ``_`` part: ``isps_torch._x``, ``isps_torch.gp._checks``) or of a private
     name (``from isps_torch.gp.linalg import _x``) of another subpackage than the importing module's."""
@@ -200,8 +205,8 @@ def private_imports(package: Path = PACKAGE) -> list[str]:
         for line, module, imported in _imports(name, path, is_pkg, modules):
             if module.split(".")[0] != PACKAGE.name or _subpackage(module) == _subpackage(name):
                 continue
-            private = [p for p in module.split(".")[1:] if p.startswith("_")]
-            if imported is not None and imported.startswith("_"):
+            private = [p for p in module.split(".")[1:] if p.startswith("_") and not _dunder(p)]
+            if imported is not None and imported.startswith("_") and not _dunder(imported):
                 private.append(imported)
             if private:
                 what = f"{module}" + (f" import {imported}" if imported else "")
@@ -251,3 +256,28 @@ def test_no_package_re_exports_a_private_name():
             if module.split(".")[0] == PACKAGE.name and imported is not None and imported.startswith("_"):
                 wrong.append(f"{path.relative_to(PACKAGE.parent)}:{line} imports {module}.{imported}")
     assert not wrong, "private names imported into a package __init__:\n" + "\n".join(wrong)
+
+
+#: The modules kept at an old path so that existing imports work (each re-exports its new module's ``__all__``).
+OLD_PATHS = {
+    "isps_torch.certificate": "isps_torch.certify.certificate",
+    "isps_torch.region": "isps_torch.certify.region",
+    "isps_torch.tube": "isps_torch.certify.tube",
+    "isps_torch.design": "isps_torch.data.design",
+    "isps_torch.experiment.reuse": "isps_torch.experiment.load",
+}
+
+
+def test_no_module_of_the_package_imports_an_old_path(graph):
+    users = {m: sorted(set(deps) & set(OLD_PATHS)) for m, deps in graph.items() if m not in OLD_PATHS}
+    assert not {m: d for m, d in users.items() if d}, "import the new module (OLD_PATHS maps them)"
+
+
+@pytest.mark.parametrize("old", sorted(OLD_PATHS))
+def test_an_old_path_exports_exactly_its_new_modules_names(old):
+    import importlib  # noqa: PLC0415
+
+    new = importlib.import_module(OLD_PATHS[old])
+    mod = importlib.import_module(old)
+    assert list(mod.__all__) == list(new.__all__)
+    assert all(getattr(mod, n) is getattr(new, n) for n in new.__all__)

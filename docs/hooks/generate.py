@@ -20,6 +20,9 @@
   ``benchmarks/_results.py``. Every results table on the site is such a marker (``tests/test_docs_tables.py``);
   the marker keeps its indentation (a table in a list item). ``... NAME TABLE bare`` renders the table alone,
   under one ``<!-- generated:results-source NAME -->`` (the provenance) for several tables of one file.
+* ``NUMBER<!-- from NAME POINTER -->`` → nothing changes on the page, but the build fails unless ``NUMBER`` is the
+  value at ``POINTER`` of ``benchmarks/results/NAME.json`` as rounded on the page (``benchmarks/_results.py``,
+  ``check_values``): the numbers in sentences are checked against the data like the tables.
 * Math renders offline: :func:`mathjax_files` serves MathJax from the ``docs`` extra (no CDN).
 * Figures: every ``docs/scripts/fig_*.py`` defines ``make(out_dir) -> list[Path]``; the hook runs each into a
   temporary folder and serves the files as ``figures/<name>``. No figure lies in the repository.
@@ -719,7 +722,15 @@ def on_files(files, config, **kwargs):
     return files
 
 
+def check_values(markdown: str, where: str) -> None:
+    """Fail the build on a number in prose that its ``<!-- from NAME POINTER -->`` marker's data contradict."""
+    errors = _results_module().check_values(markdown, where)
+    if errors:
+        raise ValueError("numbers that do not match their data:\n  " + "\n  ".join(errors))
+
+
 def on_page_markdown(markdown, page, config, files, **kwargs):
+    check_values(markdown, page.file.src_uri)
     return expand_markers(markdown)
 
 

@@ -41,6 +41,8 @@ from torch import Tensor
 
 from ..control.gains import LipschitzLike, lipschitz_table
 
+__all__ = ["Certificate", "compute_certificate", "decay_rates", "practical_constant"]
+
 ArrayLike = Tensor | float | Sequence[float]
 
 

@@ -53,6 +53,20 @@ from ..gp.model import GPHyperparameters
 from ..gp.posterior import ExactPosterior
 from ..utils.progress import progress_bar as tqdm
 
+__all__ = [
+    "MAX_CORNERS",
+    "MAX_EDGE_CANDIDATES",
+    "Design",
+    "DesignError",
+    "DesignSettings",
+    "design_candidates",
+    "greedy_variance_design",
+    "grid_counts",
+    "grid_design",
+    "posterior_from_design",
+    "sobol_design",
+]
+
 #: Corners are added to the candidates when ``2^D`` is at most this (as in ``max_posterior_std``).
 MAX_CORNERS = 4096
 #: Edge points are added when ``D 2^(D-1) * edge_points`` is at most this.

@@ -12,9 +12,9 @@ from __future__ import annotations
 
 from typing import Any
 
-from ...certificate import Certificate, compute_certificate
+from ...certify.certificate import Certificate, compute_certificate
+from ...certify.region import CertifiedRegion, certified_region
 from ...control.gains import GainCheck
-from ...region import CertifiedRegion, certified_region
 from .common import StageContext
 from .inputs import region_inputs
 from .results import BoundsResult, CertifyResult, ControlResult

@@ -10,7 +10,7 @@ from __future__ import annotations
 from typing import Any
 
 from ...data import DESIGNED_SOURCES, DriftDataset, collect_data
-from ...design import DesignSettings
+from ...data.design import DesignSettings
 from .common import StageContext, stream_generator
 from .models import fixed_hyperparameters
 from .results import DataResult

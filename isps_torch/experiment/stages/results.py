@@ -13,7 +13,7 @@ from typing import Any
 
 from torch import Tensor
 
-from ...certificate import Certificate
+from ...certify.certificate import Certificate
 from ...control import BacksteppingController
 from ...control.gains import GainCheck
 from ...control.lipschitz import PsiLipschitz

@@ -17,8 +17,9 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from ...certificate import Certificate
-from ...region import RegionError
+from ...certify.certificate import Certificate
+from ...certify.region import RegionError
+from ...certify.tube import CertifiedSetError
 from ...sim import TrajectoryStatus, simulate_pairs
 from ...sim.pairs import (
     CERTIFIED_FAMILIES,
@@ -29,7 +30,6 @@ from ...sim.pairs import (
     sample_pairs,
 )
 from ...sim.rk4 import save_indices
-from ...tube import CertifiedSetError
 from ..config import SimConfig
 from .common import F64, StageContext, stream_generator
 from .inputs import region_inputs, v_hat_function

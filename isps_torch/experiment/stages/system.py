@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import torch
 
+from ...certify.region import SetPoint, set_point
 from ...control.backstepping import BacksteppingController
 from ...data import DataError, load_measurements
-from ...region import SetPoint, set_point
 from ...sim.rk4 import num_steps
 from ...systems import (
     StrictFeedbackSystem,

@@ -18,8 +18,8 @@ from typing import Any
 import numpy as np
 import torch
 
+from ...certify.tube import CertifiedSet, StateCertificate, TubeSettings
 from ...sim import TrajectoryStatus, simulate_pairs
-from ...tube import CertifiedSet, StateCertificate, TubeSettings
 from .common import F64, StageContext, stream_generator
 from .inputs import region_inputs, v_hat_function
 from .results import BoundsResult, CertifiedSetResult, ControlResult
@@ -277,7 +277,7 @@ def certified_set_from_record(ctx: StageContext, control: ControlResult, rec: di
     ctrl = control.controller
     cset = CertifiedSet.from_dict(rec["set"], ctrl)
     input_set = None if rec.get("input_set") is None else CertifiedSet.from_dict(rec["input_set"], ctrl)
-    from ...tube import REASONS
+    from ...certify.tube import REASONS
 
     codes = torch.tensor([REASONS.index(str(v)) for v in arrays["reason"]], dtype=torch.int64)
     cert = StateCertificate(
