@@ -9,7 +9,7 @@ quantities are computed for each:
 * ``max_err``: ``max ||f_i - mu_i||`` over ``--error-samples`` uniform states of ``X`` (the model error);
 * ``rho_bar``: ``||rho_bar_i||`` (:func:`~isps_torch.bounds.max_posterior_std`);
 * ``eta`` and ``bound``: the Monte Carlo inverse at target probability 0.98 (confidence ``1 - 1e-10``):
-  ``b_i = eta ||rho_bar_i||`` (:func:`~isps_torch.bounds.monte_carlo_inverse`);
+  ``e_bar_i = eta ||rho_bar_i||`` (:func:`~isps_torch.bounds.monte_carlo_inverse`);
 * ``c``: the corrected certificate constant ``sqrt(c~/k)`` with automatic gains (margin 0.5) for that ``b_i``;
 * the fit's wall time and joint log marginal likelihood.
 

@@ -41,32 +41,30 @@ DOCS = ROOT / "docs"
 #: The site's pages (not ``docs/generated/``: the gallery's pages, written by the build; tests/test_gallery.py)
 PAGES = sorted(p for p in DOCS.rglob("*.md") if "generated" not in p.relative_to(DOCS).parts)
 
-#: Appended to every ``isps-torch run``/``sweep`` command and to ``load_config``: a few seconds per run. Figures
+
+def _load(name: str, path: Path):
+    import importlib.util  # noqa: PLC0415
+
+    spec = importlib.util.spec_from_file_location(name, path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+#: The gallery's small settings' keys the page tests set themselves (fewer pairs; the horizon per config).
+_OWN = {"sim.pairs", "sim.t_final", "sim.save_every"}
+#: Appended to every ``isps-torch run``/``sweep`` command and to ``load_config``: a few seconds per run, the
+#: gallery's small settings (``examples/gallery/_small.py``) with :data:`_OWN` changed. Figures
 #: and TensorBoard are off here (``tests/test_experiment_e2e.py`` checks them); the docs tests check that the
 #: commands, keys and APIs on the pages work and say what the pages claim.
 SMALL = [
-    "data.samples=30",
-    "gp.restarts=1",
-    "gp.max_iter=50",
-    "bounds.samples=2000",  # >= 1175: the Monte Carlo inverse at 0.98 and confidence 1 - 1e-10 needs them
-    "bounds.rho_bar.starts=32",
-    "bounds.rho_bar.ascent_steps=2",
-    "controller.lipschitz.samples=32",
-    "controller.lipschitz.ascent_steps=1",
+    *(
+        o
+        for o in _load("_gallery_small", ROOT / "examples" / "gallery" / "_small.py").SMALL
+        if o.split("=")[0] not in _OWN
+    ),
     "sim.pairs=3",
     "sim.save_every=5",
-    # at these sizes no certified region exists, so no region pairs can be drawn (region families are in
-    # maglev_auto's config): sample the three basic families; the region itself is still computed and printed
-    "sim.families=[uniform,near,input]",
-    "region.face_points=64",
-    "region.descent_steps=2",
-    "region.grid_evaluations=4096",
-    "region.lipschitz_samples=256",
-    "region.volume_samples=1000",
-    "certify.states=200",
-    "certify.reference_states=10",
-    "output.figures=false",
-    "output.tensorboard=false",
 ]
 #: Per config: a short horizon the config's ``dt`` divides, and what else must shrink.
 HORIZON = {

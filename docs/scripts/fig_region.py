@@ -2,7 +2,7 @@
 
 A chain with ``h = 2``, ``n = 1`` on ``X = [-2, 2]^2``: ``xi1' = xi2`` (``f_1 = 0``, known), ``xi2' = f_2 + u``
 with ``f_2 = -sin(xi1) - 0.5 xi2``, controlled with a deliberately imperfect model
-``mu_2 = -0.8 sin(xi1) - 0.5 xi2``, so that ``|f_2 - mu_2| = 0.2 |sin xi1| <= b_2 = 0.2`` holds exactly (a
+``mu_2 = -0.8 sin(xi1) - 0.5 xi2``, so that ``|f_2 - mu_2| = 0.2 |sin xi1| <= e_bar_2 = 0.2`` (the error bound) holds exactly (a
 closed-form error bound, probability 1). ``psi_1 = -lambda_1 xi_1`` is linear, so ``phi`` is linear and the
 package's ``r_X`` can be checked against the closed form of docs/theory.md, The certified invariant region. The region is the package's
 ``certified_region``; the trajectories are the package's RK4 (``simulate_pairs``) from points on the region's

@@ -8,16 +8,17 @@ from __future__ import annotations
 
 from pathlib import Path
 
-#: The repository root (``configs/`` lives there), found from the working directory.
-ROOT = next(p for p in (Path.cwd(), *Path.cwd().parents) if (p / "configs" / "maglev_auto.yaml").is_file())
+#: The repository root (``configs/`` lives there): two folders up from this file.
+ROOT = Path(__file__).resolve().parents[2]
 
 #: ``--set`` overrides that shrink a run to seconds: few samples, few pairs, a short horizon. A real run drops
-#: them (the configs' values are the case studies').
+#: them (the configs' values are the case studies'). The docs' page tests (``tests/test_docs.py``) use the same
+#: list with fewer pairs and the horizon per config.
 SMALL = [
     "data.samples=30",
     "gp.restarts=1",
     "gp.max_iter=50",
-    "bounds.samples=2000",
+    "bounds.samples=2000",  # >= 1175: the Monte Carlo inverse at 0.98 and confidence 1 - 1e-10 needs them
     "bounds.rho_bar.starts=32",
     "bounds.rho_bar.ascent_steps=2",
     "controller.lipschitz.samples=32",
@@ -25,6 +26,8 @@ SMALL = [
     "sim.pairs=8",
     "sim.t_final=1.0",
     "sim.save_every=2",
+    # at these sizes no certified region exists, so no region pairs can be drawn (region families are in
+    # maglev_auto's config): sample the three basic families; the region itself is still computed and printed
     "sim.families=[uniform,near,input]",
     "region.face_points=64",
     "region.descent_steps=2",

@@ -132,7 +132,7 @@ def monte_carlo(ctx: StageContext, models: ModelsResult, rho_norm: dict[int, flo
         ]
         result = inv.result
         how = (
-            f"Monte Carlo inverse: smallest common eta with b_i = eta*||rho_bar_i|| whose "
+            f"Monte Carlo inverse: smallest common eta with e_bar_i = eta*||rho_bar_i|| whose "
             f"Clopper-Pearson lower limit reaches {bc.target_probability}"
         )
     else:
@@ -154,7 +154,7 @@ def monte_carlo(ctx: StageContext, models: ModelsResult, rho_norm: dict[int, flo
     }
     prob_lower = float(result.lower)
     prob_source = (
-        f"Monte Carlo (Remark 4.3): P(||f_i - mu_i|| <= b_i on X for all i) >= {prob_lower:.6g} "
+        f"Monte Carlo (Remark 4.3): P(||f_i - mu_i|| <= e_bar_i on X for all i) >= {prob_lower:.6g} "
         f"with confidence {bc.confidence} ({result.samples} samples; {how})"
     )
     return error_bounds, mc, prob_lower, prob_source
