@@ -170,9 +170,11 @@ def source(name: str, results: Path = RESULTS) -> str:
 # ------------------------------------------------------------------------------------------------ values in prose
 #: A number in a sentence, checked against the results file it was read from: the number, then (after at most
 #: a unit) ``<!-- from NAME POINTER [*K | /K] -->``. ``POINTER`` walks ``benchmarks/results/NAME.json`` like a
-#: JSON pointer (``/tables/limits/rows/2/3``): a list takes an index, ``key=value`` (the dict whose ``key`` is
-#: ``value``) or ``=value`` (the row whose first cell is ``value``); quote it (shell rules) when it has spaces.
-#: ``*K`` / ``/K`` scales the data's number before the comparison (``*100`` for a percentage, ``/60`` for minutes).
+#: JSON pointer (``/tables/limits/rows/2/3``; ``~1`` is a ``/`` in a name). A list takes an index,
+#: ``key=value`` (the dict whose ``key`` is ``value``; ``k1=v1&k2=v2``: all of them) or ``=value`` (the row
+#: whose first cell is ``value``, or else the one row whose first cell starts with it). Quote the pointer (shell
+#: rules) when it has spaces. ``*K`` / ``/K`` scales the data's number before the comparison (``*100`` for a
+#: percentage, ``/60`` for minutes).
 VALUE = re.compile(r"<!--\s*from\s+(.*?)\s*-->", re.S)
 _NUMBER = re.compile(r"(?<![\w.])[-−]?(?:\d{1,3}(?:,\d{3})+|\d+)(?:\.\d+)?(?:[eE][-+−]?\d+)?")
 #: How far before its marker the checked number may stand (a unit such as `` s``, `` ms``, ``×`` between).
@@ -205,7 +207,7 @@ def _tolerance(typed: str) -> float:
 def lookup(name: str, pointer: str, results: Path = RESULTS) -> object:
     """The value at ``pointer`` in ``benchmarks/results/NAME.json`` (see :data:`VALUE`)."""
     node: object = load(name, results)
-    for token in [t for t in pointer.split("/") if t]:
+    for token in [t.replace("~1", "/").replace("~0", "~") for t in pointer.split("/") if t]:
         if isinstance(node, dict):
             if token not in node:
                 raise KeyError(f"{name}.json{pointer}: no key {token!r} (keys: {sorted(node)})")
@@ -215,14 +217,14 @@ def lookup(name: str, pointer: str, results: Path = RESULTS) -> object:
                 node = node[int(token)]
                 continue
             key, _, want = token.partition("=")
-            hits = [
-                e
-                for e in node
-                if (isinstance(e, dict) and key and str(e.get(key)) == want)
-                or (isinstance(e, list) and not key and e and str(e[0]).strip("`") == want)
-            ]
-            if not hits:
-                raise KeyError(f"{name}.json{pointer}: no element {token!r}")
+            if key:  # dicts: every ``key=value`` of ``k1=v1&k2=v2`` holds
+                conds = [c.partition("=")[::2] for c in token.split("&")]
+                hits = [e for e in node if isinstance(e, dict) and all(str(e.get(k)) == v for k, v in conds)]
+            else:  # rows: the first cell is ``want``, or else starts with it
+                firsts = [(e, str(e[0]).strip("`")) for e in node if isinstance(e, list) and e]
+                hits = [e for e, f in firsts if f == want] or [e for e, f in firsts if f.startswith(want)]
+            if len(hits) != 1:
+                raise KeyError(f"{name}.json{pointer}: {len(hits)} elements match {token!r} (one must)")
             node = hits[0]
         else:
             raise KeyError(f"{name}.json{pointer}: {token!r} below a value")

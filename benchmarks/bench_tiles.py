@@ -27,6 +27,16 @@ from isps_torch.experiment.stages.system import build_system
 from isps_torch.gp import GPHyperparameters, fit_gp
 
 
+def table_lines(batch: int, med: dict[str, float], ratio: float, repeats: int) -> list[str]:
+    """The printed table (and the results file's): the medians of ``repeats`` paired timings."""
+    return [
+        "| workload | tiled (batch-invariant) | plain bmm | ratio tiled / plain | paired timings |",
+        "|---|---|---|---|---|",
+        f"| manipulator closed-loop RHS, B = {batch:,} | {med['tiled'] * 1e3:.1f} ms | "
+        f"{med['plain'] * 1e3:.1f} ms | {ratio:.2f}x | {repeats} |",
+    ]
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--batch", type=int, default=20_000)
@@ -69,12 +79,8 @@ def main() -> None:
         kernel_mean._tiled_bmm = tiled
     med = {k: statistics.median(v) for k, v in times.items()}
     ratio = med["tiled"] / med["plain"]
-    print("| workload | tiled (batch-invariant) | plain bmm | ratio |")
-    print("|---|---|---|---|")
-    print(
-        f"| manipulator closed-loop RHS, B = {args.batch:,} | {med['tiled'] * 1e3:.1f} ms | "
-        f"{med['plain'] * 1e3:.1f} ms | {ratio:.2f}x |"
-    )
+    text = "\n".join(table_lines(args.batch, med, ratio, args.repeats))
+    print(text)
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     import _results  # noqa: PLC0415  (benchmarks/_results.py, beside this script)
@@ -86,6 +92,8 @@ def main() -> None:
         "machine": _results.machine(),
         "torch": torch.__version__,
         "provenance": "rerun",
+        # the docs' table (docs/benchmarks.md: <!-- generated:results-table tiles tiles -->)
+        "tables": {"tiles": _results.table_of(text)},
     }
     out.write_text(
         json.dumps(

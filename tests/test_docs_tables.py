@@ -210,13 +210,28 @@ def test_check_values_catches_a_number_that_is_not_the_datas(tmp_path):
     assert R.check_values(ok, "p", tmp_path) == []
     for bad, why in [
         ("took 12.5 s<!-- from toy /tables/t/rows/=a/1 -->", "the page says 12.5"),
-        ("took 12.3 s<!-- from toy /tables/t/rows/=b/1 -->", "no element"),
+        ("took 12.3 s<!-- from toy /tables/t/rows/=b/1 -->", "0 elements match '=b'"),
         ("took 12.3 s<!-- from toy /tables/u/rows/0/1 -->", "no key 'u'"),
         ("took<!-- from toy /tables/t/rows/0/1 -->", "no number right before"),
         ("12 s<!-- from nothere /x -->", "nothere.json"),
     ]:
         (err,) = R.check_values(bad, "p", tmp_path)
         assert why in err and err.startswith("p:1:"), err
+
+
+def test_pointer_selects_a_row_by_several_keys_and_refuses_an_ambiguous_one(tmp_path):
+    rows = [{"case": "m", "seed": 0, "c": 0.5}, {"case": "m", "seed": 1, "c": 0.25}]
+    R.write("toy", {**R.record("toy", "python toy.py", {}), "rows": rows}, tmp_path)
+    assert R.lookup("toy", "/rows/case=m&seed=1/c", tmp_path) == 0.25
+    assert R.check_values("c = 0.25<!-- from toy /rows/case=m&seed=1/c -->", "p", tmp_path) == []
+    (err,) = R.check_values("c = 0.25<!-- from toy /rows/case=m/c -->", "p", tmp_path)
+    assert "2 elements match" in err
+    R.write(
+        "toy",
+        {**R.record("toy", "c", {"a/b": {"columns": ["q"], "rows": [["r_inf = W / k", "7"]]}})},
+        tmp_path,
+    )
+    assert R.lookup("toy", "/tables/a~1b/rows/=r_inf/1", tmp_path) == "7"
 
 
 def test_the_measurement_finder_flags_a_typed_timing():
