@@ -169,16 +169,21 @@ def source(name: str, results: Path = RESULTS) -> str:
 
 # ------------------------------------------------------------------------------------------------ values in prose
 #: A number in a sentence, checked against the results file it was read from: the number, then (after at most
-#: a unit) ``<!-- from NAME POINTER [*K | /K] -->``. ``POINTER`` walks ``benchmarks/results/NAME.json`` like a
-#: JSON pointer (``/tables/limits/rows/2/3``; ``~1`` is a ``/`` in a name). A list takes an index,
+#: a unit) ``<!-- from NAME POINTER [#K] [*F | /F] -->``. ``POINTER`` walks ``benchmarks/results/NAME.json`` like
+#: a JSON pointer (``/tables/limits/rows/2/3``; ``~1`` is a ``/`` in a name). A list takes an index,
 #: ``key=value`` (the dict whose ``key`` is ``value``; ``k1=v1&k2=v2``: all of them) or ``=value`` (the row
 #: whose first cell is ``value``, or else the one row whose first cell starts with it). Quote the pointer (shell
-#: rules) when it has spaces. ``*K`` / ``/K`` scales the data's number before the comparison (``*100`` for a
-#: percentage, ``/60`` for minutes).
+#: rules) when it has spaces. The value it reaches must hold one number, or ``#K`` picks the K-th (from 0) of
+#: the numbers written in it (a cell such as ``"ours 1.7e-08, GPyTorch 2.3e-08"``). ``*F`` / ``/F`` scales it
+#: before the comparison (``*100`` for a percentage, ``/60`` for minutes).
 VALUE = re.compile(r"<!--\s*from\s+(.*?)\s*-->", re.S)
-_NUMBER = re.compile(r"(?<![\w.])[-−]?(?:\d{1,3}(?:,\d{3})+|\d+)(?:\.\d+)?(?:[eE][-+−]?\d+)?")
+_NUMBER = re.compile(r"(?<![\w.])[-−]?(?:\d{1,3}(?:,\d{3})+(?![\d])|\d+)(?:\.\d+)?(?:[eE][-+−]?\d+)?")
 #: How far before its marker the checked number may stand (a unit such as `` s``, `` ms``, ``×`` between).
 _REACH = 12
+
+
+class ValueCheckError(ValueError):
+    """A ``<!-- from ... -->`` marker that cannot be read, or whose data do not hold one number."""
 
 
 def numbers(cell: object) -> list[float]:
@@ -189,6 +194,8 @@ def numbers(cell: object) -> list[float]:
         return [float(cell)]
     if isinstance(cell, list | tuple):
         return [x for c in cell for x in numbers(c)]
+    if isinstance(cell, dict):
+        raise ValueCheckError("the pointer reaches an object, not a value: point at one of its keys")
     return [_as_float(m.group(0)) for m in _NUMBER.finditer(str(cell))]
 
 
@@ -206,64 +213,115 @@ def _tolerance(typed: str) -> float:
 
 def lookup(name: str, pointer: str, results: Path = RESULTS) -> object:
     """The value at ``pointer`` in ``benchmarks/results/NAME.json`` (see :data:`VALUE`)."""
+    path = results / f"{name}.json"
+    if not path.is_file():
+        raise ValueCheckError(f"no results file {path.name}")
     node: object = load(name, results)
-    for token in [t.replace("~1", "/").replace("~0", "~") for t in pointer.split("/") if t]:
+    tokens = pointer.split("/")
+    if tokens[0] != "" or any(t == "" for t in tokens[1:]):
+        raise ValueCheckError(f"pointer {pointer!r}: must start with '/' and have no empty step")
+    for token in [t.replace("~1", "/").replace("~0", "~") for t in tokens[1:]]:
+        where = f"{name}.json{pointer}: step {token!r}"
         if isinstance(node, dict):
             if token not in node:
-                raise KeyError(f"{name}.json{pointer}: no key {token!r} (keys: {sorted(node)})")
+                raise ValueCheckError(f"{where}: no such key (keys: {sorted(node)})")
             node = node[token]
         elif isinstance(node, list):
             if re.fullmatch(r"-?\d+", token):
+                if not -len(node) <= int(token) < len(node):
+                    raise ValueCheckError(f"{where}: index out of range (length {len(node)})")
                 node = node[int(token)]
                 continue
             key, _, want = token.partition("=")
-            if key:  # dicts: every ``key=value`` of ``k1=v1&k2=v2`` holds
+            if not _ or (not key and not want):
+                raise ValueCheckError(f"{where}: a list step is an index, key=value or =value")
+            if key:  # dicts: every ``key=value`` of ``k1=v1&k2=v2`` holds (a missing key never matches)
                 conds = [c.partition("=")[::2] for c in token.split("&")]
-                hits = [e for e in node if isinstance(e, dict) and all(str(e.get(k)) == v for k, v in conds)]
+                hits = [
+                    e
+                    for e in node
+                    if isinstance(e, dict) and all(k in e and _same(e[k], v) for k, v in conds)
+                ]
             else:  # rows: the first cell is ``want``, or else starts with it
                 firsts = [(e, str(e[0]).strip("`")) for e in node if isinstance(e, list) and e]
                 hits = [e for e, f in firsts if f == want] or [e for e, f in firsts if f.startswith(want)]
             if len(hits) != 1:
-                raise KeyError(f"{name}.json{pointer}: {len(hits)} elements match {token!r} (one must)")
+                raise ValueCheckError(f"{where}: {len(hits)} elements match (one must)")
             node = hits[0]
         else:
-            raise KeyError(f"{name}.json{pointer}: {token!r} below a value")
+            raise ValueCheckError(f"{where}: below a value")
     return node
 
 
-def check_values(text: str, where: str = "", results: Path = RESULTS) -> list[str]:
-    """What is wrong with the checked numbers of a page: one message per number that does not match the
-    results file its marker names (empty: all match). Used by the docs build and by the tests."""
+def _same(value: object, text: str) -> bool:
+    """Whether a JSON value is the one written ``text`` in a pointer (``true``, ``null``, ``0``, ``a``)."""
+    return json.dumps(value) == text or str(value) == text
+
+
+def _parse_marker(body: str) -> tuple[str, str, int | None, float]:
     import shlex  # noqa: PLC0415
 
-    errors = []
+    try:
+        parts = shlex.split(body)
+    except ValueError as exc:
+        raise ValueCheckError(f"cannot be read ({exc})") from None
+    if len(parts) < 2:
+        raise ValueCheckError("needs NAME POINTER")
+    name, pointer, *opts = parts
+    pick, scale = None, 1.0
+    for opt in opts:
+        if re.fullmatch(r"#\d+", opt):
+            pick = int(opt[1:])
+        elif re.fullmatch(r"[*/](\d+(\.\d*)?|\.\d+)(e[-+]?\d+)?", opt) and float(opt[1:]) != 0:
+            scale = scale * float(opt[1:]) if opt[0] == "*" else scale / float(opt[1:])
+        else:
+            raise ValueCheckError(f"unknown option {opt!r} (#K, *F or /F with F > 0)")
+    return name, pointer, pick, scale
+
+
+def checked_numbers(text: str) -> list[tuple[re.Match, re.Match | None]]:
+    """Each marker of ``text`` with the number it checks (``None``: no number right before it)."""
+    out = []
     for m in VALUE.finditer(text):
+        window = text[max(0, m.start() - _REACH - 40) : m.start()]
+        found = list(_NUMBER.finditer(window))
+        number = found[-1] if found and len(window) - found[-1].end() <= _REACH else None
+        if number is not None:  # positions in ``text``
+            number = _NUMBER.match(text, m.start() - len(window) + number.start())
+        out.append((m, number))
+    return out
+
+
+def check_values(text: str, where: str = "", results: Path = RESULTS) -> list[str]:
+    """What is wrong with the checked numbers of a page: one message per marker whose number does not match
+    the results file it names, or that cannot be read (empty: all match). Used by the docs build and by the
+    tests."""
+    errors = []
+    for m, number in checked_numbers(text):
         line = text.count("\n", 0, m.start()) + 1
         head = f"{where}:{line}: <!-- from {m.group(1)} -->"
         try:
-            parts = shlex.split(m.group(1))
-            name, pointer, *opts = parts
+            name, pointer, pick, scale = _parse_marker(m.group(1))
             value = lookup(name, pointer, results)
-        except (ValueError, KeyError, IndexError, OSError) as exc:
+            data = numbers(value)
+            if pick is not None:
+                if pick >= len(data):
+                    raise ValueCheckError(f"#{pick}: the value {value!r} holds {len(data)} number(s)")
+                data = [data[pick]]
+            elif len(data) != 1:
+                raise ValueCheckError(f"the value {value!r} holds {len(data)} numbers: pick one with #K")
+        except ValueCheckError as exc:
             errors.append(f"{head}: {exc}")
             continue
-        before = text[: m.start()]
-        found = list(_NUMBER.finditer(before[-(_REACH + 40) :]))
-        if not found or len(before[-(_REACH + 40) :]) - found[-1].end() > _REACH:
+        if number is None:
             errors.append(f"{head}: no number right before the marker")
             continue
-        typed = found[-1].group(0)
-        scale = 1.0
-        for opt in opts:
-            if opt[:1] in "*/" and opt[1:]:
-                scale = scale * float(opt[1:]) if opt[0] == "*" else scale / float(opt[1:])
-            else:
-                errors.append(f"{head}: unknown option {opt!r} (only *K or /K)")
-        data = [v * scale for v in numbers(value)]
-        tol, want = _tolerance(typed), _as_float(typed)
-        if not any(abs(v - want) <= tol for v in data):
+        typed = number.group(0)
+        want, got = _as_float(typed), data[0] * scale
+        if abs(got - want) > _tolerance(typed):
             errors.append(
                 f"{head}: the page says {typed}, the data say {value!r}"
+                + (f" (#{pick})" if pick is not None else "")
                 + (f" (×{scale:g})" if scale != 1 else "")
             )
     return errors

@@ -14,7 +14,7 @@ bound errors, synthesize controller, certify; nothing simulated):
   set, then adds points in batches with a refit between batches), automatic gains, the Monte Carlo inverse.
 
 Per row: ``||rho_bar_i||`` (the package's global ``max_posterior_std`` over ``N_i``, *not* the maximum over the
-design's candidates), ``b_i`` from the Monte Carlo inverse, ``k``, ``c`` (corrected), the data stage's wall time
+design's candidates), ``e_bar_i`` from the Monte Carlo inverse, ``k``, ``c`` (corrected), the data stage's wall time
 (for ``greedy_variance`` with fitting this includes the pilot fit and refits) and the model stage's fit time.
 
 Targets (issue 12), checked and printed at the end:
@@ -247,9 +247,10 @@ def summary_table(rows: list[dict]) -> str:
             for i in rs[0]["rho_bar_norm"]
         )
         cs = [r["c_corrected"] for r in rs if r["c_corrected"] is not None]
+        none = len(rs) - len(cs)  # seeds without a certificate: c = ∞
         d = statistics.median(r["design_s"] for r in rs)
         lines.append(
-            f"| {case} | {source} | {n} | {setting or '—'} | {len(rs)} | {rho} | {_span(cs) if cs else '∞'} | "
+            f"| {case} | {source} | {n} | {setting or '—'} | {len(rs)} | {rho} | {(_span(cs) if cs else '∞') + (f' (∞ at {none} seed(s))' if cs and none else '')} | "
             f"{'< 0.03 s' if d < 0.03 else f'{d:.3g} s'} |"
         )
     return "\n".join(lines)
@@ -264,17 +265,21 @@ def c_ratio_table(rows: list[dict], case: str = "maglev_auto") -> str | None:
     for n, setting in keys:
         by = {
             src: {r["seed"]: r["c_corrected"] for r in rows if r["case"] == case and r["samples"] == n
-                  and _setting(r) == setting and r["source"] == src and r["c_corrected"] is not None}
+                  and _setting(r) == setting and r["source"] == src}
             for src in ("uniform", "greedy_variance")
         }  # fmt: skip
         seeds = sorted(set(by["uniform"]) & set(by["greedy_variance"]))
         if not seeds:
             continue
-        u, g = [by["uniform"][s] for s in seeds], [by["greedy_variance"][s] for s in seeds]
-        ratio = statistics.median(u) / statistics.median(g)
+        # a seed without a certificate has c = ∞ (None in the rows): kept, so the medians are not flattered
+        u = [math.inf if by["uniform"][s] is None else by["uniform"][s] for s in seeds]
+        g = [math.inf if by["greedy_variance"][s] is None else by["greedy_variance"][s] for s in seeds]
+        mu, mg = statistics.median(u), statistics.median(g)
+        ratio = mu / mg if math.isfinite(mu) and math.isfinite(mg) else math.nan
+        shown = f"{ratio:.2f}×" if math.isfinite(ratio) else "— (a median c is ∞)"
         lines.append(
             f"| {n} | {setting or '—'} | {', '.join(map(str, seeds))} | {', '.join(_fmt(v) for v in u)} | "
-            f"{', '.join(_fmt(v) for v in g)} | {ratio:.2f}× |"
+            f"{', '.join(_fmt(v) for v in g)} | {shown} |"
         )
     return "\n".join(lines) if len(lines) > 1 else None
 
@@ -408,39 +413,45 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def tables_of(rows: list[dict], name: str) -> dict[str, dict]:
-    """The results file's tables: every row (``name``), the summary over seeds, and (with maglev_auto rows of
-    both sources) the ``c`` ratio."""
-    tables = {name: _results.table_of(table(rows)), "summary": _results.table_of(summary_table(rows))}
-    ratio = c_ratio_table(rows)
-    if ratio is not None:
-        tables["c_ratio"] = _results.table_of(ratio)
+    """The results file's tables: every row (``name``); for a full run also the summary over seeds and (with
+    maglev_auto rows of both sources) the ``c`` ratio."""
+    tables = {name: _results.table_of(table(rows))}
+    if name == "full":
+        tables["summary"] = _results.table_of(summary_table(rows))
+        ratio = c_ratio_table(rows)
+        if ratio is not None:
+            tables["c_ratio"] = _results.table_of(ratio)
     return tables
 
 
 def merge(paths: list[Path], out: Path | None) -> int:
-    """``--from-json``: one results file from the rows of several runs of this script (each piece's command,
-    machine and wall time kept under ``pieces``)."""
+    """``--from-json``: one results file from the rows of several runs of this script, with the targets
+    recomputed on all rows (each piece's command, machine, load and wall time kept under ``pieces``)."""
+    if out is None:
+        raise SystemExit("--from-json needs --out")
     pieces = [json.loads(p.read_text()) for p in paths]
     rows = [r for piece in pieces for r in piece["rows"]]
+    timing: dict[str, Any] = {}
+    for piece in pieces:  # the design-vs-fit timings per case, the last piece's where several measured it
+        timing.update(piece.get("design_vs_fit") or {})
+    machines = {json.dumps(piece["machine"].get("platform")) for piece in pieces}
     result = {
         "benchmark": "data design (issue 12)",
         "command": "; ".join(piece["command"] for piece in pieces),
         "date": max(piece["date"] for piece in pieces),
         "provenance": "rerun",
-        "machine": pieces[0]["machine"],
+        "machine": pieces[0]["machine"] if len(machines) == 1 else {"pieces": [p["machine"] for p in pieces]},
         "torch": pieces[0]["torch"],
         "wall_s": sum(piece["wall_s"] for piece in pieces),
         "tables": tables_of(rows, "full"),
         "rows": rows,
-        "design_vs_fit": [piece.get("design_vs_fit") for piece in pieces],
-        "targets": [t for piece in pieces for t in piece.get("targets", [])],
-        "pieces": [{k: piece[k] for k in ("command", "date", "machine", "wall_s")} for piece in pieces],
+        "design_vs_fit": timing,
+        "targets": targets(rows, timing),
+        "pieces": [{k: piece.get(k) for k in ("command", "date", "machine", "wall_s")} for piece in pieces],
     }
-    if out is None:
-        raise SystemExit("--from-json needs --out")
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(result, indent=1, default=float))
+    _results.write(out.stem, result, out.parent)
     print(summary_table(rows))
+    print("\n".join(result["targets"]))
     print(f"\nwrote {out}", file=sys.stderr)
     return 0
 

@@ -10,7 +10,7 @@ quantities are computed for each:
 * ``rho_bar``: ``||rho_bar_i||`` (:func:`~isps_torch.bounds.max_posterior_std`);
 * ``eta`` and ``bound``: the Monte Carlo inverse at target probability 0.98 (confidence ``1 - 1e-10``):
   ``e_bar_i = eta ||rho_bar_i||`` (:func:`~isps_torch.bounds.monte_carlo_inverse`);
-* ``c``: the corrected certificate constant ``sqrt(c~/k)`` with automatic gains (margin 0.5) for that ``b_i``;
+* ``c``: the corrected certificate constant ``sqrt(c~/k)`` with automatic gains (margin 0.5) for that ``e_bar_i``;
 * the fit's wall time and joint log marginal likelihood.
 
 Systems: the two-link manipulator (``f_2 = M^{-1}(-H - c)``, ``n = 2``, ``D = 4``) and ``coupled2``, a

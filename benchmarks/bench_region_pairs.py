@@ -52,13 +52,15 @@ def run_case(case: str, args) -> Path:
         "sim.families=[region]",
         f"sim.workers={args.workers}",
         f"output.dir={args.out_dir}",
+        *args.extra,
     ]
     cfg = load_config(ROOT / "configs" / f"{case}.yaml", overrides)
     return Path(run_experiment(cfg, progress=not args.no_progress).run_dir)
 
 
 def command_of(cfg: dict) -> str:
-    """The CLI command of a run folder of this benchmark, read back from its ``config.yaml`` (``cfg``)."""
+    """The CLI command of a run folder of this benchmark, read back from its ``config.yaml`` (``cfg``; other
+    overrides than the benchmark's own are not recorded there: a run with ``--set`` says so in its command)."""
     return (
         f"isps-torch run configs/{cfg['name']}.yaml --set sim.pairs={cfg['sim']['pairs']} "
         f'--set "sim.families=[{",".join(cfg["sim"]["families"])}]" --workers {cfg["sim"]["workers"] or 1}'
@@ -75,9 +77,10 @@ def row_of(run_dir: Path) -> tuple[list[str], dict]:
 
     m = json.loads((run_dir / "metrics.json").read_text())
     cfg = yaml.safe_load((run_dir / "config.yaml").read_text())
-    r, detail, v = m["region"], m.get("region_detail") or {}, m["violations"]
+    r, detail = m["region"], m.get("region_detail") or {}
     if not r or not r.get("certified"):
         raise SystemExit(f"{run_dir}: no certified region ({(r or {}).get('why_none')})")
+    fam = m["violations"]["by_family"]["region"]  # the region pairs' own counts (not the config's pair)
     lo, hi = r["volume_fraction"]
     wall = m["timings_s"]["total"]
     row = [
@@ -90,7 +93,7 @@ def row_of(run_dir: Path) -> tuple[list[str], dict]:
         f"{r['pairs']:,}",
         f"{r['exits']}, {r['nonfinite']}",
         f"{r['absolute_violations']}, {r['corrected_violations']}",
-        f"{v['paper']} (of {v['pairs_counted']} finite pairs)",
+        f"{fam['paper']} (of {fam['finite']:,} finite region pairs)",
         f"{wall:,.0f} s ({cfg['sim']['workers'] or 1} worker(s))",
     ]
     return row, {"run": cfg["name"], "command": command_of(cfg), "wall_s": wall, "region": r}
@@ -100,6 +103,7 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--cases", nargs="+", default=["maglev_auto", "manipulator_region"])
     p.add_argument("--pairs", type=int, default=10_000)
+    p.add_argument("--set", dest="extra", action="append", default=[], help="extra config override KEY=VALUE")
     p.add_argument("--workers", type=int, default=1)
     p.add_argument("--out-dir", default=str(ROOT / "runs" / "region_pairs"))
     p.add_argument("--from-runs", nargs="+", default=None, help="tabulate finished run folders instead")
@@ -118,8 +122,7 @@ def main(argv: list[str] | None = None) -> int:
         wall_s=sum(r["wall_s"] for r in runs),
         runs=list(runs),
     )
-    args.json.parent.mkdir(parents=True, exist_ok=True)
-    args.json.write_text(json.dumps(record, indent=1, ensure_ascii=False) + "\n")
+    _results.write(args.json.stem, record, args.json.parent)
     print(_results.table_markdown(table))
     print(f"wrote {args.json} ({time.perf_counter() - t0:.0f} s)", file=sys.stderr)
     return 0

@@ -6,7 +6,7 @@ costs: one closed-loop right-hand side of the manipulator (the paper's kernels, 
 tiled against one plain ``bmm`` per output block (the earlier path), alternating, median of paired timings, in
 one process. Prints a table and writes JSON.
 
-    python benchmarks/bench_tiles.py [--out benchmarks/results/bench_tiles.json] [--batch 20000] [--repeats 6]
+    python benchmarks/bench_tiles.py [--out benchmarks/results/tiles.json] [--batch 20000] [--repeats 6]
 """
 
 from __future__ import annotations
@@ -41,7 +41,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--batch", type=int, default=20_000)
     ap.add_argument("--repeats", type=int, default=6)
-    ap.add_argument("--out", default="benchmarks/results/bench_tiles.json")
+    ap.add_argument("--out", default=str(Path(__file__).resolve().parent / "results" / "tiles.json"))
     args = ap.parse_args()
     torch.set_num_threads(1)
     cfg = ip.load_config(Path(__file__).resolve().parents[1] / "configs" / "manipulator_paper.yaml")

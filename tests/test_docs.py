@@ -42,14 +42,7 @@ DOCS = ROOT / "docs"
 PAGES = sorted(p for p in DOCS.rglob("*.md") if "generated" not in p.relative_to(DOCS).parts)
 
 
-def _load(name: str, path: Path):
-    import importlib.util  # noqa: PLC0415
-
-    spec = importlib.util.spec_from_file_location(name, path)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
-
+from test_docs_tables import _load  # noqa: E402  (one loader of a file by its path for the docs tests)
 
 #: The gallery's small settings' keys the page tests set themselves (fewer pairs; the horizon per config).
 _OWN = {"sim.pairs", "sim.t_final", "sim.save_every"}

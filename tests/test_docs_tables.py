@@ -132,53 +132,60 @@ def test_markdown_tables_reads_indented_tables_and_escaped_pipes():
 
 
 # ------------------------------------------------------------------------------------ numbers in sentences
-#: A measurement in a sentence: a number with a unit of time, memory, ratio or share.
+#: A measurement in a sentence: a number (or a range ``a–b``) with a unit of time, memory, ratio or share.
 MEASURED = re.compile(
-    r"(?<![\w.^/-])\d[\d,]*(?:\.\d+)?(?:[–-]\d[\d,]*(?:\.\d+)?)?"
-    r"\s?(?:ms|s|min|minutes|seconds|hours|GiB|MiB|×|x|%)(?![\w(])"
+    r"(?<![\w.^/-])\d[\d,]*(?:\.\d+)?(?:[eE][-+]\d+)?(?:[–-]\d[\d,]*(?:\.\d+)?)?"
+    r"(?:\s(?:ms|µs|s|min|minutes|seconds|hours|GiB|MiB|GB|MB)|\s?(?:×|%)|x)(?![\w(])"
 )
 
-#: Numbers with a unit that are settings or definitions, not measurements: (page, the text, why).
+#: Numbers with a unit that are settings or definitions, not measurements: (page, the text around them, why).
+#: The text must be in the line, and the number within it.
 NOT_MEASURED = {
-    ("docs/benchmarks.md", "95 %", "the bootstrap interval's level"),
-    ("docs/case-studies.md", "5 %", "the package's Lipschitz margin (a setting)"),
-    ("docs/how-to.md", "3,200 ×", "a matrix's size"),
-    ("docs/reference/run-folder.md", "1 %", "the round-off threshold the folder check uses (a setting)"),
-    ("docs/theory.md", "98 %", "the certificate's target probability (a setting)"),
+    ("docs/benchmarks.md", "with a 95 % bootstrap", "the bootstrap interval's level"),
+    ("docs/benchmarks.md", "The speed target (10× at", "item 1's target"),
+    ("docs/benchmarks.md", "must fit in 4 GiB", "item 5's target"),
+    ("docs/case-studies.md", "package's 5 % Lipschitz margin", "the package's Lipschitz margin (a setting)"),
+    ("docs/case-studies.md", "the package's 5 %", "the package's Lipschitz margin (a setting)"),
+    ("docs/case-studies.md", "(of 10 µs)", "maglev's step size (a setting)"),
+    ("docs/how-to.md", "3,200 × 3,200", "a matrix's size"),
+    (
+        "docs/reference/run-folder.md",
+        "reaches 1 % of the",
+        "the round-off threshold the folder check uses (a setting)",
+    ),
+    ("docs/theory.md", "(98 % of", "the certificate's target probability (a setting)"),
 }
 
 
 def _prose(text: str) -> list[tuple[int, str]]:
-    """The sentence lines of a page (code blocks, indented command lines, tables and markers left out), with
-    inline code and math blanked."""
+    """The sentence lines of a page (fenced code, tables and lines that are a marker left out), with inline code
+    and math blanked (same length, so positions still index the line)."""
     out, fence = [], False
     for i, line in enumerate(text.splitlines(), 1):
         s = line.strip()
         if s.startswith("```"):
             fence = not fence
             continue
-        if (
-            fence
-            or s.startswith("|")
-            or s.startswith("<!--")
-            or line.startswith("    ")
-            and s[:1] not in "-*"
-        ):
+        if fence or s.startswith("|") or (s.startswith("<!--") and s.endswith("-->")):
             continue
         out.append((i, re.sub(r"`[^`]*`|\$[^$]*\$", lambda m: " " * len(m.group(0)), line)))
     return out
 
 
-def _unchecked_measurements(page: Path) -> list[str]:
-    rel = str(page.relative_to(ROOT))
-    raw = page.read_text().splitlines()
-    exempt = {text for p, text, _ in NOT_MEASURED if p == rel}
+def unchecked_measurements(text: str, rel: str) -> list[str]:
+    """``rel:line: 'measurement'`` for each measurement in a sentence of ``text`` whose numbers are not all
+    checked by a ``<!-- from ... -->`` marker (:func:`_results.checked_numbers`) nor a listed setting."""
+    raw = text.splitlines()
+    exempt = [(ctx) for p, ctx, _ in NOT_MEASURED if p == rel]
     out = []
-    for i, line in _prose(page.read_text()):
+    for i, line in _prose(text):
+        checked = {n.span() for _, n in R.checked_numbers(raw[i - 1]) if n is not None}
         for m in MEASURED.finditer(line):
-            if m.group(0) in exempt or "<!-- from" in raw[i - 1][m.end() : m.end() + 14]:
+            if any(ctx in line and m.group(0) in ctx for ctx in exempt):
                 continue
-            out.append(f"{rel}:{i}: {m.group(0)!r}")
+            nums = [(m.start() + n.start(), m.start() + n.end()) for n in R._NUMBER.finditer(m.group(0))]
+            if not all(span in checked for span in nums):
+                out.append(f"{rel}:{i}: {m.group(0)!r}")
     return out
 
 
@@ -190,7 +197,7 @@ def test_every_number_in_a_sentence_matches_the_data_it_names(page):
 
 @pytest.mark.parametrize("page", PAGES, ids=lambda p: str(p.relative_to(ROOT)))
 def test_no_measurement_in_a_sentence_is_typed_without_its_data(page):
-    unchecked = _unchecked_measurements(page)
+    unchecked = unchecked_measurements(page.read_text(), str(page.relative_to(ROOT)))
     assert not unchecked, (
         "measured numbers typed in sentences: follow each by <!-- from NAME POINTER --> (benchmarks/_results.py: "
         "checked against benchmarks/results/NAME.json), or drop it, or list a setting in NOT_MEASURED:\n"
@@ -204,25 +211,37 @@ def test_check_values_catches_a_number_that_is_not_the_datas(tmp_path):
         R.record("toy", "python toy.py", {"t": {"columns": ["run", "s"], "rows": [["a", "12.34 s"]]}}),
         tmp_path,
     )
+    R.write("two", {**R.record("two", "c", {}), "cell": "ours 1.7e-08, theirs 2.3e-08", "n": 1234}, tmp_path)
     ok = (
-        "took 12.3 s<!-- from toy /tables/t/rows/=a/1 --> and 1234 %<!-- from toy /tables/t/rows/0/1 *100 -->"
+        "took 12.3 s<!-- from toy /tables/t/rows/=a/1 --> and 1234 %<!-- from toy /tables/t/rows/0/1 *100 -->,"
+        " 2.3e-08<!-- from two /cell #1 --> and 20.6 min<!-- from two /n /60 -->"
     )
     assert R.check_values(ok, "p", tmp_path) == []
     for bad, why in [
         ("took 12.5 s<!-- from toy /tables/t/rows/=a/1 -->", "the page says 12.5"),
-        ("took 12.3 s<!-- from toy /tables/t/rows/=b/1 -->", "0 elements match '=b'"),
-        ("took 12.3 s<!-- from toy /tables/u/rows/0/1 -->", "no key 'u'"),
+        ("took 12.3 s<!-- from toy /tables/t/rows/=b/1 -->", "step '=b': 0 elements match"),
+        ("took 12.3 s<!-- from toy /tables/u/rows/0/1 -->", "step 'u': no such key"),
+        ("took 12.3 s<!-- from toy /tables/t/rows/9/1 -->", "index out of range"),
+        ("took 12.3 s<!-- from toy /tables/t/rows/b/1 -->", "an index, key=value or =value"),
         ("took<!-- from toy /tables/t/rows/0/1 -->", "no number right before"),
-        ("12 s<!-- from nothere /x -->", "nothere.json"),
+        ("12 s<!-- from nothere /x -->", "no results file nothere.json"),
+        ("12 s<!-- from toy / -->", "no empty step"),
+        ("12 s<!-- from toy /tables -->", "an object, not a value"),
+        ("1.7e-08<!-- from two /cell -->", "holds 2 numbers: pick one with #K"),
+        ("1.7e-08<!-- from two /cell #5 -->", "#5"),
+        ("12 s<!-- from toy /tables/t/rows/0/1 *abc -->", "unknown option '*abc'"),
+        ("12 s<!-- from toy /tables/t/rows/0/1 /0 -->", "unknown option '/0'"),
+        ("12 s<!-- from toy -->", "needs NAME POINTER"),
     ]:
         (err,) = R.check_values(bad, "p", tmp_path)
         assert why in err and err.startswith("p:1:"), err
 
 
 def test_pointer_selects_a_row_by_several_keys_and_refuses_an_ambiguous_one(tmp_path):
-    rows = [{"case": "m", "seed": 0, "c": 0.5}, {"case": "m", "seed": 1, "c": 0.25}]
+    rows = [{"case": "m", "seed": 0, "c": 0.5, "ok": True}, {"case": "m", "seed": 1, "c": 0.25}]
     R.write("toy", {**R.record("toy", "python toy.py", {}), "rows": rows}, tmp_path)
     assert R.lookup("toy", "/rows/case=m&seed=1/c", tmp_path) == 0.25
+    assert R.lookup("toy", "/rows/ok=true/c", tmp_path) == 0.5  # JSON's spelling; a missing key never matches
     assert R.check_values("c = 0.25<!-- from toy /rows/case=m&seed=1/c -->", "p", tmp_path) == []
     (err,) = R.check_values("c = 0.25<!-- from toy /rows/case=m/c -->", "p", tmp_path)
     assert "2 elements match" in err
@@ -234,10 +253,10 @@ def test_pointer_selects_a_row_by_several_keys_and_refuses_an_ambiguous_one(tmp_
     assert R.lookup("toy", "/tables/a~1b/rows/=r_inf/1", tmp_path) == "7"
 
 
-def test_the_measurement_finder_flags_a_typed_timing():
-    page = ROOT / "docs" / "_planted.md"
-    try:
-        page.write_text("It took 329 s here, ok 12 s<!-- from x /y -->, and `300 s` in code.\n")
-        assert _unchecked_measurements(page) == ["docs/_planted.md:1: '329 s'"]
-    finally:
-        page.unlink()
+def test_the_measurement_finder_flags_what_no_marker_checks():
+    found = unchecked_measurements(
+        "It took 329 s, ok 12 s<!-- from x /y -->, 1.2–1.3×<!-- from x /z --> (1.2 unchecked), "
+        "a 3 x 3 grid, the 1990s, `300 s` in code, and with a 95 % bootstrap.\n",
+        "docs/benchmarks.md",
+    )
+    assert found == ["docs/benchmarks.md:1: '329 s'", "docs/benchmarks.md:1: '1.2–1.3×'"]

@@ -10,7 +10,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 #: Phrases that use ``b`` for an error bound (what the pages and messages once said).
 ERROR_BOUND_AS_B = re.compile(
-    r"error bounds? `?b_|W_i = b_i|\bb_i = (?:η|eta|‖|\|\|)|(?:≤|<=) b_[0-9i]\b|\(`b = |`b = 0\.\d|b_i = \\eta"
+    r"error bounds? `?b_|W_i = b_i|\bb_i = (?:η|eta|‖|\|\|)|(?:≤|<=) b_[0-9i]\b|\(`b = |`b = 0\.\d|b_i = \\eta|``b_i`` from the Monte Carlo|for that ``b_i``"
 )
 
 
