@@ -299,22 +299,16 @@ def targets(rows: list[dict], timing: dict) -> list[str]:
             f"1. manipulator N=400 greedy: ||rho_bar|| {[round(v, 4) for v in rho]} (<= 0.05), MC lower at 0.19 "
             f"{[round(v, 5) for v in mc]} (>= 0.98): {'MET' if ok else 'NOT MET'} over {len(man)} seed(s)"
         )
-    for n in sorted({r["samples"] for r in rows if r["case"] == "maglev_auto"}):
-        g = [
-            r["c_corrected"]
-            for r in rows
-            if r["case"] == "maglev_auto" and r["samples"] == n and r["source"] == "greedy_variance"
-        ]
-        u = [
-            r["c_corrected"]
-            for r in rows
-            if r["case"] == "maglev_auto" and r["samples"] == n and r["source"] == "uniform"
-        ]
+    for n, setting in dict.fromkeys((r["samples"], _setting(r)) for r in rows if r["case"] == "maglev_auto"):
+        sel = [r for r in rows if r["case"] == "maglev_auto" and r["samples"] == n and _setting(r) == setting]
+        g = [r["c_corrected"] for r in sel if r["source"] == "greedy_variance"]
+        u = [r["c_corrected"] for r in sel if r["source"] == "uniform"]
         if g and u and None not in g and None not in u:
             ratio = statistics.median(u) / statistics.median(g)
             out.append(
-                f"2. maglev_auto N={n}: median c uniform {statistics.median(u):.3g} / greedy "
-                f"{statistics.median(g):.3g} = {ratio:.2f}x (>= 3): {'MET' if ratio >= 3 else 'NOT MET'}"
+                f"2. maglev_auto N={n}{f' ({setting})' if setting else ''}: median c uniform "
+                f"{statistics.median(u):.3g} / greedy {statistics.median(g):.3g} = {ratio:.2f}x (>= 3): "
+                f"{'MET' if ratio >= 3 else 'NOT MET'}"
             )
     for case, per in timing.items():
         for i, t in per.items():

@@ -144,6 +144,7 @@ NOT_MEASURED = {
     ("docs/benchmarks.md", "with a 95 % bootstrap", "the bootstrap interval's level"),
     ("docs/benchmarks.md", "The speed target (10× at", "item 1's target"),
     ("docs/benchmarks.md", "must fit in 4 GiB", "item 5's target"),
+    ("docs/benchmarks.md", "(the target 3× is", "the data-design benchmark's target"),
     ("docs/case-studies.md", "package's 5 % Lipschitz margin", "the package's Lipschitz margin (a setting)"),
     ("docs/case-studies.md", "the package's 5 %", "the package's Lipschitz margin (a setting)"),
     ("docs/case-studies.md", "(of 10 µs)", "maglev's step size (a setting)"),
