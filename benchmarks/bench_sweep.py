@@ -220,9 +220,10 @@ def _ray_roundtrip(ray, n: int = 20) -> float:
 def local_worker_start() -> float:
     """Spawn-to-ready of one local worker (it imports the package): the local backend's per-worker cost."""
     from isps_torch.experiment._workers import LocalPool
+    from isps_torch.experiment.sweep.tasks import execute_task  # what a sweep's workers run (none here)
 
     with tempfile.TemporaryDirectory() as d:
-        pool = LocalPool(1, 1, Path(d))
+        pool = LocalPool(1, 1, Path(d), execute=execute_task)
         t0 = time.perf_counter()
         w = pool._spawn()
         msg = w.conn.recv()  # {"ready": pid} once imported
