@@ -1,0 +1,103 @@
+"""The benchmark scripts keep working as the package changes (their measurements run outside the suite).
+
+Each script parses its options and imports what it needs (``--help``); the pieces that tabulate results
+(``bench_design.py --from-json``, ``bench_region_pairs.py``'s rows) and the sweep benchmark's use of the worker
+pool are exercised on small synthetic inputs.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import yaml
+
+ROOT = Path(__file__).resolve().parents[1]
+SCRIPTS = sorted(p for p in (ROOT / "benchmarks").glob("*.py") if not p.name.startswith("_"))
+
+
+def _load(name: str):
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    spec = importlib.util.spec_from_file_location(f"_bench_{name}", ROOT / "benchmarks" / f"{name}.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+@pytest.mark.parametrize("script", SCRIPTS, ids=lambda p: p.name)
+def test_benchmark_script_parses_its_options(script):
+    out = subprocess.run(
+        [sys.executable, str(script), "--help"], cwd=ROOT, capture_output=True, text=True, timeout=120
+    )
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert "usage:" in out.stdout
+
+
+def test_sweep_benchmark_starts_a_local_worker():
+    assert _load("bench_sweep").local_worker_start() > 0
+
+
+def _row(source, seed, c, setting=()):
+    return {
+        "case": "maglev_auto", "source": source, "samples": 200, "seed": seed, "N": {"2": 200, "3": 200},
+        "rho_bar_norm": {"2": 0.001, "3": 0.01}, "error_bound": [None, 0.001, 0.005], "k": 1.0,
+        "c_corrected": c, "design_s": 0.01, "fit_s": 1.0, "overrides": list(setting), "wall_s": 1.0,
+    }  # fmt: skip
+
+
+def test_design_pieces_tabulate_together_with_the_targets_recomputed(tmp_path):
+    bench = _load("bench_design")
+    piece = {"command": "python benchmarks/bench_design.py A", "date": "2026-12-17", "machine": {"cpus": 2},
+             "torch": "2", "wall_s": 10.0, "design_vs_fit": {}}  # fmt: skip
+    a = {
+        **piece,
+        "rows": [_row("uniform", s, 0.02) for s in range(3)]
+        + [_row("greedy_variance", s, 0.01) for s in range(3)],
+    }
+    noisy = ["data.noise_std=0.001"]
+    b = {
+        **piece,
+        "command": "B",
+        "rows": [_row("uniform", 0, None, noisy), _row("greedy_variance", 0, 0.001, noisy)],
+    }
+    paths = []
+    for name, data in (("a", a), ("b", b)):
+        paths.append(tmp_path / f"{name}.json")
+        paths[-1].write_text(json.dumps(data))
+    out = tmp_path / "merged.json"
+    assert bench.merge(paths, out) == 0
+    merged = json.loads(out.read_text())
+    assert merged["command"] == "python benchmarks/bench_design.py A; B" and merged["wall_s"] == 20.0
+    assert set(merged["tables"]) == {"full", "summary", "c_ratio"}
+    ratio = merged["tables"]["c_ratio"]["rows"]
+    assert ratio[0][:2] == ["200", "—"] and ratio[0][-1] == "2.00×"
+    assert ratio[1][1] == "data.noise_std=0.001" and ratio[1][3] == "∞" and "∞" in ratio[1][-1]
+    assert any("N=200: median c uniform 0.02 / greedy 0.01 = 2.00x" in t for t in merged["targets"])
+    summary = {tuple(r[1:4]): r for r in merged["tables"]["summary"]["rows"]}
+    assert "∞" in summary[("uniform", "200/200", "data.noise_std=0.001")][6]
+    with pytest.raises(SystemExit, match="--out"):
+        bench.merge(paths, None)
+
+
+def test_region_pairs_row_reads_a_run_folder(tmp_path):
+    bench = _load("bench_region_pairs")
+    region = {"certified": True, "why_none": None, "radius": 1.165, "r_inf": 0.0059, "r_X_bound": 1.226,
+              "r_X_sampled": 1.251, "volume_fraction": [0.0063, 0.0106], "pairs": 10000, "exits": 0,
+              "nonfinite": 0, "absolute_violations": 0, "corrected_violations": 0}  # fmt: skip
+    metrics = {"region": region, "region_detail": {"input_deviation": 0.0}, "timings_s": {"total": 1639.0},
+               "violations": {"by_family": {"region": {"paper": 28, "finite": 10000}}}}  # fmt: skip
+    (tmp_path / "metrics.json").write_text(json.dumps(metrics))
+    cfg = {"name": "maglev_auto", "sim": {"pairs": 10000, "families": ["region"], "workers": None}}
+    (tmp_path / "config.yaml").write_text(yaml.safe_dump(cfg))
+    row, info = bench.row_of(tmp_path)
+    assert len(row) == len(bench.COLUMNS)
+    assert row[0] == "`maglev_auto`" and row[3] == "0.0059" and row[9].startswith("28 (of 10,000")
+    assert info["command"].startswith("isps-torch run configs/maglev_auto.yaml --set sim.pairs=10000")
+    metrics["region"] = {**region, "certified": False, "why_none": "r_inf >= r_X"}
+    (tmp_path / "metrics.json").write_text(json.dumps(metrics))
+    with pytest.raises(SystemExit, match="no certified region"):
+        bench.row_of(tmp_path)
