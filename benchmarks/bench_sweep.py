@@ -20,7 +20,7 @@ Items, each measured side by side in this one process (the ratios are what to re
 Usage::
 
     python benchmarks/bench_sweep.py --quick                  # minutes: 1,000 pairs / 2 s, a 4-run sweep
-    python benchmarks/bench_sweep.py --json benchmarks/results/bench_sweep.json   # the sizes (~20 min)
+    python benchmarks/bench_sweep.py --json benchmarks/results/bench_sweep.json   # the sizes (over 40 min on 2 cores)
     python benchmarks/bench_sweep.py --items sweep --json benchmarks/results/bench_sweep_sweeps.json
 
 Item 3 is skipped (and said so) when Ray is not installed.
