@@ -10,20 +10,9 @@
   :class:`DesignSettings`).
 """
 
+from . import design as _design
 from .dataset import DataError, DriftDataset, SubsystemData, build_dataset
-from .design import (
-    MAX_CORNERS,
-    MAX_EDGE_CANDIDATES,
-    Design,
-    DesignError,
-    DesignSettings,
-    design_candidates,
-    greedy_variance_design,
-    grid_counts,
-    grid_design,
-    posterior_from_design,
-    sobol_design,
-)
+from .design import *  # noqa: F403 - its names, one list (design.__all__)
 from .files import MAX_DATA_MAGNITUDE, load_measurements
 from .sources import (
     DESIGNED_SOURCES,
@@ -55,15 +44,5 @@ __all__ = [
     "measure_subsystem",
     "MAX_DATA_MAGNITUDE",
     "load_measurements",
-    "MAX_CORNERS",
-    "MAX_EDGE_CANDIDATES",
-    "Design",
-    "DesignError",
-    "DesignSettings",
-    "design_candidates",
-    "greedy_variance_design",
-    "grid_counts",
-    "grid_design",
-    "posterior_from_design",
-    "sobol_design",
+    *_design.__all__,
 ]
