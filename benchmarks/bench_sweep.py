@@ -41,7 +41,7 @@ import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
 CONFIGS = REPO / "configs"
-VOLATILE = {"timings_s", "config_path"}
+_T0 = time.perf_counter()
 
 #: maglev_auto at a short horizon, as a sweep run.
 SWEEP_BASE = ["sim.t_final=2.0", "sim.pairs=200", "output.figures=false"]
@@ -57,7 +57,9 @@ SWEEP_BASE_QUICK = [
 
 
 def _comparable(m: dict) -> dict:
-    return {k: v for k, v in m.items() if k not in VOLATILE}
+    from isps_torch.experiment.run_records import comparable_metrics
+
+    return comparable_metrics(m)
 
 
 def _npz_equal(a: Path, b: Path) -> bool:
@@ -94,6 +96,7 @@ def bench_shards(work: Path, quick: bool) -> dict:
     return {
         "pairs": total,
         "t_final": t_final,
+        "dt": base.sim.dt,
         "chunk_size": chunk,
         "simulation_s": {w: out[w]["simulation_s"] for w in (1, 2)},
         "wall_s": {w: round(out[w]["wall_s"], 3) for w in (1, 2)},
@@ -130,9 +133,10 @@ def _timed_sweep(config, axes, base, out: Path, **kw):
     }
 
 
-def bench_sweeps(work: Path, quick: bool) -> dict:
+def bench_sweeps(work: Path, quick: bool, save=lambda out: None) -> dict:
     """Item 2 (and 3): the 12-run sweep serially in this process, as a sweep on 1 local worker (the same
-    command: one worker's import, the sweep's outputs), on 2 local workers, and on Ray."""
+    command: one worker's import, the sweep's outputs), on 2 local workers, and on Ray (``save`` gets the local
+    results before the Ray part starts)."""
     from isps_torch.experiment.config import load_config
     from isps_torch.experiment.runner import run_experiment
     from isps_torch.experiment.sweep import plan_sweep, run_sweep
@@ -164,6 +168,7 @@ def bench_sweeps(work: Path, quick: bool) -> dict:
     out = {
         "runs": len(plan.runs),
         "axes": axes,
+        "overrides": base,
         "serial_s": round(t_serial, 3),
         "local_1_worker": t_one,
         "local_2_workers": t_two,
@@ -173,6 +178,7 @@ def bench_sweeps(work: Path, quick: bool) -> dict:
         "ratio_local_vs_1_worker": t_local / t_one["wall_s"],
         "local_equal_serial": same_as_serial(local) and same_as_serial(one),
     }
+    save(out)
     try:
         import ray
     except ImportError:
@@ -241,22 +247,52 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument(
         "--items", nargs="+", choices=["shards", "sweep"], default=["shards", "sweep"], help="default: both"
     )
+    ap.add_argument(
+        "--from-json",
+        default=None,
+        metavar="FILE",
+        help="measure nothing: print FILE's results (a --json output) and, with --json, rewrite its tables",
+    )
     args = ap.parse_args(argv)
+    if args.from_json:
+        data = json.loads(Path(args.from_json).read_text())
+        print(summary(data))
+        if args.json:
+            data["tables"] = tables(data)
+            Path(args.json).write_text(json.dumps(data, indent=1, ensure_ascii=False, default=str) + "\n")
+            print(f"wrote {args.json}")
+        return 0
     import torch
 
     torch.set_num_threads(1)
+
+    def save(res: dict) -> None:
+        if args.json:
+            _write(Path(args.json), res, argv, complete=False)
+
     with tempfile.TemporaryDirectory() as tmp:
         work = Path(args.workdir or tmp)
         res = {"quick": args.quick, "local_worker_start_s": local_worker_start()}
         if "shards" in args.items:
             res["shards"] = bench_shards(work / "shards", args.quick)
+            save(res)
         if "sweep" in args.items:
-            res["sweep"] = bench_sweeps(work / "sweeps", args.quick)
+            res["sweep"] = bench_sweeps(work / "sweeps", args.quick, save=lambda w: save({**res, "sweep": w}))
+    print(summary(res))
+    if args.json:
+        _write(Path(args.json), res, argv, complete=True)
+        print(f"wrote {args.json}")
+    return 0
+
+
+def summary(res: dict) -> str:
+    """The printed table and the overhead lines of a results dict (:func:`main`'s ``res``)."""
     rows = []
     if "shards" in res:
         s = res["shards"]
-        rows.append(("sharded pairs", f"{s['pairs']} pairs, {s['t_final']} s", f"{s['simulation_s'][1]:.1f} s",
-                     f"{s['simulation_s'][2]:.1f} s", f"{s['ratio_simulation']:.2f}x (wall {s['ratio_wall']:.2f}x)",
+        sim = {int(k): v for k, v in s["simulation_s"].items()}  # JSON keys are strings
+        rows.append(("sharded pairs", f"{s['pairs']} pairs, {s['t_final']} s", f"{sim[1]:.1f} s",
+                     f"{sim[2]:.1f} s", f"{s['ratio_simulation']:.2f}x (wall {s['ratio_wall']:.2f}x)",
                      "<= 0.6x", s["equal_numbers"]))  # fmt: skip
     w = res.get("sweep", {})
     rows += [] if not w else [
@@ -268,41 +304,115 @@ def main(argv: list[str] | None = None) -> int:
     if "ray_sweep_s" in w:
         rows.append(("Ray sweep", f"{w['runs']} runs", f"{w['serial_s']:.1f} s", f"{w['ray_sweep_s']:.1f} s",
                      f"{w['ratio_ray']:.2f}x", "same metrics", w["ray_equal_local"]))  # fmt: skip
-    print(f"{'item':<14} {'size':<22} {'1 worker':>10} {'2 workers':>10} {'ratio':>24} {'target':>13} equal")
-    for r in rows:
-        print(f"{r[0]:<14} {r[1]:<22} {r[2]:>10} {r[3]:>10} {r[4]:>24} {r[5]:>13} {r[6]}")
-    print(f"local worker start (import): {res['local_worker_start_s']:.2f} s")
+    lines = [f"{'item':<14} {'size':<22} {'1 worker':>10} {'2 workers':>10} {'ratio':>24} {'target':>13} equal"]
+    lines += [f"{r[0]:<14} {r[1]:<22} {r[2]:>10} {r[3]:>10} {r[4]:>24} {r[5]:>13} {r[6]}" for r in rows]
+    lines.append(f"local worker start (import): {res['local_worker_start_s']:.2f} s")
     for n, leg in (("1 worker", w.get("local_1_worker")), ("2 workers", w.get("local_2_workers"))):
         if leg is None:
             continue
-        print(
+        lines.append(
             f"sweep on {n}: wall {leg['wall_s']:.1f} s = start {leg['start_latency_s']:.1f} s + runs "
             f"(sum of run walls {leg['runs_s']:.1f} s) + tail {leg['tail_s']:.1f} s (figures, hparams)"
         )
     if "ray_sweep_s" in w:
-        print(
+        lines.append(
             f"Ray: init {w['ray_init_s']:.1f} s, task round trip {w['ray_task_roundtrip_s'] * 1e3:.1f} ms, "
             f"sweep overhead vs local {w['ray_overhead_per_run_s']:+.2f} s per run"
         )
     elif w:
-        print(f"Ray: {w['ray']}")
-    if args.json:
-        import _results  # noqa: PLC0415  (benchmarks/_results.py, beside this script)
+        lines.append(f"Ray: {w['ray']}")
+    return "\n".join(lines)
 
-        cli = sys.argv[1:] if argv is None else argv
-        res = {
-            "benchmark": "sharded pairs, local and Ray sweeps (bench_sweep.py)",
-            "command": " ".join(["python benchmarks/bench_sweep.py", *cli]),
-            "date": time.strftime("%Y-%m-%d"),
-            "machine": _results.machine(),
-            "torch": _results.torch_version(),
-            "provenance": "rerun",
-            **res,
-        }
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps(res, indent=2, default=str) + "\n")
-        print(f"wrote {args.json}")
-    return 0
+
+def _x(ratio: float) -> str:
+    return f"{ratio:.2f}×"
+
+
+def tables(res: dict) -> dict[str, dict]:
+    """The docs' tables (``docs/benchmarks.md``: ``<!-- generated:results-table sweeps ... -->``) of a results
+    dict: ``sweeps`` (each item against its baseline) and ``sweep_legs`` (where a sweep's wall time goes)."""
+    rows = []
+    if "shards" in res:
+        s = res["shards"]
+        sim = {int(k): v for k, v in s["simulation_s"].items()}
+        steps = round(s["t_final"] / s.get("dt", 0.01))
+        rows.append([
+            f"{s['pairs']:,} `manipulator_paper` pairs, {s['t_final']:g} s horizon ({steps:,} steps), "
+            f"chunk {s['chunk_size']:,}",
+            f"1 worker: {sim[1]:.0f} s (simulation stage)",
+            f"{sim[2]:.0f} s",
+            f"**{_x(s['ratio_simulation'])}** (run wall {_x(s['ratio_wall'])})",
+            "≤ 0.6×",
+            "bitwise equal" if s["equal_numbers"] else "**differ**",
+        ])  # fmt: skip
+    w = res.get("sweep")
+    if w:
+        sizes = [o for o in w.get("overrides", []) if o.split("=")[0] in ("sim.t_final", "sim.pairs")]
+        what = (
+            f"{w['runs']}-run sweep (`maglev_auto`, " + " × ".join(f"`{a}`" for a in w["axes"])
+            + "".join(f", `{o}`" for o in sizes) + ")"
+        )
+        same = "every `metrics.json` equal" if w["local_equal_serial"] else "**metrics differ**"
+        rows += [
+            [what, f"the same sweep on 1 worker: {w['local_1_worker_s']:.0f} s", f"{w['local_2_workers_s']:.0f} s",
+             f"**{_x(w['ratio_local_vs_1_worker'])}**", "≤ 0.6×", same],
+            ["the same", f"the {w['runs']} runs in a loop in one process (imports warm): {w['serial_s']:.0f} s",
+             f"{w['local_2_workers_s']:.0f} s", _x(w["ratio_local"]), "≤ 0.6×", same],
+        ]  # fmt: skip
+        if "ray_sweep_s" in w:
+            rows.append([
+                "the same on Ray (`ray.init(num_cpus=2)`)", f"the loop: {w['serial_s']:.0f} s",
+                f"{w['ray_sweep_s']:.0f} s", _x(w["ratio_ray"]), "same metrics",
+                "equal" if w["ray_equal_local"] else "**differ**",
+            ])  # fmt: skip
+        elif "ray" in w:
+            rows.append(["the same on Ray", "—", "—", "—", "same metrics", w["ray"]])
+    out = {"sweeps": {"columns": ["workload", "baseline", "2 workers", "ratio", "target", "numbers"], "rows": rows}}
+    if w:
+        legs = [
+            [name, f"{leg['wall_s']:.1f} s", f"{leg['start_latency_s']:.1f} s", f"{leg['runs_s']:.1f} s",
+             f"{leg['tail_s']:.1f} s"]
+            for name, leg in (("1 local worker", w["local_1_worker"]), ("2 local workers", w["local_2_workers"]))
+        ]  # fmt: skip
+        legs.append(["(a loop in one process)", f"{w['serial_s']:.1f} s", "—", "—", "—"])
+        out["sweep_legs"] = {
+            "columns": ["sweep", "wall", "start (first run's start)", "runs (sum of run walls)",
+                        "tail (figures, hparams)"],
+            "rows": legs,
+        }  # fmt: skip
+        over = [["local worker start (spawn to ready: the package's import)", f"{res['local_worker_start_s']:.2f} s"]]
+        if "ray_sweep_s" in w:
+            over += [
+                ["Ray: `ray.init(num_cpus=2)`", f"{w['ray_init_s']:.1f} s"],
+                ["Ray: an empty task's round trip (headline-sized result)", f"{w['ray_task_roundtrip_s'] * 1e3:.1f} ms"],
+                ["Ray sweep's wall above the local sweep's, per run", f"{w['ray_overhead_per_run_s']:+.2f} s"],
+            ]  # fmt: skip
+        out["overheads"] = {"columns": ["overhead", "time"], "rows": over}
+    return out
+
+
+def _write(path: Path, res: dict, argv: list[str] | None, complete: bool) -> None:
+    """The results file (``benchmarks/results/*.json`` layout: provenance, ``tables``, the raw numbers);
+    written after each item too (``complete: false``), so that a stopped run keeps what it measured."""
+    import _results  # noqa: PLC0415  (benchmarks/_results.py, beside this script)
+
+    cli = sys.argv[1:] if argv is None else argv
+    data = {
+        "benchmark": "sharded pairs, local and Ray sweeps (bench_sweep.py)",
+        "command": " ".join(["python benchmarks/bench_sweep.py", *cli]),
+        "date": time.strftime("%Y-%m-%d"),
+        "machine": _results.machine(),
+        "torch": _results.torch_version(),
+        "wall_s": round(time.perf_counter() - _T0, 1),
+        "provenance": "rerun",
+        "complete": complete,
+        "tables": tables(res),
+        **res,
+    }
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(data, indent=1, ensure_ascii=False, default=str) + "\n")
+
+
 
 
 if __name__ == "__main__":

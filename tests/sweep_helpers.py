@@ -5,6 +5,8 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+from isps_torch.experiment.run_records import VOLATILE_KEYS, comparable_metrics
+
 REPO = Path(__file__).resolve().parents[1]
 CONFIG = REPO / "configs" / "maglev_auto.yaml"
 
@@ -29,22 +31,13 @@ TINY = [
 #: Four runs: two seeds by two sample sizes.
 AXES = ["seed=0,1", "data.samples=30,40"]
 
-#: What differs between two runs of one config in different processes: wall times, the path given, and the
-#: SHA-256 of the records (each folder's own files: its config names its own output folder, and an npz holds
-#: write times).
-VOLATILE = {"timings_s", "config_path", "integrity"}
-
-
-#: Wall times outside ``timings_s``: the certified set's (its ``metrics.json`` block names them, issue 23).
-CERTIFIED_SET_TIMES = ("seconds", "stay_seconds")
+#: What differs between two runs of one config in different processes (see ``comparable_metrics``).
+VOLATILE = set(VOLATILE_KEYS)
 
 
 def comparable(metrics: dict, volatile=VOLATILE) -> dict:
     """``metrics`` without its wall-clock parts: the ``volatile`` keys and the certified set's times."""
-    out = {k: v for k, v in metrics.items() if k not in volatile}
-    if isinstance(out.get("certified_set"), dict):
-        out["certified_set"] = {k: v for k, v in out["certified_set"].items() if k not in CERTIFIED_SET_TIMES}
-    return out
+    return comparable_metrics(metrics, tuple(volatile))
 
 
 def read_metrics(run_dir: Path) -> dict:

@@ -27,6 +27,7 @@ from .stages.results import DataResult, ModelsResult
 from .stages.tube import CERTIFIED_SET_FILE, CERTIFIED_SET_KEYS
 
 __all__ = [
+    "comparable_metrics",
     "decoded",
     "factory_sha256",
     "load_certified_set",
@@ -36,6 +37,24 @@ __all__ = [
     "read_record",
     "verified_integrity",
 ]
+
+
+#: The keys of ``metrics.json`` that differ between two runs of one config in different processes or folders:
+#: wall times, the config path given, and the records' SHA-256 (each folder's config names its own output
+#: folder; an npz holds write times).
+VOLATILE_KEYS = ("timings_s", "config_path", INTEGRITY_KEY)
+#: Wall times outside ``timings_s``: the certified set's block (``metrics.json["certified_set"]``).
+CERTIFIED_SET_TIMES = ("seconds", "stay_seconds")
+
+
+def comparable_metrics(metrics: dict, volatile: Sequence[str] = VOLATILE_KEYS) -> dict:
+    """``metrics`` (a ``metrics.json``) without its wall-clock and folder-specific parts: what two runs of one
+    config must agree on exactly, whatever their process, worker count or folder (the sweeps' and shards'
+    equality checks)."""
+    out = {k: v for k, v in metrics.items() if k not in volatile}
+    if isinstance(out.get("certified_set"), dict):
+        out["certified_set"] = {k: v for k, v in out["certified_set"].items() if k not in CERTIFIED_SET_TIMES}
+    return out
 
 
 def _first_nonfinite(obj, where: str = "$") -> tuple[str, float] | None:
