@@ -2,8 +2,11 @@ site_name: isps_torch
 site_description: >-
   Learning-based incremental stabilization (delta-ISpS) of strict-feedback systems with exact Gaussian
   processes and backstepping, in PyTorch + GPyTorch.
-# No repo_url: the package has no public repository yet (docs/index.md, "How to cite"); a guessed address would
-# be a dead link in every page's header. Set repo_url (and repo_name) when the repository is published.
+# The repository's address, from the environment: the package has no public repository yet (docs/index.md,
+# "How to cite"), and a guessed address would be a dead link in every page's header. Unset, the header has no
+# repository link; `ISPS_TORCH_REPO_URL=https://... mkdocs build` adds it (tests/test_docs.py builds the config
+# both ways).
+repo_url: !ENV [ISPS_TORCH_REPO_URL, null]
 copyright: >-
   isps_torch implements D. S. Sundarsingh, B. S. Dey and P. Jagtap, "Backstepping Design for Incremental
   Input-to-State Stabilization of Unknown Systems" (see How to cite on the home page).

@@ -232,8 +232,8 @@ def lookup(name: str, pointer: str, results: Path = RESULTS) -> object:
                     raise ValueCheckError(f"{where}: index out of range (length {len(node)})")
                 node = node[int(token)]
                 continue
-            key, _, want = token.partition("=")
-            if not _ or (not key and not want):
+            key, has_equals, want = token.partition("=")
+            if not has_equals or (not key and not want):
                 raise ValueCheckError(f"{where}: a list step is an index, key=value or =value")
             if key:  # dicts: every ``key=value`` of ``k1=v1&k2=v2`` holds (a missing key never matches)
                 conds = [c.partition("=")[::2] for c in token.split("&")]

@@ -304,7 +304,9 @@ def summary(res: dict) -> str:
     if "ray_sweep_s" in w:
         rows.append(("Ray sweep", f"{w['runs']} runs", f"{w['serial_s']:.1f} s", f"{w['ray_sweep_s']:.1f} s",
                      f"{w['ratio_ray']:.2f}x", "same metrics", w["ray_equal_local"]))  # fmt: skip
-    lines = [f"{'item':<14} {'size':<22} {'1 worker':>10} {'2 workers':>10} {'ratio':>24} {'target':>13} equal"]
+    lines = [
+        f"{'item':<14} {'size':<22} {'1 worker':>10} {'2 workers':>10} {'ratio':>24} {'target':>13} equal"
+    ]
     lines += [f"{r[0]:<14} {r[1]:<22} {r[2]:>10} {r[3]:>10} {r[4]:>24} {r[5]:>13} {r[6]}" for r in rows]
     lines.append(f"local worker start (import): {res['local_worker_start_s']:.2f} s")
     for n, leg in (("1 worker", w.get("local_1_worker")), ("2 workers", w.get("local_2_workers"))):
@@ -349,8 +351,10 @@ def tables(res: dict) -> dict[str, dict]:
     if w:
         sizes = [o for o in w.get("overrides", []) if o.split("=")[0] in ("sim.t_final", "sim.pairs")]
         what = (
-            f"{w['runs']}-run sweep (`maglev_auto`, " + " × ".join(f"`{a}`" for a in w["axes"])
-            + "".join(f", `{o}`" for o in sizes) + ")"
+            f"{w['runs']}-run sweep (`maglev_auto`, "
+            + " × ".join(f"`{a}`" for a in w["axes"])
+            + "".join(f", `{o}`" for o in sizes)
+            + ")"
         )
         same = "every `metrics.json` equal" if w["local_equal_serial"] else "**metrics differ**"
         rows += [
@@ -367,7 +371,12 @@ def tables(res: dict) -> dict[str, dict]:
             ])  # fmt: skip
         elif "ray" in w:
             rows.append(["the same on Ray", "—", "—", "—", "same metrics", w["ray"]])
-    out = {"sweeps": {"columns": ["workload", "baseline", "2 workers", "ratio", "target", "numbers"], "rows": rows}}
+    out = {
+        "sweeps": {
+            "columns": ["workload", "baseline", "2 workers", "ratio", "target", "numbers"],
+            "rows": rows,
+        }
+    }
     if w:
         legs = [
             [name, f"{leg['wall_s']:.1f} s", f"{leg['start_latency_s']:.1f} s", f"{leg['runs_s']:.1f} s",
@@ -380,7 +389,12 @@ def tables(res: dict) -> dict[str, dict]:
                         "tail (figures, hparams)"],
             "rows": legs,
         }  # fmt: skip
-        over = [["local worker start (spawn to ready: the package's import)", f"{res['local_worker_start_s']:.2f} s"]]
+        over = [
+            [
+                "local worker start (spawn to ready: the package's import)",
+                f"{res['local_worker_start_s']:.2f} s",
+            ]
+        ]
         if "ray_sweep_s" in w:
             over += [
                 ["Ray: `ray.init(num_cpus=2)`", f"{w['ray_init_s']:.1f} s"],
@@ -411,8 +425,6 @@ def _write(path: Path, res: dict, argv: list[str] | None, complete: bool) -> Non
     }
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(data, indent=1, ensure_ascii=False, default=str) + "\n")
-
-
 
 
 if __name__ == "__main__":

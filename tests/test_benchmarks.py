@@ -101,3 +101,43 @@ def test_region_pairs_row_reads_a_run_folder(tmp_path):
     (tmp_path / "metrics.json").write_text(json.dumps(metrics))
     with pytest.raises(SystemExit, match="no certified region"):
         bench.row_of(tmp_path)
+
+
+def _sweep_results(ray: bool = True, equal: bool = True) -> dict:
+    leg = {"wall_s": 80.0, "runs_s": 150.0, "start_latency_s": 4.0, "tail_s": 5.0}
+    sweep = {"runs": 12, "axes": ["seed=0,1,2", "data.samples=50,100,150,200"],
+             "overrides": ["sim.t_final=2.0", "sim.pairs=200", "output.figures=false"], "serial_s": 150.0,
+             "local_1_worker": {**leg, "wall_s": 160.0}, "local_2_workers": leg, "local_1_worker_s": 160.0,
+             "local_2_workers_s": 80.0, "ratio_local": 80 / 150, "ratio_local_vs_1_worker": 0.5,
+             "local_equal_serial": equal}  # fmt: skip
+    if ray:
+        sweep.update(ray_init_s=5.0, ray_sweep_s=90.0, ratio_ray=0.6, ray_equal_local=equal,
+                     ray_overhead_per_run_s=0.833, ray_task_roundtrip_s=0.0032)  # fmt: skip
+    else:
+        sweep["ray"] = "skipped: Ray is not installed"
+    shards = {"pairs": 10001, "t_final": 20.0, "dt": 0.01, "chunk_size": 5001, "simulation_s": {"1": 564.0, "2": 316.0},
+              "wall_s": {"1": 600.0, "2": 350.0}, "ratio_simulation": 316 / 564, "ratio_wall": 350 / 600,
+              "equal_numbers": equal}  # fmt: skip
+    return {"quick": False, "local_worker_start_s": 4.26, "shards": shards, "sweep": sweep}
+
+
+def test_sweep_tables_say_each_ratio_and_whether_the_numbers_agree(tmp_path):
+    bench = _load("bench_sweep")
+    t = bench.tables(_sweep_results())
+    assert set(t) == {"sweeps", "sweep_legs", "overheads"}
+    rows = t["sweeps"]["rows"]
+    assert rows[0][0].startswith("10,001 `manipulator_paper` pairs, 20 s horizon (2,000 steps)")
+    assert rows[0][1:4] == ["1 worker: 564 s (simulation stage)", "316 s", "**0.56×** (run wall 0.58×)"]
+    assert rows[0][-1] == "bitwise equal"
+    assert "`sim.t_final=2.0`, `sim.pairs=200`" in rows[1][0] and rows[1][3] == "**0.50×**"
+    assert rows[2][3] == "0.53×" and rows[3][2:4] == ["90 s", "0.60×"]
+    assert [r[-1] for r in bench.tables(_sweep_results(equal=False))["sweeps"]["rows"]] == [
+        "**differ**", "**metrics differ**", "**metrics differ**", "**differ**"]  # fmt: skip
+    no_ray = bench.tables(_sweep_results(ray=False))
+    assert no_ray["sweeps"]["rows"][-1][-1].startswith("skipped") and len(no_ray["overheads"]["rows"]) == 1
+    # --from-json: prints the summary and rewrites the tables of a results file
+    src = tmp_path / "raw.json"
+    src.write_text(json.dumps({**_sweep_results(), "tables": {}}))
+    assert bench.main(["--from-json", str(src), "--json", str(tmp_path / "out.json")]) == 0
+    out = json.loads((tmp_path / "out.json").read_text())
+    assert out["tables"] == json.loads(json.dumps(t)) and out["shards"]["pairs"] == 10001

@@ -387,9 +387,9 @@ def test_api_reference_split_by_topic():
 
 
 def test_math_renders_offline_and_the_site_names_no_repository_it_does_not_have():
-    """No script from a CDN: MathJax comes from the docs extra (the hook serves it). No ``repo_url``: the package
-    has no public repository yet, and the site must not link to a guessed address (the home page says so, and
-    how to cite it meanwhile); set it when the repository is published."""
+    """No script from a CDN: MathJax comes from the docs extra (the hook serves it). ``repo_url`` only from
+    ``ISPS_TORCH_REPO_URL``: the package has no public repository yet, and the site must not link to a guessed
+    address (the home page says so, and how to cite it meanwhile)."""
     import yaml
 
     text = (ROOT / "mkdocs.yml").read_text()
@@ -401,14 +401,26 @@ def test_math_renders_offline_and_the_site_names_no_repository_it_does_not_have(
     pytest.importorskip("mathjax", reason='the site needs the docs extra: pip install -e ".[docs]"')
     rels = {rel for rel, _ in hook.mathjax_files()}
     assert "tex-mml-chtml.js" in rels and any(r.startswith("output/chtml/fonts/woff-v2/") for r in rels)
-    assert "repo_url" not in cfg, (
-        "set repo_url only to the published repository (and drop the home page's note)"
+    assert cfg.get("repo_url") == ["ISPS_TORCH_REPO_URL", "null"], (  # !ENV [VAR, default]
+        "repo_url comes from ISPS_TORCH_REPO_URL: set it only to the published repository"
     )
     index = (ROOT / "docs" / "index.md").read_text()
     assert "## How to cite" in index and "@misc{sundarsingh" in index and "no public repository" in index
     version = re.search(r'^version = "(.*?)"', (ROOT / "pyproject.toml").read_text(), re.M).group(1)
     assert f"version = {{{version}}}" in index, "the citation's version is the package's"
     assert "django-static-mathjax" in (ROOT / "pyproject.toml").read_text()
+
+
+def test_repo_url_is_the_environments_or_none(monkeypatch):
+    """Unset, the site has no repository link; ``ISPS_TORCH_REPO_URL`` gives it one (the header's link)."""
+    pytest.importorskip("mkdocs", reason='the site needs the docs extra: pip install -e ".[docs]"')
+    from mkdocs.config import load_config
+
+    monkeypatch.delenv("ISPS_TORCH_REPO_URL", raising=False)
+    assert load_config(str(ROOT / "mkdocs.yml"))["repo_url"] is None
+    monkeypatch.setenv("ISPS_TORCH_REPO_URL", "https://github.com/example/isps_torch")
+    cfg = load_config(str(ROOT / "mkdocs.yml"))
+    assert cfg["repo_url"] == "https://github.com/example/isps_torch" and cfg["repo_name"] == "GitHub"
 
 
 @pytest.mark.slow
