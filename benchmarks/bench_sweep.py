@@ -20,10 +20,13 @@ Items, each measured side by side in this one process (the ratios are what to re
 Usage::
 
     python benchmarks/bench_sweep.py --quick                  # minutes: 1,000 pairs / 2 s, a 4-run sweep
-    python benchmarks/bench_sweep.py --json benchmarks/results/bench_sweep.json   # the issue's sizes (over 40 min on 2 cores)
+    python benchmarks/bench_sweep.py --json benchmarks/results/sweeps.json   # the docs' sizes (over 30 min on 2 cores)
+    python benchmarks/bench_sweep.py --from-json benchmarks/results/sweeps.json   # its table again, measuring nothing
     python benchmarks/bench_sweep.py --items sweep --json benchmarks/results/bench_sweep_sweeps.json
 
-Item 3 is skipped (and said so) when Ray is not installed.
+Item 3 is skipped (and said so) when Ray is not installed. With ``--json`` the results file (its tables are the docs'
+benchmarks page's) is written after each item too, marked ``complete: false`` until the last: a stopped run keeps
+what it measured, and the docs refuse to render it.
 """
 
 from __future__ import annotations

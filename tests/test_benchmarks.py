@@ -141,3 +141,13 @@ def test_sweep_tables_say_each_ratio_and_whether_the_numbers_agree(tmp_path):
     assert bench.main(["--from-json", str(src), "--json", str(tmp_path / "out.json")]) == 0
     out = json.loads((tmp_path / "out.json").read_text())
     assert out["tables"] == json.loads(json.dumps(t)) and out["shards"]["pairs"] == 10001
+
+
+def test_an_incomplete_results_file_is_not_rendered():
+    """A benchmark that writes after each item (``bench_sweep``) marks a stopped run ``complete: false``; the
+    site refuses to show it as a result."""
+    results = _load("_results")
+    data = {"command": "python benchmarks/bench_sweep.py", "date": "2026-12-22", "machine": {"cpus": 2}}
+    assert "Source (rerun)" in results.provenance({**data, "complete": True})
+    with pytest.raises(ValueError, match="incomplete"):
+        results.provenance({**data, "complete": False})

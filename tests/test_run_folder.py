@@ -350,3 +350,13 @@ def test_sigkill_during_write_loop_leaves_intact_files(tmp_path):
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait()
     _check_killed_folder(root)
+
+
+def test_comparable_metrics_drops_only_wall_times_and_folder_records():
+    from isps_torch.experiment.run_records import comparable_metrics
+
+    m = {"timings_s": {"total": 1.0}, "config_path": "a.yaml", "integrity": {"files": {}}, "c_corrected": 0.1,
+         "certified_set": {"seconds": 2.0, "stay_seconds": 3.0, "certified": 5}}  # fmt: skip
+    assert comparable_metrics(m) == {"c_corrected": 0.1, "certified_set": {"certified": 5}}
+    assert m["certified_set"]["seconds"] == 2.0  # the input is left as it was
+    assert comparable_metrics(m, volatile=("timings_s",))["config_path"] == "a.yaml"
