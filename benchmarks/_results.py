@@ -9,6 +9,9 @@ results file is::
      "machine": {"platform": ..., "cpus": ..., "processor": ...}, "torch": "2.13.0+cpu", "wall_s": 329.0,
      "provenance": "rerun" | "transcribed",
      "source": "for a transcription: which page, at which commit, and what that page said about the run",
+     "load": "optional: what else ran on the machine meanwhile (shown with the provenance)",
+     "complete": false,  # optional: a benchmark that writes after each item, stopped before its last
+     "run_as": "optional: the exact command line, where it differs from command (e.g. another output path)",
      "tables": {"TABLE": {"columns": ["...", ...], "rows": [["cell", ...], ...]}}}
 
 ``provenance`` says whether the file was written by the benchmark itself (``rerun``) or transcribed from the
@@ -77,7 +80,15 @@ def write(name: str, data: dict, results: Path = RESULTS) -> Path:
 
 
 def load(name: str, results: Path = RESULTS) -> dict:
-    return json.loads((results / f"{name}.json").read_text())
+    """``benchmarks/results/NAME.json``; refuses a file marked ``complete: false`` (a stopped benchmark's partial
+    results are neither rendered nor read by a marker)."""
+    data = json.loads((results / f"{name}.json").read_text())
+    if data.get("complete") is False:
+        raise ValueError(
+            f"benchmarks/results/{name}.json is incomplete (its run stopped before its last item): "
+            f"rerun {data.get('command')!r}"
+        )
+    return data
 
 
 # ------------------------------------------------------------------------------------------------ Markdown
@@ -142,12 +153,13 @@ def provenance(data: dict) -> str:
             f"results of {data.get('command')!r} are incomplete (the run stopped before its last item): "
             "rerun it, or render only what a complete run wrote"
         )
+    load = f" Meanwhile on the machine: {data['load']}." if data.get("load") else ""
     if data.get("provenance") == "transcribed":
         return (
             f"Source (transcribed, not rerun): {data['source']}. Measured {what} ({where}{torch}{wall}); "
-            f"date {data.get('date', 'not recorded')}. To measure again: {data['rerun']}.\n"
+            f"date {data.get('date', 'not recorded')}. To measure again: {data['rerun']}.{load}\n"
         )
-    return f"Source (rerun): measured on {data['date']} ({where}{torch}{wall}) {what}.\n"
+    return f"Source (rerun): measured on {data['date']} ({where}{torch}{wall}) {what}.{load}\n"
 
 
 def render(name: str, table: str | None = None, mode: str = "", results: Path = RESULTS) -> str:

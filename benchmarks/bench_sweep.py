@@ -22,7 +22,7 @@ Usage::
     python benchmarks/bench_sweep.py --quick                  # minutes: 1,000 pairs / 2 s, a 4-run sweep
     python benchmarks/bench_sweep.py --json benchmarks/results/sweeps.json   # the docs' sizes (over 30 min on 2 cores)
     python benchmarks/bench_sweep.py --from-json benchmarks/results/sweeps.json   # its table again, measuring nothing
-    python benchmarks/bench_sweep.py --items sweep --json benchmarks/results/bench_sweep_sweeps.json
+    python benchmarks/bench_sweep.py --items sweep --json /tmp/bench_sweep_sweeps.json   # one item (not a docs file)
 
 Item 3 is skipped (and said so) when Ray is not installed. With ``--json`` the results file (its tables are the docs'
 benchmarks page's) is written after each item too, marked ``complete: false`` until the last: a stopped run keeps
@@ -259,6 +259,8 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     if args.from_json:
         data = json.loads(Path(args.from_json).read_text())
+        if data.get("complete") is False:
+            print(f"{args.from_json}: incomplete (the run stopped before its last item)", file=sys.stderr)
         print(summary(data))
         if args.json:
             data["tables"] = tables(data)
@@ -324,8 +326,10 @@ def summary(res: dict) -> str:
             f"Ray: init {w['ray_init_s']:.1f} s, task round trip {w['ray_task_roundtrip_s'] * 1e3:.1f} ms, "
             f"sweep overhead vs local {w['ray_overhead_per_run_s']:+.2f} s per run"
         )
-    elif w:
+    elif "ray" in w:
         lines.append(f"Ray: {w['ray']}")
+    elif w:  # a results file written before the Ray part (complete: false)
+        lines.append("Ray: not measured (the run stopped before its Ray part)")
     return "\n".join(lines)
 
 
@@ -335,7 +339,8 @@ def _x(ratio: float) -> str:
 
 def tables(res: dict) -> dict[str, dict]:
     """The docs' tables (``docs/benchmarks.md``: ``<!-- generated:results-table sweeps ... -->``) of a results
-    dict: ``sweeps`` (each item against its baseline) and ``sweep_legs`` (where a sweep's wall time goes)."""
+    dict: ``sweeps`` (each item against its baseline), ``sweep_legs`` (where a sweep's wall time goes) and
+    ``overheads`` (a worker's start, Ray's init, task round trip and per-run cost)."""
     rows = []
     if "shards" in res:
         s = res["shards"]
@@ -394,7 +399,7 @@ def tables(res: dict) -> dict[str, dict]:
         }  # fmt: skip
         over = [
             [
-                "local worker start (spawn to ready: the package's import)",
+                "a local worker's start, the benchmark's first (spawn to ready: the package's import)",
                 f"{res['local_worker_start_s']:.2f} s",
             ]
         ]

@@ -143,11 +143,31 @@ def test_sweep_tables_say_each_ratio_and_whether_the_numbers_agree(tmp_path):
     assert out["tables"] == json.loads(json.dumps(t)) and out["shards"]["pairs"] == 10001
 
 
-def test_an_incomplete_results_file_is_not_rendered():
+def test_an_incomplete_results_file_is_not_rendered(tmp_path):
     """A benchmark that writes after each item (``bench_sweep``) marks a stopped run ``complete: false``; the
     site refuses to show it as a result."""
     results = _load("_results")
     data = {"command": "python benchmarks/bench_sweep.py", "date": "2026-12-22", "machine": {"cpus": 2}}
     assert "Source (rerun)" in results.provenance({**data, "complete": True})
+    assert "Meanwhile on the machine: a test." in results.provenance({**data, "load": "a test"})
     with pytest.raises(ValueError, match="incomplete"):
         results.provenance({**data, "complete": False})
+    (tmp_path / "partial.json").write_text(json.dumps({**data, "complete": False, "tables": {}}))
+    with pytest.raises(ValueError, match="partial.json is incomplete"):
+        results.load("partial", tmp_path)  # so neither a table nor a marker reads it
+    with pytest.raises(ValueError, match="incomplete"):
+        results.lookup("partial", "/command", tmp_path)
+
+
+def test_sweep_summary_of_a_run_stopped_before_its_ray_part(tmp_path, capsys):
+    bench = _load("bench_sweep")
+    res = _sweep_results()
+    for key in ("ray_init_s", "ray_sweep_s", "ratio_ray", "ray_equal_local", "ray_overhead_per_run_s",
+                "ray_task_roundtrip_s"):  # fmt: skip
+        del res["sweep"][key]
+    assert "Ray: not measured" in bench.summary(res)
+    assert len(bench.tables(res)["sweeps"]["rows"]) == 3
+    src = tmp_path / "partial.json"
+    src.write_text(json.dumps({**res, "complete": False}))
+    assert bench.main(["--from-json", str(src)]) == 0
+    assert "incomplete" in capsys.readouterr().err

@@ -20,6 +20,7 @@ import pytest
 from isps_torch import cli, load_run
 from isps_torch.experiment import load as reuse
 from isps_torch.experiment.config import load_config
+from isps_torch.experiment.run_records import VOLATILE_KEYS, comparable_metrics
 from isps_torch.experiment.runner import run_experiment
 
 _SPEC = importlib.util.spec_from_file_location(
@@ -33,7 +34,7 @@ CASE = "user_system_example"
 NEW_SIM = ["sim.pairs=10", "sim.families=[near,input]", "sim.t_final=0.3", "sim.save_every=3"]
 #: what differs between a reused run and the full run of the same config (SPEC: timings and the parent link;
 #: and the SHA-256 of each folder's own records)
-VOLATILE = ("timings_s", "parent", "config_path", "integrity")
+VOLATILE = (*VOLATILE_KEYS, "parent")
 
 
 def _full_run(out_dir: Path, *extra: str):
@@ -49,7 +50,7 @@ def _cli(*argv: str) -> tuple[int, str, str]:
 
 
 def _strip(m: dict) -> dict:
-    return {k: v for k, v in m.items() if k not in VOLATILE}
+    return comparable_metrics(m, VOLATILE)
 
 
 @pytest.fixture(scope="module")

@@ -3,7 +3,8 @@
 A stage is a function ``stage(ctx, *previous_results) -> FrozenResult`` (see ``stages/__init__.py``); ``ctx``
 is the :class:`StageContext` of the run: its config, the plant, the device, the run folder it writes into
 (``None`` from Python when nothing is to be written), a logger, and the mutable ``timings`` dict that
-``metrics.json["timings_s"]`` reports (the only wall-clock part of a run).
+``metrics.json["timings_s"]`` reports (with the certified set's two times, the only wall-clock parts of a run:
+``run_records.comparable_metrics`` drops them).
 """
 
 from __future__ import annotations
