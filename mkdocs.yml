@@ -4,7 +4,7 @@ site_description: >-
   processes and backstepping, in PyTorch + GPyTorch.
 # The repository's address, from the environment: the package has no public repository yet (docs/index.md,
 # "How to cite"), and a guessed address would be a dead link in every page's header. Unset, the header has no
-# repository link; `ISPS_TORCH_REPO_URL=https://... mkdocs build` adds it (tests/test_docs.py builds the config
+# repository link; `ISPS_TORCH_REPO_URL=https://... mkdocs build` adds it (tests/test_docs.py loads the config
 # both ways).
 repo_url: !ENV [ISPS_TORCH_REPO_URL, null]
 copyright: >-

@@ -148,11 +148,6 @@ def provenance(data: dict) -> str:
     torch = f", torch {data['torch']}" if data.get("torch") else ""
     wall = f", {data['wall_s']:.0f} s" if data.get("wall_s") else ""
     what = f"by `{data['command']}`" if data.get("command") else ""
-    if data.get("complete") is False:  # a benchmark that writes after each item and was stopped
-        raise ValueError(
-            f"results of {data.get('command')!r} are incomplete (the run stopped before its last item): "
-            "rerun it, or render only what a complete run wrote"
-        )
     load = f" Meanwhile on the machine: {data['load']}." if data.get("load") else ""
     if data.get("provenance") == "transcribed":
         return (

@@ -263,8 +263,7 @@ def main(argv: list[str] | None = None) -> int:
             print(f"{args.from_json}: incomplete (the run stopped before its last item)", file=sys.stderr)
         print(summary(data))
         if args.json:
-            data["tables"] = tables(data)
-            Path(args.json).write_text(json.dumps(data, indent=1, ensure_ascii=False, default=str) + "\n")
+            _dump(Path(args.json), {**data, "tables": tables(data)})
             print(f"wrote {args.json}")
         return 0
     import torch
@@ -345,7 +344,7 @@ def tables(res: dict) -> dict[str, dict]:
     if "shards" in res:
         s = res["shards"]
         sim = {int(k): v for k, v in s["simulation_s"].items()}
-        steps = round(s["t_final"] / s.get("dt", 0.01))
+        steps = round(s["t_final"] / s["dt"])
         rows.append([
             f"{s['pairs']:,} `manipulator_paper` pairs, {s['t_final']:g} s horizon ({steps:,} steps), "
             f"chunk {s['chunk_size']:,}",
@@ -419,18 +418,18 @@ def _write(path: Path, res: dict, argv: list[str] | None, complete: bool) -> Non
     import _results  # noqa: PLC0415  (benchmarks/_results.py, beside this script)
 
     cli = sys.argv[1:] if argv is None else argv
-    data = {
-        "benchmark": "sharded pairs, local and Ray sweeps (bench_sweep.py)",
-        "command": " ".join(["python benchmarks/bench_sweep.py", *cli]),
-        "date": time.strftime("%Y-%m-%d"),
-        "machine": _results.machine(),
-        "torch": _results.torch_version(),
-        "wall_s": round(time.perf_counter() - _T0, 1),
-        "provenance": "rerun",
-        "complete": complete,
-        "tables": tables(res),
+    data = _results.record(
+        "sharded pairs, local and Ray sweeps (bench_sweep.py)",
+        " ".join(["python benchmarks/bench_sweep.py", *cli]),
+        tables(res),
+        wall_s=round(time.perf_counter() - _T0, 1),
+        complete=complete,
         **res,
-    }
+    )
+    _dump(path, data)
+
+
+def _dump(path: Path, data: dict) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(data, indent=1, ensure_ascii=False, default=str) + "\n")
 

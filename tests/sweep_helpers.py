@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from isps_torch.experiment.run_records import VOLATILE_KEYS, comparable_metrics
+from isps_torch.experiment.run_records import comparable_metrics as comparable
 
 REPO = Path(__file__).resolve().parents[1]
 CONFIG = REPO / "configs" / "maglev_auto.yaml"
@@ -30,14 +30,6 @@ TINY = [
 
 #: Four runs: two seeds by two sample sizes.
 AXES = ["seed=0,1", "data.samples=30,40"]
-
-#: What differs between two runs of one config in different processes (see ``comparable_metrics``).
-VOLATILE = set(VOLATILE_KEYS)
-
-
-def comparable(metrics: dict, volatile=VOLATILE) -> dict:
-    """``metrics`` without its wall-clock parts: the ``volatile`` keys and the certified set's times."""
-    return comparable_metrics(metrics, tuple(volatile))
 
 
 def read_metrics(run_dir: Path) -> dict:

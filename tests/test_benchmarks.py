@@ -150,13 +150,18 @@ def test_an_incomplete_results_file_is_not_rendered(tmp_path):
     data = {"command": "python benchmarks/bench_sweep.py", "date": "2026-12-22", "machine": {"cpus": 2}}
     assert "Source (rerun)" in results.provenance({**data, "complete": True})
     assert "Meanwhile on the machine: a test." in results.provenance({**data, "load": "a test"})
-    with pytest.raises(ValueError, match="incomplete"):
-        results.provenance({**data, "complete": False})
-    (tmp_path / "partial.json").write_text(json.dumps({**data, "complete": False, "tables": {}}))
+    table = {"columns": ["a"], "rows": [["1"]]}
+    (tmp_path / "partial.json").write_text(json.dumps({**data, "complete": False, "tables": {"t": table}}))
     with pytest.raises(ValueError, match="partial.json is incomplete"):
-        results.load("partial", tmp_path)  # so neither a table nor a marker reads it
-    with pytest.raises(ValueError, match="incomplete"):
-        results.lookup("partial", "/command", tmp_path)
+        results.load("partial", tmp_path)  # so neither a table nor its source nor a marker reads it
+    for read in (lambda: results.render("partial", "t", results=tmp_path),
+                 lambda: results.render("partial", "t", "bare", results=tmp_path),
+                 lambda: results.source("partial", tmp_path),
+                 lambda: results.lookup("partial", "/command", tmp_path)):  # fmt: skip
+        with pytest.raises(ValueError, match="incomplete"):
+            read()
+    (tmp_path / "whole.json").write_text(json.dumps({**data, "complete": True, "tables": {"t": table}}))
+    assert "| 1 |" in results.render("whole", "t", results=tmp_path)
 
 
 def test_sweep_summary_of_a_run_stopped_before_its_ray_part(tmp_path, capsys):
@@ -171,3 +176,15 @@ def test_sweep_summary_of_a_run_stopped_before_its_ray_part(tmp_path, capsys):
     src.write_text(json.dumps({**res, "complete": False}))
     assert bench.main(["--from-json", str(src)]) == 0
     assert "incomplete" in capsys.readouterr().err
+
+
+def test_sweep_results_file_is_refused_until_complete(tmp_path):
+    """``bench_sweep`` writes after each item: the docs read the file only once the last item wrote it."""
+    bench, results = _load("bench_sweep"), _load("_results")
+    bench._write(tmp_path / "sweeps.json", _sweep_results(), ["--json", "sweeps.json"], complete=False)
+    with pytest.raises(ValueError, match="incomplete"):
+        results.render("sweeps", "sweeps", results=tmp_path)
+    bench._write(tmp_path / "sweeps.json", _sweep_results(), ["--json", "sweeps.json"], complete=True)
+    page = results.render("sweeps", "sweeps", results=tmp_path)
+    assert "**0.56×**" in page and "by `python benchmarks/bench_sweep.py --json sweeps.json`" in page
+    assert results.lookup("sweeps", "/shards/pairs", tmp_path) == 10001
