@@ -101,7 +101,15 @@ def rows_of(run_dir: Path, baseline: bool = False) -> list[list]:
                 f"s={b['scale']:g}: {_eb(b['error_bounds'])}" for b in m["certified_set_detail"]["local_boxes"]
             )
             ball_eb = _eb(ball["error_bounds"]) if ball.get("used") else "not used"
-            how += f"; local bounds: ball {ball_eb}, {boxes}"
+            how += f"; local bounds: ball {ball_eb}" + (f", {boxes}" if boxes else "")
+            emap = local.get("error_map") or {}
+            if emap:
+                cells = "; ".join(
+                    f"f_{i}: {'x'.join(str(v) for v in e['shape'])} cells, median {e['median']:.3g}"
+                    for i, e in emap.items()
+                )
+                by = (local.get("certified_by") or {}).get("along_tubes", 0)
+                how += f"; along the tubes: {cells} ({by} states more)"
         return [[case, kernel, how, rel, _eb(m["certified_set_detail"]["error_bounds"]), _interval(cs["volume_fraction"]),
                  _interval(cs["coverage"]), cs["certified_but_left"], str(conv)]]  # fmt: skip
     rows = []

@@ -1,7 +1,8 @@
 """Command line: ``isps-torch run CONFIG [--set key=value ...]``, ``simulate RUN_DIR``, ``inspect RUN_DIR``.
 
 ``isps-torch simulate RUN_DIR [--set sim.KEY=V ...] [--out DIR]`` simulates new pairs with a finished run's
-models, controller and certificate (no refit) into a new run folder that records its parent.
+models, controller and certificate (no refit) into a new run folder that records its parent (``certify.*`` keys
+certify again with the parent's models and bounds).
 ``isps-torch export RUN_DIR --out DIR [--no-aoti]`` writes its controller as artifacts that torch alone loads
 (How-to: run the controller on a rig).
 
@@ -50,7 +51,8 @@ def _build_parser() -> argparse.ArgumentParser:
         action="append",
         default=[],
         metavar="KEY=VALUE",
-        help="change a sim.* or output.* value, e.g. --set sim.pairs=10000 (repeatable; any other key: exit 2)",
+        help="change a sim.*, certify.* or output.* value, e.g. --set sim.pairs=10000 (repeatable; a certify.* "
+        "key runs the certify stage again; any other key: exit 2)",
     )
     s.add_argument("--out", default=None, help="where the new run folder goes (default: beside RUN_DIR)")
     s.add_argument("--no-progress", action="store_true", help="no progress bars")

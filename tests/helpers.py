@@ -117,6 +117,17 @@ def run_cli(config: str | Path, out_dir: Path, *overrides: str) -> tuple[int, st
     return rc, out.getvalue(), err.getvalue()
 
 
+def run_cli_simulate(parent: str | Path, out_dir: Path, *overrides: str) -> tuple[int, str, str]:
+    """``isps-torch simulate PARENT --no-progress --out OUT --set ...`` in this process (a finished run reused)."""
+    argv = ["simulate", str(parent), "--no-progress", "--out", str(out_dir)]
+    for o in overrides:
+        argv += ["--set", o]
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        rc = cli.main(argv)
+    return rc, out.getvalue(), err.getvalue()
+
+
 def printed_run_dir(stdout: str) -> Path:
     """The run folder that the CLI printed (``run folder: PATH``, the summary's last line)."""
     found = re.findall(r"^run folder: (.+)$", stdout, flags=re.M)

@@ -20,9 +20,11 @@ from helpers import (
     load_strict_json,
     printed_run_dir,
     run_cli,
+    run_cli_simulate,
 )
 
 from isps_torch import cli
+
 
 #: Per case study: the horizon (<= 400 steps of the config's dt) and what else has to shrink.
 CASES = {
@@ -107,7 +109,7 @@ def test_maglev_paper_pair_leaves_xi3_positive(case_runs):
 
 
 # ---------------------------------------------------------------------------------------------- falsification
-def test_paper_bound_fails_corrected_bound_holds_maglev_auto(tmp_path):
+def test_paper_bound_fails_corrected_bound_holds_maglev_auto(tmp_path, shared_maglev_run):
     """Near and input-perturbed pairs on maglev_auto: the paper's printed bound is exceeded, the corrected
     bound never is (``docs/theory.md``, "The two errors in the final bound").
 
@@ -118,21 +120,19 @@ def test_paper_bound_fails_corrected_bound_holds_maglev_auto(tmp_path):
     ``d0 ~ 0.003 .. 0.1`` in zeta coordinates, and this run's ``c_paper`` is ~2e-3, so nearly every near pair
     that stays in X violates it at t = 0 already; no dynamics are needed, which makes this robust. The
     corrected bound equals ``d0`` at ``t = 0`` and is a sound comparison-lemma bound afterwards.
+
+    The pairs are simulated with the session's shared ``maglev_auto`` run (seed 0; its models, bounds and
+    certificate reused, ``isps-torch simulate``): only the pairs differ.
     """
-    rc, stdout, stderr = run_cli(
-        CONFIGS / "maglev_auto.yaml",
-        tmp_path,
-        *SMALL,
-        "sim.t_final=1.0",
-        "sim.save_every=10",
-        "sim.pairs=30",
-        "sim.families=[near, input]",
-        "sim.near_scale=[1.0e-4, 1.0e-3]",
-        "seed=0",
-    )
+    _, parent_stdout, _ = shared_maglev_run
+    # region_input keeps the parent's input deviation, so its certify stage is reused too
+    sets = ["sim.t_final=1.0", "sim.save_every=10", "sim.pairs=30", "sim.families=[near, input, region_input]",
+            "sim.near_scale=[1.0e-4, 1.0e-3]", "output.figures=false"]  # fmt: skip
+    rc, stdout, stderr = run_cli_simulate(printed_run_dir(parent_stdout), tmp_path, *sets)
     assert rc == 0, stderr
     run_dir = printed_run_dir(stdout)
     m = load_strict_json(run_dir / "metrics.json")
+    assert m["parent"]["gp_fit"] is False
     assert m["certified"] and m["violations"]["pairs_counted"] > 0
     assert m["violations"]["paper"] > 0
     assert m["violations"]["corrected"] == 0
@@ -150,17 +150,21 @@ def test_paper_bound_fails_corrected_bound_holds_maglev_auto(tmp_path):
 
 
 # ---------------------------------------------------------------------------------------------- options
-def test_time_varying_v_hat(tmp_path):
-    """``sim.v_hat: {constant, amplitude, frequency}`` runs end to end and metrics say so."""
-    rc, stdout, stderr = run_cli(
-        CONFIGS / "maglev_auto.yaml",
+def test_time_varying_v_hat(tmp_path, shared_maglev_run):
+    """``sim.v_hat: {constant, amplitude, frequency}`` runs end to end and metrics say so (the session's shared
+    ``maglev_auto`` run reused: a new input runs its certify stage again, on SMALL's states)."""
+    _, parent_stdout, _ = shared_maglev_run
+    rc, stdout, stderr = run_cli_simulate(
+        printed_run_dir(parent_stdout),
         tmp_path,
-        *SMALL,
         "sim.t_final=1.0",
         "sim.v_hat={constant: [200.0], amplitude: [5.0], frequency: 0.5}",
         # an input deviation of 5 widens r_inf past r_X (``docs/theory.md``, "The certified invariant
         # region"): no region, so no region pairs to ask for
         "sim.families=[uniform,near,input]",
+        "sim.pairs=8",
+        "certify.states=200",
+        "certify.reference_states=10",
     )
     assert rc == 0, stderr
     run_dir = printed_run_dir(stdout)

@@ -136,3 +136,14 @@ def test_config_switch(tmp_path):
     assert not off.certify.local_bounds.enabled
     with pytest.raises(ConfigError, match="certify.local_bounds"):
         load_config("configs/manipulator_region.yaml", overrides=["certify.local_bounds.scales=[1.5]"])
+
+
+def test_along_tubes_config():
+    cfg = load_config("configs/manipulator_region.yaml")
+    at = cfg.certify.local_bounds.along_tubes
+    assert at.enabled and at.rho_max > 0 and at.order >= 1
+    off = load_config("configs/manipulator_region.yaml", overrides=["certify.local_bounds.along_tubes.enabled=false"])
+    assert not off.certify.local_bounds.along_tubes.enabled
+    for bad in ("rho_max=0", "order=0", "max_cells=0", "tol=-1"):
+        with pytest.raises(ConfigError, match="certify.local_bounds.along_tubes"):
+            load_config("configs/manipulator_region.yaml", overrides=[f"certify.local_bounds.along_tubes.{bad}"])

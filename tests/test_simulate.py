@@ -105,11 +105,27 @@ def test_simulate_equals_a_full_run_and_refits_nothing(parent, tmp_path, monkeyp
     assert load_run(child).certificate == load_run(parent).certificate
 
 
+def test_certify_keys_run_the_certify_stage_again_and_equal_a_full_run(parent, tmp_path, monkeypatch):
+    """A certify.* override certifies again with the parent's data, models, bounds and controller: the reused
+    run's metrics equal a full run's with the same config, and nothing is refitted."""
+    new = ["certify.enabled=true", "certify.states=60", "certify.reference_states=6"]
+    full = _full_run(tmp_path / "full", *new)
+    _no_fitting(monkeypatch)
+    sets = [a for s in new for a in ("--set", s)]
+    rc, out, err = _cli("simulate", str(parent), *sets, "--out", str(tmp_path / "reused"), "--no-progress")
+    assert rc == 0, err
+    assert "certify: the stage runs again (certify.* changed)" in err
+    child = Path(out.strip().splitlines()[-1].removeprefix("run folder: "))
+    m_child = json.loads((child / "metrics.json").read_text())
+    assert m_child["certified_set"]["states"] == 60
+    assert _strip(m_child) == _strip(full.metrics)
+
+
 def test_simulate_refuses_keys_outside_sim_and_output(parent):
     for key in ("gp.restarts=2", "model=exact", "controller.gains=[2, 3]", "seed=1", "sim=3"):
         rc, _, err = _cli("simulate", str(parent), "--set", key, "--no-progress")
         assert rc == 2, (key, err)
-        assert f"--set {key.split('=')[0]}:" in err and "only sim.* and output.*" in err
+        assert f"--set {key.split('=')[0]}:" in err and "only sim.*, certify.* and output.*" in err
 
 
 def test_simulate_refuses_an_unfinished_run(parent, tmp_path):

@@ -393,8 +393,13 @@ CERTIFIED_SET_DETAIL: dict[str, str] = {
     "local_boxes": "the ladder's boxes `x* + s (X − x*)` (`certify.local_bounds.scales`) with their own bounds "
     "(`lower`, `upper`, `error_bounds`, `scale`), tried on the states the bounds over `X` leave",
     "local_bounds": "`null` without `certify.local_bounds` and `bounds.uniform`; else `ball` (its bounds over its "
-    "`enclosure`, `used`, `why_not`), `boxes` (each box's bounds and proven `sigma_bar`) and `certified_by` (how "
-    "many states each bound certified: `X`, `s=<scale>`)",
+    "`enclosure`, `used`, `why_not`), `boxes` (each box's bounds and proven `sigma_bar`), `error_map` (per learned "
+    "subsystem the map's `shape`, each output's proven `sigma` map summary, the cells' `median` and `max` bound and "
+    "the bound over `X`; `null` without `certify.local_bounds.along_tubes` or a terminal ball) and `certified_by` "
+    "(how many states each bound certified: `X`, `s=<scale>`, `along_tubes`)",
+    "error_map": "the map of the bounds along the tubes (`certify.local_bounds.along_tubes`): per learned subsystem "
+    "(1-based keys) its grid `shape` and the `min`, `median`, `max` of its cells' bounds; `null` without one. The "
+    "cells themselves are in the set's record, `stages/certify.json`",
     "roundoff": "the tube check's round-off bound (`TubeRoundoff`: its parts, `allowance`, `atol`, `status`, "
     "`evaluation_blocks`, `evaluation_measured`); a set rebuilt from this record reuses it",
     "absolute_max_ratio": "the largest tube ratio over the `certified*` pairs",

@@ -114,7 +114,14 @@ config = {
     },
     "sim": {"v_hat": [200.0]},
     "region": {"volume_samples": 2000},
-    "certify": {"states": 500, "reference_states": 0, "error_bound": "certificate"},
+    # the bounds along each tube (a proven map of the bound over cells of X) cost most of this small run and
+    # certify no state more on maglev, whose tubes the bound over X does not limit: off here, on in the configs
+    "certify": {
+        "states": 500,
+        "reference_states": 0,
+        "error_bound": "certificate",
+        "local_bounds": {"along_tubes": {"enabled": False}},
+    },
     "output": {"dir": str(work / "runs"), "figures": False, "tensorboard": False},
 }
 (work / "rig.yaml").write_text(yaml.safe_dump(config, sort_keys=False))

@@ -6,11 +6,12 @@
 * :func:`kernel_gradient_sup`, :func:`rkhs_norm_bound`, :func:`estimate_holder_constant`,
   :func:`deterministic_eta` — Lemmas 3.4–3.5.
 * :func:`uniform_error_bound` — bounds at every state of the box from data and stated assumptions (energy or
-  sub-Gaussian), with :func:`proven_sigma_bar`, a proven sup of the posterior std (branch and bound); the kernels
-  they take, :class:`SEKernel` and :class:`SEPolyKernel`.
+  sub-Gaussian), with :func:`proven_sigma_bar`, a proven sup of the posterior std (branch and bound), and
+  :func:`proven_sigma_map`, proven bounds of it on every cell of a grid; the kernels they take, :class:`SEKernel`
+  and :class:`SEPolyKernel`.
 """
 
-from . import sigma_bar, uniform
+from . import sigma_bar, sigma_map, uniform
 from .deterministic import (
     DeterministicBoundError,
     HolderEstimate,
@@ -39,6 +40,7 @@ from .sigma_bar import (
     proven_sigma_bar,
     taylor_remainder_bound,
 )
+from .sigma_map import SigmaMap, map_shape, proven_sigma_map
 from .uniform import *  # noqa: F403  (its __all__: the names of the uniform bounds, listed there once)
 
 __all__ = [
@@ -65,5 +67,6 @@ __all__ = [
     "PolynomialDriftWarning",
     "polynomial_drift_warning",
     *sigma_bar.__all__,  # the sup of the posterior std, listed once in its module
+    *sigma_map.__all__,  # its bounds per cell of a grid
     *uniform.__all__,  # the uniform bounds' public names, listed once in their module
 ]

@@ -27,11 +27,13 @@ from ..bounds.monte_carlo import clopper_pearson
 from ..control.backstepping import BacksteppingController
 from ..control.gains import LipschitzLike, lipschitz_table
 from .coordinates import _zeta_matrix, zeta_equilibrium
+from .error_map import ErrorBoundMap
 from .local_bounds import LocalBox
 from .region import CertifiedRegion, certified_region
 from .roundoff import TubeRoundoff, apply_roundoff
 from .set_points import region_rates
-from .tube_check import CertifiedSetError, StateCertificate, TubeCheck, TubeSettings
+from .tube_check import REASONS, CertifiedSetError, StateCertificate, TubeCheck, TubeSettings
+from .tube_path import PathTubeCheck
 from .tube_radii import TubeRadii
 
 F64 = torch.float64
@@ -107,6 +109,10 @@ class CertifiedSet:
             is certified by the first box whose tube, with that box's bounds, stays in the box.
         roundoff: the check's round-off bound already computed for these same inputs (:meth:`from_dict` passes
             the set's record, so that a rebuilt set does not bound it again); ``None``: bounded here.
+        error_map: an :class:`~isps_torch.certify.error_map.ErrorBoundMap` of bounds per cell of ``X``
+            (``docs/theory.md``, "Local model-error bounds", *Along each tube*): a state that the bounds over
+            ``X`` and the local boxes leave uncertified is checked again with each interval's forcing from the map
+            (:class:`~isps_torch.certify.tube_path.PathTubeCheck`).
 
     Examples:
         >>> import torch, isps_torch as ip
@@ -133,6 +139,7 @@ class CertifiedSet:
         settings: TubeSettings | None = None,
         local_boxes: Sequence = (),
         roundoff: TubeRoundoff | None = None,
+        error_map: ErrorBoundMap | None = None,
     ) -> None:
         if not isinstance(controller, BacksteppingController):
             raise TypeError(f"controller must be a BacksteppingController, got {type(controller).__name__}")
@@ -193,6 +200,13 @@ class CertifiedSet:
         self.roundoff = apply_roundoff(self, roundoff)
         self.local_boxes = tuple(local_boxes)
         self.local_sets = tuple(self._local_set(b) for b in self.local_boxes)
+        self.error_map = error_map
+        #: the check with the bounds along each tube (``error_map``), ``None`` without one or a terminal ball
+        self.path_check: PathTubeCheck | None = None
+        if error_map is not None and self.radius is not None and self.ball_invariant and self.tube_radii.C is not None:
+            self.path_check = PathTubeCheck(
+                self._check, error_map, self.error_bounds, self.lipschitz, self.input_deviation
+            )
 
     def _local_set(self, box) -> CertifiedSet:
         """The set of one local box: the same controller, table, input and ball, the box's bounds and box."""
@@ -301,9 +315,10 @@ class CertifiedSet:
 
     def certify_levels(self, x0: Tensor, *, progress: bool = False) -> tuple[StateCertificate, Tensor]:
         """:meth:`certify`, and which bounds certified each state: ``(S,)`` int64, ``0`` the bounds over ``X``,
-        ``k >= 1`` the ``k``-th local box, ``-1`` not certified. The local boxes are tried in order on the
-        states still undecided (each is a certificate of its own: its tube stays in its box, where its bounds
-        hold; ``docs/theory.md``, "Local model-error bounds")."""
+        ``k >= 1`` the ``k``-th local box, ``len(local_boxes) + 1`` the bounds along the tube (``error_map``),
+        ``-1`` not certified. The local boxes, then the map, are tried in order on the states still undecided
+        (each is a certificate of its own: its tube stays where its bounds hold; ``docs/theory.md``, "Local
+        model-error bounds")."""
         x0 = self._check.check_states(x0)
         cert = self._check.certify(x0, progress=progress)
         level = torch.where(cert.certified, 0, -1).to(torch.int64)
@@ -319,6 +334,13 @@ class CertifiedSet:
             won = rows[part.certified]
             cert = _merged(cert, part.subset(part.certified), won)
             level[won] = k
+        if self.path_check is not None:
+            rows = torch.nonzero(~cert.certified & (cert.reason_code != REASONS.index("outside"))).flatten()
+            if rows.numel():
+                part = self.path_check.certify(x0[rows], progress=progress)
+                won = rows[part.certified]
+                cert = _merged(cert, part.subset(part.certified), won)
+                level[won] = len(self.local_sets) + 1
         return cert, level
 
     # ------------------------------------------------------------------ the set
@@ -452,6 +474,7 @@ class CertifiedSet:
             "why_none": self.why_none,
             "local_boxes": [b.to_dict() for b in self.local_boxes],
             "roundoff": self.roundoff.to_dict(),
+            "error_map": None if self.error_map is None else self.error_map.to_dict(),
         }
 
     @classmethod
@@ -481,6 +504,7 @@ class CertifiedSet:
                 for b in data.get("local_boxes") or []
             ],
             roundoff=TubeRoundoff.from_dict(data["roundoff"]) if data.get("roundoff") else None,
+            error_map=ErrorBoundMap.from_dict(data["error_map"]) if data.get("error_map") else None,
         )
 
     def tube_reference(self, key: Tensor | None = None):

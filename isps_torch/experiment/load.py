@@ -82,8 +82,9 @@ __all__ = [
     "verified_integrity",
 ]
 
-#: The config sections a reused run may change.
-MUTABLE_SECTIONS = ("sim", "output")
+#: The config sections a reused run may change (``certify``: the certify stage runs again with the parent's data,
+#: models, bounds and controller).
+MUTABLE_SECTIONS = ("sim", "output", "certify")
 #: The stage records a reused run reads (and copies into its own folder, with the models and the data).
 RECORDS = ("models", "bounds", "control", "certify")
 
@@ -193,12 +194,13 @@ def load_stages(
 
 
 def check_reuse_overrides(overrides: Sequence[str]) -> None:
-    """Only ``sim.*`` and ``output.*`` may change: anything else is a :class:`ConfigError` naming the key."""
+    """Only ``sim.*``, ``certify.*`` and ``output.*`` may change: anything else is a :class:`ConfigError` naming
+    the key."""
     for key, _ in parse_overrides(list(overrides)):
         if key.split(".", 1)[0] not in MUTABLE_SECTIONS or "." not in key:
             raise ConfigError(
-                f"--set {key}: a reused run may change only sim.* and output.* keys (the data, models, bounds, "
-                "controller and certificate are the parent run's); run the config again to change it"
+                f"--set {key}: a reused run may change only sim.*, certify.* and output.* keys (the data, models, "
+                "bounds, controller and certificate are the parent run's); run the config again to change it"
             )
 
 
@@ -214,7 +216,8 @@ def simulate_run(
 
     Args:
         run_dir: the parent run (must have ``metrics.json``).
-        overrides: ``["sim.pairs=10000", ...]``: ``sim.*`` and ``output.*`` keys only.
+        overrides: ``["sim.pairs=10000", ...]``: ``sim.*``, ``certify.*`` and ``output.*`` keys only (a
+            ``certify.*`` change runs the certify stage again).
         out_dir: where the new run folder goes (default: ``output.dir`` if overridden, else beside the parent).
         progress: show progress bars.
         log: where the run's lines go (default: printed).
@@ -269,6 +272,8 @@ def certify_again(parent: LoadedRun, cfg: ExperimentConfig) -> str | None:
     the new families need a certified set the parent did not build."""
     if region_inputs(parent.config) != region_inputs(cfg):
         return "sim.v_hat or the input deviation of the pairs changed"
+    if parent.config.certify != cfg.certify:
+        return "certify.* changed"
     cs = parent.stages.certify.certified_set
     if cfg.certify.enabled and "certified_input" in cfg.sim.families and (cs is None or cs.input_set is None):
         return "certified_input pairs need the certified set of their input deviation"

@@ -455,6 +455,29 @@ class RegionConfig(_Strict):
     volume_confidence: float = Field(0.999, gt=0, lt=1)
 
 
+class AlongTubesConfig(_Strict):
+    """``certify.local_bounds.along_tubes``: each tube's forcing on each interval from a proven map of the error
+    bounds over cells of ``X`` (``docs/theory.md``, "Local model-error bounds", *Along each tube*): the grid halves
+    the side widest in lengthscales until every cell's scaled half-diagonal is at most ``rho_max`` and there are at
+    least ``min_cells`` cells (at most ``max_cells`` per subsystem), and each cell's ``sup sigma`` is proven to ``tol`` of its sampled value
+    (Taylor order ``order``, ``max_boxes`` boxes per output)."""
+
+    #: use the map (states the bounds over X and the ladder leave are checked again with it)
+    enabled: bool = True
+    #: the largest scaled half-diagonal ``||w / l||`` of a cell
+    rho_max: float = Field(0.15, gt=0)
+    #: the most cells per subsystem
+    max_cells: Int = Field(16384, ge=1)
+    #: the fewest cells per subsystem (the std varies between the data points even where the lengthscales are long)
+    min_cells: Int = Field(1024, ge=1)
+    #: a cell is done when its bound is within this fraction of its sampled std
+    tol: float = Field(0.15, gt=0)
+    #: the Taylor order of the per-cell bounds
+    order: Int = Field(5, ge=1, le=8)
+    #: boxes per output (shared evenly by the cells; still proven when spent, looser)
+    max_boxes: Int = Field(262_144, ge=1)
+
+
 class LocalBoundsConfig(_Strict):
     """``certify.local_bounds``: model-error bounds over parts of ``X`` (``docs/theory.md``, "Local model-error
     bounds"), with ``bounds.uniform`` only (their ``|f - mu| <= eta sigma`` holds at every state): the ball region's
@@ -468,6 +491,8 @@ class LocalBoundsConfig(_Strict):
     #: the ladder's scales ``s`` in ``(0, 1)`` (tried in this order on the states the bounds over X leave); none
     #: by default: each box costs a proven sigma_bar, and on manipulator_region no box certified a state more
     scales: list[float] = Field(default_factory=list)
+    #: the bounds along each tube (a proven map over cells of X)
+    along_tubes: AlongTubesConfig = Field(default_factory=AlongTubesConfig)
 
     @model_validator(mode="after")
     def _scales(self):

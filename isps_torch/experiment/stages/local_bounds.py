@@ -17,11 +17,15 @@ from typing import Any
 import torch
 
 from ...bounds.sigma_bar import posterior_sigma_bar
+from ...bounds.sigma_map import map_shape, proven_sigma_map
+from ...certify.error_map import ErrorBoundMap
 from ...certify.local_bounds import LocalBox, local_ball_region, nested_boxes
 from .common import F64, StageContext
 from .results import BoundsResult, ControlResult
 
 __all__ = ["LocalBounds", "local_bounds_of"]
+
+EPS = torch.finfo(torch.float64).eps
 
 
 class LocalBounds:
@@ -40,6 +44,7 @@ class LocalBounds:
         self.models = control.controller.drift_models
         self.n = ctx.system.n
         self.records: list[dict[str, Any]] = []
+        self.map_record: dict[str, Any] | None = None
 
     def __call__(self, lower: torch.Tensor, upper: torch.Tensor) -> list[float | None]:
         """``ē_i`` over the box ``[lower, upper]`` (``None`` where ``f_i`` is known; the bound over ``X`` where
@@ -78,6 +83,54 @@ class LocalBounds:
             boxes.append(LocalBox(tuple(a.tolist()), tuple(b.tolist()), tuple(eb), float(s)))
             self.ctx.log(f"local bounds: box x* + {s:g} (X - x*): e_bar = {_fmt(eb)}")
         return boxes
+
+    def error_map(self) -> ErrorBoundMap:
+        """The map of the bounds along the tubes (``certify.local_bounds.along_tubes``): per learned subsystem a
+        grid of its inputs (:func:`~isps_torch.bounds.sigma_map.map_shape` of its outputs' lengthscales), each
+        cell's ``ē_i(c) = ‖(eta_ij sup_c sigma_ij)_j‖`` from a proven ``sup_c sigma_ij``
+        (:func:`~isps_torch.bounds.sigma_map.proven_sigma_map`, at the bound's own ``lambda_j``); a subsystem
+        without a uniform record has one cell with its bound over ``X``. ``self.map_record`` says what was done."""
+        from .uniform_bounds import run_kernels
+
+        ac = self.cfg.certify.local_bounds.along_tubes
+        lo, hi = self.ctx.system.box(dtype=F64)
+        cells: list[torch.Tensor | None] = []
+        record: dict[str, Any] = {}
+        for i, g in enumerate(self.global_bounds, start=1):
+            entry = self.per.get(str(i))
+            D = i * self.n
+            if g is None:
+                cells.append(None)
+                continue
+            if entry is None:
+                cells.append(torch.full((1,) * D, float(g), dtype=F64))
+                continue
+            post = getattr(self.models[i - 1], "posterior", self.models[i - 1])
+            kernels = run_kernels(post)
+            scales = [getattr(k, "se", k).lengthscales for k in kernels]
+            shape = map_shape(
+                scales, lo[:D], hi[:D], rho_max=ac.rho_max, max_cells=ac.max_cells, min_cells=ac.min_cells
+            )
+            total = torch.zeros(shape, dtype=F64)
+            outs = []
+            for j, k in enumerate(kernels):
+                sm = proven_sigma_map(
+                    post.train_x, k, entry["regularization"][j], lo[:D].to(post.train_x), hi[:D].to(post.train_x),
+                    shape=shape, tol=ac.tol, order=ac.order, max_boxes=ac.max_boxes, seed=self.cfg.seed + i,
+                    progress=self.ctx.progress,
+                )  # fmt: skip
+                total += (entry["eta"][j] * sm.upper_bounds.to(F64)) ** 2
+                outs.append(sm.summary())
+            e = torch.sqrt(total * (1 + 4 * EPS)) * (1 + 4 * EPS)  # rounded up
+            cells.append(torch.minimum(e, torch.tensor(float(g), dtype=F64)))
+            record[str(i)] = {"shape": list(shape), "outputs": outs, "median": float(e.median()),
+                              "max": float(e.max()), "global": float(g)}  # fmt: skip
+            self.ctx.log(
+                f"local bounds: map of f_{i} over {math.prod(shape)} cells {list(shape)}: e_bar median "
+                f"{float(e.median()):.4g}, max {float(e.max()):.4g} (over X {float(g):.4g})"
+            )
+        self.map_record = record
+        return ErrorBoundMap(lo, hi, self.n, cells, self.global_bounds)
 
     def region(self, region, compute):
         """:func:`~isps_torch.certify.local_bounds.local_ball_region` of ``region`` (the log line says which)."""

@@ -80,10 +80,13 @@ def compute_certified_set(
     if not cc.enabled:
         return None
     v0, amp, pairs_dev = set_inputs(ctx.cfg)
-    boxes = []
+    boxes, emap = [], None
     if local is not None and region is not None and cc.local_bounds.scales:
         with ctx.timed("local_bounds"):
             boxes = local.ladder(region.x_star, cc.local_bounds.scales)
+    if local is not None and region is not None and region.certified and cc.local_bounds.along_tubes.enabled:
+        with ctx.timed("error_map"):
+            emap = local.error_map()
     common = dict(
         error_bounds=tube_error_bounds(ctx.cfg, bounds),
         lipschitz=control.lipschitz,
@@ -92,7 +95,7 @@ def compute_certified_set(
         settings=tube_settings(ctx.cfg),
     )
     with ctx.timed("certified_set_setup"):
-        cset = CertifiedSet(control.controller, input_deviation=amp, local_boxes=boxes, **common)
+        cset = CertifiedSet(control.controller, input_deviation=amp, local_boxes=boxes, error_map=emap, **common)
         input_set = None
         if "certified_input" in ctx.cfg.sim.families:
             input_set = CertifiedSet(control.controller, input_deviation=amp + pairs_dev, **common)
@@ -110,7 +113,8 @@ def compute_certified_set(
         set=cset, input_set=input_set, certificate=cert, stayed=stayed, reference_states=R,
         stay_seconds=stay_s, ball=ball_membership(cset, states), **recorded,
         levels=levels.cpu() if local is not None else None,
-        local_bounds=None if local is None else {"ball": ball_record, "boxes": local.records},
+        local_bounds=None if local is None else {"ball": ball_record, "boxes": local.records,
+                                                 "error_map": local.map_record},
     )  # fmt: skip
     ctx.log(certified_set_line(result, ctx.cfg.certify.confidence))
     write_certified_set(ctx, result)
@@ -269,7 +273,9 @@ def certified_set_detail(r: CertifiedSetResult) -> dict[str, Any]:
     cert = r.certificate
     steps = cert.steps[cert.certified]
     return {
-        **{k: v for k, v in r.set.to_dict().items() if k not in ("region", "lipschitz")},
+        **{k: v for k, v in r.set.to_dict().items() if k not in ("region", "lipschitz", "error_map")},
+        # the map's cells stay in the set's record (stages/certify.json); here its grid and range
+        "error_map": None if r.set.error_map is None else r.set.error_map.summary(),
         "reasons": cert.counts(),
         "steps_median": float(steps.double().median()) if steps.numel() else None,
         "steps_max": int(cert.steps.max()) if len(cert) else 0,
@@ -284,10 +290,13 @@ def certified_set_detail(r: CertifiedSetResult) -> dict[str, Any]:
 
 def _local_detail(r: CertifiedSetResult) -> dict[str, Any] | None:
     """The local bounds (``certify.local_bounds``): the ball's, each box's, and which bounds certified how many
-    states (``certified_by``: ``"X"`` the bounds over ``X``, ``"s=<scale>"`` a box of the ladder)."""
+    states (``certified_by``: ``"X"`` the bounds over ``X``, ``"s=<scale>"`` a box of the ladder, ``"along_tubes"``
+    the map of the bounds along each tube)."""
     if r.local_bounds is None:
         return None
     names = ["X"] + [f"s={b.scale:g}" for b in r.set.local_boxes]
+    if r.set.path_check is not None:
+        names.append("along_tubes")
     counts = torch.bincount((r.levels + 1).clamp_min(0), minlength=len(names) + 1).tolist()[1:]
     return {**r.local_bounds, "certified_by": dict(zip(names, counts, strict=False))}
 
