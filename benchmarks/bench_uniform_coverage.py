@@ -118,7 +118,12 @@ def rows_of(run_dir: Path, baseline: bool = False) -> list[list]:
             rows.append([case, kernel, "proven (uniform)", r["relative"], "falsified: " + ", ".join(r["falsified"]),
                          "-", "-", "-", str(conv)])  # fmt: skip
             continue
-        rows.append([case, kernel, "proven (uniform)", r["relative"], _eb(r["error_bound"]), _interval(r["volume_fraction"]),
+        how = "proven (uniform)"
+        if r.get("ball_error_bounds"):
+            how += f"; local bounds: ball {_eb(r['ball_error_bounds'])}"
+        if r.get("along_tubes") is not None:
+            how += f"; along the tubes: {r['along_tubes']} states more"
+        rows.append([case, kernel, how, r["relative"], _eb(r["error_bound"]), _interval(r["volume_fraction"]),
                      _interval(r["coverage"]), r["certified_but_left"], str(conv)])  # fmt: skip
     return rows
 

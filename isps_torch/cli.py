@@ -51,8 +51,8 @@ def _build_parser() -> argparse.ArgumentParser:
         action="append",
         default=[],
         metavar="KEY=VALUE",
-        help="change a sim.*, certify.* or output.* value, e.g. --set sim.pairs=10000 (repeatable; a certify.* "
-        "key runs the certify stage again; any other key: exit 2)",
+        help="change a sim.*, certify.* or output.* value or bounds.uniform.coverage_scan, e.g. --set "
+        "sim.pairs=10000 (repeatable; a certify.* key or a scan runs the certify stage again; any other key: exit 2)",
     )
     s.add_argument("--out", default=None, help="where the new run folder goes (default: beside RUN_DIR)")
     s.add_argument("--no-progress", action="store_true", help="no progress bars")

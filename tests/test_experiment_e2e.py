@@ -25,7 +25,6 @@ from helpers import (
 
 from isps_torch import cli
 
-
 #: Per case study: the horizon (<= 400 steps of the config's dt) and what else has to shrink.
 CASES = {
     "maglev_paper": ["sim.t_final=0.4", "bounds.deterministic.samples=500"],

@@ -20,6 +20,7 @@ from helpers import printed_run_dir, read_tensorboard, run_cli
 
 from isps_torch import cli
 from isps_torch.bounds import SEKernel
+from isps_torch.experiment.config import ConfigError
 from isps_torch.experiment.load import simulate_run
 from isps_torch.experiment.stages.uniform_bounds import scan_error_bounds
 from isps_torch.gp import DriftGP
@@ -200,6 +201,18 @@ def test_a_uniform_run_is_inspected_and_reused(run, tmp_path, capsys):
     m = _metrics(run_dir)
     for key in ("error_bound", "rho_bar", "uniform_bounds", "uniform_coverage", "provenance"):
         assert child.metrics[key] == m[key], key
+    # another coverage scan certifies again with the parent's bounds (its rows at the same B are the parent's)
+    logs: list[str] = []
+    scan = simulate_run(
+        run_dir, ["sim.pairs=2", "bounds.uniform.coverage_scan=[2.0, 3.0]"], out_dir=tmp_path / "scan",
+        progress=False, log=logs.append,
+    )  # fmt: skip
+    assert any("bounds.uniform.coverage_scan changed" in line for line in logs)
+    rows = scan.metrics["uniform_coverage"]
+    assert [r["relative"] for r in rows] == [2.0, 3.0] and rows[0] == m["uniform_coverage"][1]
+    assert scan.metrics["uniform_bounds"] == m["uniform_bounds"]
+    with pytest.raises(ConfigError, match="bounds.uniform.delta"):
+        simulate_run(run_dir, ["bounds.uniform.delta=0.01"], out_dir=tmp_path / "no", progress=False)
 
 
 def test_a_spent_sigma_bar_budget_uses_the_current_upper_bound_and_says_so(tmp_path):
@@ -224,3 +237,36 @@ def test_a_falsified_rkhs_norm_is_exit_2_and_the_folder_is_marked_failed(tmp_pat
     assert status["state"] == "failed" and "FalsifiedBoundError" in status["error"]
     assert not (folder / "metrics.json").exists()
     assert cli.main(["inspect", str(folder)]) == 1
+
+
+def test_the_coverage_scan_with_local_bounds_reproduces_the_run(tmp_path):
+    """With the ball's bound over its enclosure and the map along the tubes (a maglev run large enough for a
+    terminal ball), the scan's row at the run's own ``B`` is the run's certified set: the same ball bounds, the
+    same states certified, the same count by the map; a larger ``B`` widens the ball's bound."""
+    from helpers import CONFIGS as RUN_CONFIGS
+    from helpers import SMALL as RUN_SMALL
+
+    keep = ("data.samples", "sim.families", "sim.pairs", "sim.t_final", "output.")
+    small = [o for o in RUN_SMALL if not o.startswith(keep)]
+    rc, stdout, err = run_cli(
+        RUN_CONFIGS / "maglev_auto.yaml", tmp_path, *small, "data.samples=150", "sim.families=[uniform]",
+        "sim.pairs=2", "sim.t_final=0.2", "bounds.target_probability=null", "output.figures=false",
+        "output.tensorboard=false", "certify.states=300", "certify.reference_states=20",
+        "bounds.uniform={noise: {gaussian_std: 0.01}, delta: 1.0e-3, rkhs_norm: {relative: 2.0}, "
+        "coverage_scan: [2.0, 4.0]}",
+        "certify.local_bounds.along_tubes.max_cells=64", "certify.local_bounds.along_tubes.min_cells=16",
+        "certify.local_bounds.along_tubes.max_boxes=2048",
+    )  # fmt: skip
+    assert rc == 0, err
+    m = _metrics(printed_run_dir(stdout))
+    detail = m["certified_set_detail"]
+    assert m["region"]["certified"] and m["region_detail"]["error_bounds_scope"] == "ball"
+    assert detail["error_map"] is not None and "along_tubes" in detail["local_bounds"]["certified_by"]
+    own, wide = m["uniform_coverage"]
+    assert all(set(r) == set(SCHEMA.UNIFORM_COVERAGE) for r in (own, wide))
+    assert own["certified"] == m["certified_set"]["certified"]
+    assert own["along_tubes"] == detail["local_bounds"]["certified_by"]["along_tubes"]
+    assert own["ball_error_bounds"][0] is None and m["region_detail"]["error_bounds"][0] is None  # f_1 known
+    assert own["ball_error_bounds"][1:] == pytest.approx(m["region_detail"]["error_bounds"][1:], rel=1e-12)
+    assert wide["ball_error_bounds"][2] > own["ball_error_bounds"][2]
+    assert wide["certified_but_left"] == 0 and wide["certified"] <= own["certified"]

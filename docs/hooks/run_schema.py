@@ -289,6 +289,10 @@ UNIFORM_COVERAGE: dict[str, str] = {
     "coverage": "that of the run's stay-set that is certified (`null` without a stay-set)",
     "certified_but_left": "certified reference states that left `X` (0, if sound)",
     "ball_radius": "the radius of the ball region the tubes end in (`null`: none)",
+    "along_tubes": "how many states the map along the tubes certified at that `B` (`null` without a map: "
+    "`certify.local_bounds.along_tubes`, or no terminal ball)",
+    "ball_error_bounds": "the ball's bounds over its enclosure at that `B` (`null` where the ball keeps the "
+    "bounds over `X`)",
 }
 
 #: ``metrics.json["region"]`` (the names: :data:`isps_torch.experiment.report.REGION_KEYS`).

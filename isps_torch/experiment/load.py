@@ -65,6 +65,7 @@ from .stages.tube import CERTIFIED_SET_FILE
 
 __all__ = [
     "LoadedRun",
+    "MUTABLE_KEYS",
     "MUTABLE_SECTIONS",
     "RECORDS",
     "RunFolderError",
@@ -85,6 +86,8 @@ __all__ = [
 #: The config sections a reused run may change (``certify``: the certify stage runs again with the parent's data,
 #: models, bounds and controller).
 MUTABLE_SECTIONS = ("sim", "output", "certify")
+#: Single keys outside those sections that a reused run may change: they are read by the certify stage only.
+MUTABLE_KEYS = ("bounds.uniform.coverage_scan",)
 #: The stage records a reused run reads (and copies into its own folder, with the models and the data).
 RECORDS = ("models", "bounds", "control", "certify")
 
@@ -194,13 +197,16 @@ def load_stages(
 
 
 def check_reuse_overrides(overrides: Sequence[str]) -> None:
-    """Only ``sim.*``, ``certify.*`` and ``output.*`` may change: anything else is a :class:`ConfigError` naming
-    the key."""
+    """Only ``sim.*``, ``certify.*``, ``output.*`` and :data:`MUTABLE_KEYS` may change: anything else is a
+    :class:`ConfigError` naming the key."""
     for key, _ in parse_overrides(list(overrides)):
+        if key in MUTABLE_KEYS:
+            continue
         if key.split(".", 1)[0] not in MUTABLE_SECTIONS or "." not in key:
             raise ConfigError(
-                f"--set {key}: a reused run may change only sim.*, certify.* and output.* keys (the data, models, "
-                "bounds, controller and certificate are the parent run's); run the config again to change it"
+                f"--set {key}: a reused run may change only sim.*, certify.* and output.* keys and "
+                f"{', '.join(MUTABLE_KEYS)} (the data, models, bounds, controller and certificate are the parent "
+                "run's); run the config again to change it"
             )
 
 
@@ -216,8 +222,8 @@ def simulate_run(
 
     Args:
         run_dir: the parent run (must have ``metrics.json``).
-        overrides: ``["sim.pairs=10000", ...]``: ``sim.*``, ``certify.*`` and ``output.*`` keys only (a
-            ``certify.*`` change runs the certify stage again).
+        overrides: ``["sim.pairs=10000", ...]``: ``sim.*``, ``certify.*``, ``output.*`` keys and
+            ``bounds.uniform.coverage_scan`` only (a ``certify.*`` or scan change runs the certify stage again).
         out_dir: where the new run folder goes (default: ``output.dir`` if overridden, else beside the parent).
         progress: show progress bars.
         log: where the run's lines go (default: printed).
@@ -274,6 +280,9 @@ def certify_again(parent: LoadedRun, cfg: ExperimentConfig) -> str | None:
         return "sim.v_hat or the input deviation of the pairs changed"
     if parent.config.certify != cfg.certify:
         return "certify.* changed"
+    scan = [u.coverage_scan if u is not None else None for u in (parent.config.bounds.uniform, cfg.bounds.uniform)]
+    if scan[0] != scan[1]:
+        return "bounds.uniform.coverage_scan changed"
     cs = parent.stages.certify.certified_set
     if cfg.certify.enabled and "certified_input" in cfg.sim.families and (cs is None or cs.input_set is None):
         return "certified_input pairs need the certified set of their input deviation"

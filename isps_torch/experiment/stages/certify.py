@@ -45,7 +45,7 @@ def certify(ctx: StageContext, bounds: BoundsResult, control: ControlResult) -> 
                 region, lambda eb: _region(ctx, control, eb, control.lipschitz, "region_local_rates")
             )
     certified = compute_certified_set(ctx, bounds, control, region, local, ball_record)
-    scan = coverage_scan(ctx, bounds, control, certified)
+    scan = coverage_scan(ctx, bounds, control, certified, local)
     result = CertifyResult(certificate=cert, region=region, certified_set=certified, coverage_scan=scan)
     ctx.write_record("certify", certify_record(result))
     return result
@@ -106,13 +106,15 @@ def _region(
 
 
 def coverage_scan(
-    ctx: StageContext, bounds: BoundsResult, control: ControlResult, certified
+    ctx: StageContext, bounds: BoundsResult, control: ControlResult, certified, local=None
 ) -> tuple[dict, ...]:
     """The tube certificate again for each ``B / ||mu||_k`` of ``bounds.uniform.coverage_scan``
     (``metrics.json["uniform_coverage"]``): the same states, the same controller and Lipschitz table, the ball
     region and the tubes with that ``B``'s ``ē_i`` (at the run's ``lambda`` and proven ``sigma_bar``,
     :func:`~isps_torch.experiment.stages.uniform_bounds.scan_error_bounds`); the stay-set is the run's (it does
-    not depend on ``ē``). Empty without a scan, a certified set or uniform bounds."""
+    not depend on ``ē``). With the run's local bounds (``local``) the ball's bound over its enclosure and the map
+    along the tubes are those of that ``B`` too (the same proven sups of ``sigma``, other ``eta``). Empty without
+    a scan, a certified set or uniform bounds."""
     uc = ctx.cfg.bounds.uniform
     rec = (bounds.extra or {}).get("uniform_bounds")
     if uc is None or not uc.coverage_scan or certified is None or rec is None:
@@ -120,36 +122,47 @@ def coverage_scan(
     rows = []
     with ctx.timed("coverage_scan"):
         for c in uc.coverage_scan:
-            rows.append(_scan_row(ctx, control, certified, rec, float(c)))
+            rows.append(_scan_row(ctx, control, certified, rec, float(c), local))
             ctx.log(f"coverage scan: {_scan_line(rows[-1])}")
     return tuple(rows)
 
 
-def _scan_row(ctx: StageContext, control: ControlResult, certified, rec: dict, c: float) -> dict:
+def _scan_row(ctx: StageContext, control: ControlResult, certified, rec: dict, c: float, local=None) -> dict:
     from ...bounds.monte_carlo import clopper_pearson  # noqa: PLC0415
+    from ...certify.local_bounds import local_ball_region  # noqa: PLC0415
     from ...certify.tube import CertifiedSet  # noqa: PLC0415
     from .tube import set_inputs, tube_settings  # noqa: PLC0415
-    from .uniform_bounds import scan_error_bounds  # noqa: PLC0415
+    from .uniform_bounds import scan_error_bounds, scan_etas  # noqa: PLC0415
 
     ebs, falsified = scan_error_bounds(rec, c, ctx.system.h)
     rkhs = {i: [c * m for m in e["mu_norm"]] for i, e in rec["per_subsystem"].items()}
     row: dict[str, Any] = {"relative": c, "rkhs_norm": rkhs, "error_bound": ebs, "falsified": falsified}
-    keys = ("certified", "states", "volume_fraction", "coverage", "certified_but_left", "ball_radius")
+    keys = ("certified", "states", "volume_fraction", "coverage", "certified_but_left", "ball_radius", "along_tubes",
+            "ball_error_bounds")
     if falsified:
         return {**row, **dict.fromkeys(keys)}
     v0, amp, pairs_dev = set_inputs(ctx.cfg)
-    region = (
-        _region(ctx, control, ebs, control.lipschitz, "coverage_scan_region")
-        if ctx.cfg.region.enabled
-        else None
-    )
+    def compute(eb):
+        return _region(ctx, control, eb, control.lipschitz, "coverage_scan_region")
+
+    region = compute(ebs) if ctx.cfg.region.enabled else None
+    emap = None
+    if local is not None and region is not None:
+        ball, emap = local.rescaled(scan_etas(rec, c)[0], ebs)
+        if ctx.cfg.certify.local_bounds.ball and local.ball_sigma is not None:
+            region, _ = local_ball_region(region, ball, compute, ctx.system.n)
+        if not (region.certified and ctx.cfg.certify.local_bounds.along_tubes.enabled):
+            emap = None
     cset = CertifiedSet(
         control.controller, input_deviation=amp, error_bounds=ebs, lipschitz=control.lipschitz, v_hat=v0,
         region=region if region is not None and region.input_deviation >= amp + pairs_dev else None,
-        settings=tube_settings(ctx.cfg),
+        settings=tube_settings(ctx.cfg), error_map=emap,
     )  # fmt: skip
     cert0, R = certified.certificate, certified.reference_states
-    ok = cset.certify(cert0.states).certified.cpu()
+    cert, level = cset.certify_levels(cert0.states)
+    ok = cert.certified.cpu()
+    row["along_tubes"] = int((level == len(cset.local_sets) + 1).sum()) if cset.path_check is not None else None
+    row["ball_error_bounds"] = list(cset.region.error_bounds) if cset.region.error_bounds_scope == "ball" else None
     stayed = certified.stayed[:R]
     conf = ctx.cfg.certify.confidence
     k, S, m = int(ok.sum()), len(ok), int(stayed.sum())

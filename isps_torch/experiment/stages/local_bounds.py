@@ -45,6 +45,10 @@ class LocalBounds:
         self.n = ctx.system.n
         self.records: list[dict[str, Any]] = []
         self.map_record: dict[str, Any] | None = None
+        #: per learned subsystem the proven sigma map of each output (``error_map``), for other etas
+        self.sigma_maps: dict[str, list[torch.Tensor]] = {}
+        #: the ball's enclosure and its proven sigma sups (``region``), for other etas
+        self.ball_sigma: tuple[list[float], list[float], dict[str, Any]] | None = None
 
     def __call__(self, lower: torch.Tensor, upper: torch.Tensor) -> list[float | None]:
         """``ē_i`` over the box ``[lower, upper]`` (``None`` where ``f_i`` is known; the bound over ``X`` where
@@ -112,7 +116,7 @@ class LocalBounds:
                 scales, lo[:D], hi[:D], rho_max=ac.rho_max, max_cells=ac.max_cells, min_cells=ac.min_cells
             )
             total = torch.zeros(shape, dtype=F64)
-            outs = []
+            outs, ubs = [], []
             for j, k in enumerate(kernels):
                 sm = proven_sigma_map(
                     post.train_x, k, entry["regularization"][j], lo[:D].to(post.train_x), hi[:D].to(post.train_x),
@@ -121,6 +125,8 @@ class LocalBounds:
                 )  # fmt: skip
                 total += (entry["eta"][j] * sm.upper_bounds.to(F64)) ** 2
                 outs.append(sm.summary())
+                ubs.append(sm.upper_bounds.to(F64))
+            self.sigma_maps[str(i)] = ubs
             e = torch.sqrt(total * (1 + 4 * EPS)) * (1 + 4 * EPS)  # rounded up
             cells.append(torch.minimum(e, torch.tensor(float(g), dtype=F64)))
             record[str(i)] = {"shape": list(shape), "outputs": outs, "median": float(e.median()),
@@ -132,9 +138,49 @@ class LocalBounds:
         self.map_record = record
         return ErrorBoundMap(lo, hi, self.n, cells, self.global_bounds)
 
+    def rescaled(self, etas: dict[str, list[float]], global_bounds: list[float | None]):
+        """The ball's bound function and the error map at other ``eta`` (a coverage-scan point of
+        ``bounds.uniform.coverage_scan``): the proven sups of ``sigma`` do not depend on ``B``, so
+        ``ē_i(S) = ‖(eta'_ij sup_S sigma_ij)_j‖`` from the sups already proven, capped at ``global_bounds``.
+
+        Returns:
+            ``(ball, error_map)``: ``ball(lower, upper)`` the bounds over the ball's enclosure (the bounds over
+            ``X`` for any other box), and the :class:`~isps_torch.certify.error_map.ErrorBoundMap` (``None``
+            without a map in the run).
+        """
+
+        def combine(i: int, sups) -> float:
+            return math.sqrt(sum((eta * float(s)) ** 2 for eta, s in zip(etas[str(i)], sups, strict=True)))
+
+        def ball(lower: torch.Tensor, upper: torch.Tensor) -> list[float | None]:
+            same = self.ball_sigma is not None and (lower.tolist(), upper.tolist()) == self.ball_sigma[:2]
+            out: list[float | None] = []
+            for i, g in enumerate(global_bounds, start=1):
+                rec = self.ball_sigma[2].get(str(i)) if same else None
+                out.append(g if g is None or rec is None else min(combine(i, rec["upper"]), float(g)))
+            return out
+
+        if not self.sigma_maps:
+            return ball, None
+        lo, hi = self.ctx.system.box(dtype=F64)
+        cells: list[torch.Tensor | None] = []
+        for i, g in enumerate(global_bounds, start=1):
+            ubs = self.sigma_maps.get(str(i))
+            if g is None:
+                cells.append(None)
+            elif ubs is None:
+                cells.append(torch.full((1,) * (i * self.n), float(g), dtype=F64))
+            else:
+                total = sum((eta * ub) ** 2 for eta, ub in zip(etas[str(i)], ubs, strict=True))
+                e = torch.sqrt(total * (1 + 4 * EPS)) * (1 + 4 * EPS)
+                cells.append(torch.minimum(e, torch.tensor(float(g), dtype=F64)))
+        return ball, ErrorBoundMap(lo, hi, self.n, cells, global_bounds)
+
     def region(self, region, compute):
         """:func:`~isps_torch.certify.local_bounds.local_ball_region` of ``region`` (the log line says which)."""
         new, rec = local_ball_region(region, self, compute, self.n)
+        if "enclosure" in rec:  # the box was bounded: its record is the last
+            self.ball_sigma = (rec["enclosure"][0], rec["enclosure"][1], self.records[-1]["sigma_bar"])
         if rec["used"]:
             self.ctx.log(f"local bounds: the ball's e_bar over its enclosure = {_fmt(rec['error_bounds'])}")
         else:

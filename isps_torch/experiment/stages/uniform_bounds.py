@@ -300,11 +300,43 @@ def _fmt(v) -> str:
     return "(" + ", ".join(f"{float(x):.4g}" for x in v) + ")"
 
 
+def scan_etas(record: dict[str, Any], relative: float) -> tuple[dict[str, list[float]], list[str]]:
+    """Per learned subsystem (1-based keys) and output the ``eta'`` of ``B = relative * ||mu||_k`` from a run's
+    ``uniform_bounds`` record (no new solve): energy ``eta'^2 = eta^2 + B'^2 - B^2``, sub-Gaussian
+    ``beta' = beta + B' - B``; and the outputs whose ``B'`` the data falsify (their ``eta'`` is ``nan``).
+
+    Args:
+        record: ``metrics.json["uniform_bounds"]``.
+        relative: ``c`` of ``B = c ||mu||_k``.
+
+    Returns:
+        ``({i: [eta'_j]}, falsified outputs)``.
+    """
+    etas: dict[str, list[float]] = {}
+    falsified = []
+    for key, e in record["per_subsystem"].items():
+        row = []
+        for j, (eta, b, mu, m) in enumerate(
+            zip(e["eta"], e["rkhs_norm"], e["mu_norm"], e["min_consistent_rkhs_norm"], strict=True)
+        ):
+            b2 = relative * mu
+            if record["method"] == "energy":
+                if b2 < m:
+                    falsified.append(f"f_{key}[{j + 1}]")
+                    row.append(math.nan)
+                    continue
+                row.append(math.sqrt(max(0.0, eta * eta + b2 * b2 - b * b)))
+            else:
+                row.append(eta + b2 - b)
+        etas[key] = row
+    return etas, falsified
+
+
 def scan_error_bounds(
     record: dict[str, Any], relative: float, h: int
 ) -> tuple[list[float | None], list[str]]:
     """``ē_i`` at ``B = relative * ||mu||_k`` from a run's ``uniform_bounds`` record, at the run's ``lambda`` and
-    ``sigma_bar`` (no new solve): energy ``eta'^2 = eta^2 + B'^2 - B^2``, sub-Gaussian ``beta' = beta + B' - B``.
+    ``sigma_bar`` (no new solve; :func:`scan_etas`).
 
     Args:
         record: ``metrics.json["uniform_bounds"]``.
@@ -314,24 +346,11 @@ def scan_error_bounds(
     Returns:
         ``(ē per subsystem (None where known or falsified), the outputs whose B the data falsify)``.
     """
-    out: list[float | None] = [None] * h
-    falsified = []
-    for key, e in record["per_subsystem"].items():
-        total = 0.0
-        for j, (eta, b, mu, m, s) in enumerate(
-            zip(e["eta"], e["rkhs_norm"], e["mu_norm"], e["min_consistent_rkhs_norm"], e["sigma_bar"]["upper"],
-                strict=True)
-        ):  # fmt: skip
-            b2 = relative * mu
-            if record["method"] == "energy":
-                if b2 < m:
-                    falsified.append(f"f_{key}[{j + 1}]")
-                    continue
-                eta2 = math.sqrt(max(0.0, eta * eta + b2 * b2 - b * b))
-            else:
-                eta2 = eta + b2 - b
-            total += (eta2 * s) ** 2
-        out[int(key) - 1] = math.sqrt(total)
+    etas, falsified = scan_etas(record, relative)
     if falsified:
-        out = [None] * h
+        return [None] * h, falsified
+    out: list[float | None] = [None] * h
+    for key, e in record["per_subsystem"].items():
+        sig = e["sigma_bar"]["upper"]
+        out[int(key) - 1] = math.sqrt(sum((eta * s) ** 2 for eta, s in zip(etas[key], sig, strict=True)))
     return out, falsified
